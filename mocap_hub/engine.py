@@ -40,13 +40,12 @@ from mocap_hub.calibration import CalibrationState, RuntimeCalibrator, SensorCal
 from mocap_hub.clock import ClockModel
 from mocap_hub.flip import FlipRepair, MotionPrior, consensus_forward, facing_angles_deg, forward_direction
 from mocap_hub.merge import (
-    BONE_PROJECTION_ROUNDS,
     MergeResult,
     agreement_update,
+    impose_bone_lengths,
     joint_angles_deg,
     merge_table,
     merge_weighted,
-    project_bone_lengths,
     variance_weight,
 )
 from mocap_hub.persons import Person, PersonTracker
@@ -56,9 +55,6 @@ from shared.errors import CalibrationError, ClockError
 from shared.filters import OneEuroFilter
 from shared.kinematics import default_bone_lengths
 from shared.topology import (
-    BONE_CHILD,
-    BONE_LEVELS,
-    BONE_PARENT,
     N_BONES,
     N_UNIFORM_JOINTS,
     ROOT,
@@ -244,34 +240,6 @@ class _Sensor:
 def _wrap_deg(angle_deg: FloatArray) -> FloatArray:
     """Angles to (-180, 180]."""
     return 180.0 - np.mod(180.0 - angle_deg, 360.0)
-
-
-def impose_bone_lengths(
-    joints_m: FloatArray, bone_length_m: FloatArray, rounds: int = BONE_PROJECTION_ROUNDS
-) -> FloatArray:
-    """Skeletons with each bone set to its length along its own direction, walking out from the root (the
-    uniform skeleton of section 4.4: the merge averages joints, which shortens bones; this restores them).
-
-    The walk alone piles every bone's length error onto the joints beyond it (a hand moves by the errors of
-    five bones: arc3 face-on, fused 50 mm against 37 mm); `rounds` of `merge.project_bone_lengths` first, which
-    move both ends of each bone, bring the lengths nearly right where the merge put the joints, so the exact
-    walk that follows moves little.
-
-    joints_m: (..., 20, 3), NaN where unknown (a bone with an unknown end keeps its joint as is);
-    bone_length_m: (..., 19) or (19,). Returns (..., 20, 3).
-    """
-    if rounds > 0:
-        joints_m = project_bone_lengths(joints_m, bone_length_m, rounds)
-    d = joints_m[..., BONE_CHILD, :] - joints_m[..., BONE_PARENT, :]
-    norm = np.sqrt(np.sum(d * d, axis=-1, keepdims=True))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        step = d * (np.broadcast_to(bone_length_m, d.shape[:-1])[..., None] / norm)
-    step = np.where(norm > 1e-9, step, np.nan)  # NaN where either end is unknown
-    out = joints_m.copy()
-    for level in BONE_LEVELS:  # five levels: each joint placed from its (already placed) parent
-        placed = out[..., BONE_PARENT[level], :] + step[..., level, :]
-        out[..., BONE_CHILD[level], :] = np.where(np.isfinite(placed), placed, joints_m[..., BONE_CHILD[level], :])
-    return out
 
 
 def _apply(transforms: FloatArray, points: FloatArray) -> FloatArray:

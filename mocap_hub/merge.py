@@ -23,6 +23,7 @@ import numpy.typing as npt
 
 from shared.topology import (
     BONE_CHILD,
+    BONE_LEVELS,
     BONE_PARENT,
     LOWER_BODY_JOINTS,
     N_BONES,
@@ -310,3 +311,31 @@ def project_bone_lengths(
         fix = np.where(live, 0.5 * (lengths / np.where(live, norm, 1.0) - 1.0) * d, 0.0)  # (..., 19, 3)
         out = out + np.einsum("jb,...bk->...jk", _INCIDENCE, fix) / _DEGREE[:, None]
     return np.where(known[..., None], out, joints)
+
+
+def impose_bone_lengths(
+    joints_m: FloatArray, bone_length_m: FloatArray, rounds: int = BONE_PROJECTION_ROUNDS
+) -> FloatArray:
+    """Skeletons with each bone set to its length along its own direction, walking out from the root (the
+    uniform skeleton of section 4.4: the merge averages joints, which shortens bones; this restores them).
+
+    The walk alone piles every bone's length error onto the joints beyond it (a hand moves by the errors of
+    five bones: arc3 face-on, fused 50 mm against 37 mm); `rounds` of `merge.project_bone_lengths` first, which
+    move both ends of each bone, bring the lengths nearly right where the merge put the joints, so the exact
+    walk that follows moves little.
+
+    joints_m: (..., 20, 3), NaN where unknown (a bone with an unknown end keeps its joint as is);
+    bone_length_m: (..., 19) or (19,). Returns (..., 20, 3).
+    """
+    if rounds > 0:
+        joints_m = project_bone_lengths(joints_m, bone_length_m, rounds)
+    d = joints_m[..., BONE_CHILD, :] - joints_m[..., BONE_PARENT, :]
+    norm = np.sqrt(np.sum(d * d, axis=-1, keepdims=True))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        step = d * (np.broadcast_to(bone_length_m, d.shape[:-1])[..., None] / norm)
+    step = np.where(norm > 1e-9, step, np.nan)  # NaN where either end is unknown
+    out = joints_m.copy()
+    for level in BONE_LEVELS:  # five levels: each joint placed from its (already placed) parent
+        placed = out[..., BONE_PARENT[level], :] + step[..., level, :]
+        out[..., BONE_CHILD[level], :] = np.where(np.isfinite(placed), placed, joints_m[..., BONE_CHILD[level], :])
+    return out

@@ -24,7 +24,8 @@ from scipy.spatial.transform import Rotation
 
 from mocap_hub.calibration import CalibrationState, SensorCalibration
 from mocap_hub.config import HubConfig
-from mocap_hub.engine import FusedPerson, FusedTick, SensorView, impose_bone_lengths
+from mocap_hub.engine import FusedPerson, FusedTick, SensorView
+from mocap_hub.merge import impose_bone_lengths
 from mocap_hub.outputs.rotations import rest_joints, tpose_directions
 from mocap_hub.outputs.vmc import BONE_NAMES, VmcSink, humanoid_pose
 from mocap_hub.service import HubService
