@@ -966,37 +966,42 @@ class FusionEngine:
         lead: npt.NDArray[np.intp],
         reference: str | None,
     ) -> tuple[SensorView, ...]:
+        # One sort by (sensor, person id, unmatched last) and per-sensor slices of the sorted arrays: a handful of
+        # numpy calls per tick however many sensors, rather than a handful per sensor.
+        n_sensors = len(sensor_ids)
         person_ids = np.array([p.person_id for p in persons] + [-1], dtype=np.intp)
+        pid = person_ids[person_index]
+        order = np.lexsort((np.where(person_index >= 0, pid, 1 << 30), s_of))
+        starts = np.searchsorted(s_of[order], np.arange(n_sensors + 1)).tolist()
+        world_sorted = world[order]
+        pid_sorted = pid[order]
+        body_sorted = body_id[order].astype(np.intp)
+        any_mirrored = (np.bincount(s_of[mirrored], minlength=n_sensors) > 0).tolist()
+        firsts = order[np.minimum(starts[:-1], max(len(order) - 1, 0))] if len(order) else order
+        first_alpha, first_beta = alpha[firsts].tolist(), beta[firsts].tolist()
+        first_ru, first_rl = rank_upper[firsts].tolist(), rank_lower[firsts].tolist()
         lead_set = set(lead[lead >= 0].tolist())
-        order = np.argsort(s_of, kind="stable")
-        starts = np.searchsorted(s_of[order], np.arange(len(sensor_ids) + 1))
         views = []
         for s, sensor_id in enumerate(sensor_ids):
-            rows = order[starts[s] : starts[s + 1]]
+            start, stop = starts[s], starts[s + 1]
             calibration = report.get(sensor_id) or SensorCalibration(
                 sensor_id, CalibrationState.UNCALIBRATED, np.full((4, 4), np.nan), math.nan, 0, 0, "none"
             )
-            if len(rows):
-                first = rows[np.argmin(np.where(person_index[rows] >= 0, person_ids[person_index[rows]], 1 << 30))]
-                a, b = float(alpha[first]), float(beta[first])
-                ru, rl = int(rank_upper[first]), int(rank_lower[first])
-            else:
-                a = b = math.nan
-                ru = rl = 4
+            seen = stop > start
             views.append(
                 SensorView(
                     sensor_id=sensor_id,
-                    alpha_deg=a,
-                    beta_deg=b,
-                    rank_upper=ru,
-                    rank_lower=rl,
+                    alpha_deg=first_alpha[s] if seen else math.nan,
+                    beta_deg=first_beta[s] if seen else math.nan,
+                    rank_upper=first_ru[s] if seen else 4,
+                    rank_lower=first_rl[s] if seen else 4,
                     lead=s in lead_set,
                     reference=sensor_id == reference,
-                    mirrored=bool(mirrored[rows].any()),
+                    mirrored=any_mirrored[s],
                     calibration=calibration,
-                    joints_world_m=world[rows],
-                    person_of_body=person_ids[person_index[rows]],
-                    body_ids=body_id[rows].astype(np.intp),
+                    joints_world_m=world_sorted[start:stop],
+                    person_of_body=pid_sorted[start:stop],
+                    body_ids=body_sorted[start:stop],
                 )
             )
         return tuple(views)
