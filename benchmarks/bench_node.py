@@ -19,6 +19,7 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -69,6 +70,66 @@ def serve_hub(port: int, seconds: float) -> None:
         print(json.dumps({"sizes": {str(k): v for k, v in sizes.items()}}), flush=True)
 
 
+@dataclass(frozen=True)
+class ThreadUse:
+    """One thread's CPU time so far (s, user and system) and context switches, from /proc (Linux only)."""
+
+    name: str
+    user_s: float
+    system_s: float
+    wakeups: int  # voluntary context switches: each one a sleep and a wake-up
+    preempted: int  # involuntary context switches
+
+
+def thread_use() -> dict[int, ThreadUse]:
+    """Every thread of this process by id; empty where /proc is not there."""
+    tick = os.sysconf("SC_CLK_TCK")
+    threads = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except FileNotFoundError:
+        return {}
+    for tid in tids:
+        try:
+            stat = Path(f"/proc/self/task/{tid}/stat").read_text()
+            status = Path(f"/proc/self/task/{tid}/status").read_text()
+        except FileNotFoundError:  # the thread ended meanwhile
+            continue
+        name = "event loop" if int(tid) == os.getpid() else stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2 :].split()  # utime and stime are fields 14 and 15 of proc(5) stat
+        counts = dict(line.split(":\t") for line in status.splitlines() if "ctxt_switches" in line)
+        threads[int(tid)] = ThreadUse(
+            name,
+            int(fields[11]) / tick,
+            int(fields[12]) / tick,
+            int(counts["voluntary_ctxt_switches"]),
+            int(counts["nonvoluntary_ctxt_switches"]),
+        )
+    return threads
+
+
+def thread_figures(
+    before: dict[int, ThreadUse], after: dict[int, ThreadUse], window_s: float, frames: int
+) -> list[str]:
+    """Per thread name: CPU % of a core (user + system) and wake-ups per frame over the window."""
+    rows: dict[str, list[float]] = {}
+    for tid, end in after.items():
+        start = before.get(tid, ThreadUse(end.name, 0.0, 0.0, 0, 0))
+        row = rows.setdefault(end.name, [0.0] * 5)
+        row[0] += 1
+        row[1] += end.user_s - start.user_s
+        row[2] += end.system_s - start.system_s
+        row[3] += end.wakeups - start.wakeups
+        row[4] += end.preempted - start.preempted
+    per = max(frames, 1)
+    return [
+        f"    {name:<12} x{int(n)}: CPU {100 * (user_s + system_s) / window_s:5.2f} %"
+        f" ({100 * user_s / window_s:.2f} user + {100 * system_s / window_s:.2f} system),"
+        f" wake-ups {wakeups / per:.2f} per frame (+{preempted / per:.2f} preempted)"
+        for name, (n, user_s, system_s, wakeups, preempted) in sorted(rows.items(), key=lambda kv: -kv[1][3])
+    ]
+
+
 def open_bench_source(spec: str) -> tuple[SkeletonSource, str]:
     from mocap_node.sources.registry import open_source
 
@@ -83,9 +144,9 @@ async def measure_agent(spec: str, port: int, warmup_s: float, seconds: float) -
     task = asyncio.create_task(agent.run(stop))
     await asyncio.sleep(warmup_s)
     read0, sent0 = agent.counters.frames_read, agent.counters.frames_sent
-    cpu0, wall0 = os.times(), time.monotonic()
+    threads0, cpu0, wall0 = thread_use(), os.times(), time.monotonic()
     await asyncio.sleep(seconds)
-    cpu1, wall1 = os.times(), time.monotonic()
+    cpu1, wall1, threads1 = os.times(), time.monotonic(), thread_use()
     read1, sent1 = agent.counters.frames_read, agent.counters.frames_sent
     stop.set()
     await task
@@ -97,6 +158,7 @@ async def measure_agent(spec: str, port: int, warmup_s: float, seconds: float) -
         "read_hz": (read1 - read0) / (wall1 - wall0),
         "sent_hz": (sent1 - sent0) / (wall1 - wall0),
         "dropped": agent.counters.frames_dropped,
+        "threads": "\n".join(thread_figures(threads0, threads1, wall1 - wall0, read1 - read0)),
     }
 
 
@@ -173,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         f"  of which the source alone: {source_cpu:.2f} %; the node's own work (pipeline, encoding, asyncio,"
         f" ZeroMQ): {cpu - source_cpu:.2f} %"
     )
+    if figures["threads"]:
+        print("  by thread (CPU from /proc ticks; a wake-up is a voluntary context switch):")
+        print(figures["threads"])
     if one_body:
         worst = max(one_body)
         over = sum(size > BYTES_TARGET for size in one_body)
