@@ -4,7 +4,8 @@
 
 The frames are the simulated room's (arc3, every sensor), mapped onto the uniform skeleton by the node's pipeline
 before timing, so the figures are the protocol's own cost: pack_body (angle set, bone lengths, confidence angles),
-protocol.encode, and on the hub protocol.decode and packets.rebuild_body. Each step is
+protocol.encode, and on the hub protocol.decode (and, for comparison, msgpack alone and the bodies through the checked
+path that the fast path hands bad input to: decode's cost before the fast path) and packets.rebuild_body. Each step is
 timed over all frames in CPU time (time.process_time), best of --repeat passes: the machine is shared, and the best
 pass is the least disturbed. Bytes are the FRAME body as sent.
 Targets (issues 2 and 4): at most 400 bytes for a one-body frame; the node's whole budget is 5 % of a core at 30 Hz
@@ -24,6 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 import numpy.typing as npt  # noqa: E402
 
@@ -100,6 +102,15 @@ def main(argv: list[str] | None = None) -> int:
         for frames in encoded:
             protocol.decode(frames)
 
+    def decode_checked_all() -> None:  # decode as it was before the fast path: every body on the checked path
+        for frames in encoded:
+            wire = msgpack.unpackb(frames[1], raw=False)
+            protocol._checked_bodies_from_wire(wire["bodies"])
+
+    def unpack_all() -> None:
+        for frames in encoded:
+            msgpack.unpackb(frames[1], raw=False)
+
     def rebuild_all() -> None:
         for message in decoded:
             assert isinstance(message, protocol.Frame)
@@ -118,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         "encode": best_us(encode_all, n, args.repeat),
         "pack_body + encode": best_us(node_all, n, args.repeat),
         "decode": best_us(decode_all, n, args.repeat),
+        "  of which unpackb": best_us(unpack_all, n, args.repeat),
+        "unpackb + checked path": best_us(decode_checked_all, n, args.repeat),
         "rebuild_body": best_us(rebuild_all, n, args.repeat),
     }
     for name, us in figures.items():

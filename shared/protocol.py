@@ -20,6 +20,7 @@ from __future__ import annotations
 import enum
 import math
 import numbers
+import struct
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, NoReturn, Self, TypeVar
@@ -427,7 +428,154 @@ def _bodies_to_wire(bodies: Sequence[BodyPacket]) -> list[dict[str, Any]]:
 
 
 def _bodies_from_wire(maps: Any) -> tuple[BodyPacket, ...]:
-    """Parse and validate a FRAME's list of body maps (the inverse of _bodies_to_wire), vectorised over bodies."""
+    """Parse and validate a FRAME's list of body maps (the inverse of _bodies_to_wire).
+
+    The hub decodes about a thousand frames a second, so well-formed bodies take a fast path (_body_if_valid)
+    that runs the same checks as _checked_bodies_from_wire on integers and a few small arrays; a body the fast path
+    does not accept goes through _checked_bodies_from_wire, which names what is wrong (or, should the two ever
+    disagree, is the one that decides).
+    """
+    if type(maps) is list and len(maps) <= MAX_BODIES:
+        bodies = []
+        for body in maps:
+            packet = _body_if_valid(body)
+            if packet is None:
+                break
+            bodies.append(packet)
+        else:
+            if len(bodies) < 2 or len({b.body_id for b in bodies}) == len(bodies):
+                return tuple(bodies)
+    return _checked_bodies_from_wire(maps)
+
+
+# Lookup tables of the fast path, from the topology (a status byte holds joints 4i .. 4i+3, 2 bits each).
+def _status_byte_tables() -> tuple[npt.NDArray[np.int8], list[list[int]]]:
+    """(256, 4) statuses of every byte value, and per byte position a table of packed facts about it."""
+    statuses = (np.arange(256, dtype=np.uint8)[:, None] >> _STATUS_SHIFTS & 3).astype(np.int8)
+    needs = [{int(j) for j in (BONE_PARENT[k], BONE_CHILD[k], BONE_GRANDPARENT[k]) if j >= 0} for k in range(N_BONES)]
+    tables = []
+    for position in range(_STATUS_BYTES):
+        table = []
+        for byte in range(256):
+            joint_status = {4 * position + q: int(statuses[byte, q]) for q in range(4)}
+            untracked = [j for j, s in joint_status.items() if s != _TRACKED]
+            known = sum(1 << j for j, s in joint_status.items() if s != _UNKNOWN)
+            untracked_bones = sum(1 << k for k in range(N_BONES) if needs[k] & set(untracked))
+            bad = any(s > _TRACKED for s in joint_status.values())
+            table.append(untracked_bones | known << _KNOWN_SHIFT | bad << _BAD_STATUS_BIT)
+        tables.append(table)
+    return statuses, tables
+
+
+#: the packed facts of a status byte (OR-ed over the bytes): bits 0-18 the bones whose angle needs a joint of the
+#: byte that is not tracked (section 4.3), bits 20-39 the joints whose status is known, bit 40 a status of 3
+_KNOWN_SHIFT = 20
+_BAD_STATUS_BIT = _KNOWN_SHIFT + N_UNIFORM_JOINTS
+_BONES_MASK = (1 << N_BONES) - 1
+_JOINTS_MASK = (1 << N_UNIFORM_JOINTS) - 1
+_STATUS_OF_BYTE, _STATUS_FACTS = _status_byte_tables()
+#: the joints whose position an angle set gives, by halves of the valid bits: the root and each valid bone's child
+_HALF_BONES = 10
+_ANGLE_JOINTS_LOW = [sum(1 << int(BONE_CHILD[k]) for k in range(_HALF_BONES) if bits >> k & 1) for bits in
+                     range(1 << _HALF_BONES)]
+_ANGLE_JOINTS_HIGH = [sum(1 << int(BONE_CHILD[_HALF_BONES + k]) for k in range(N_BONES - _HALF_BONES) if bits >> k & 1)
+                      for bits in range(1 << (N_BONES - _HALF_BONES))]
+_ROOT_BIT = 1 << ROOT
+_MAX_BONE_LENGTH_UNITS = round(MAX_BONE_LENGTH_M * BONE_LENGTH_UNITS_PER_M)
+_MAX_ANGLE_UNITS = 180 * ANGLE_UNITS_PER_DEG
+_ROOT_STRUCT = struct.Struct("<3f")
+_ANGLES_STRUCT = struct.Struct("<2h")
+
+
+def _bits_array(bits: int, n: int) -> npt.NDArray[np.bool_]:
+    """(n,) bool: bit k of `bits` (little-endian), for k < n."""
+    return np.unpackbits(np.frombuffer(bits.to_bytes(4, "little"), dtype=np.uint8), count=n,
+                         bitorder="little").view(np.bool_)
+
+
+def _body_if_valid(body: Any) -> BodyPacket | None:
+    """One body map as a BodyPacket if it passes every check of _checked_bodies_from_wire, else None.
+
+    The checks are those of _check_body_arrays and _check_raw_offsets, on what travels: the status and validity
+    rules on bit masks (_STATUS_FACTS), the limits on the integer units where dividing by the unit is exact
+    (bone lengths, angles), and on floats as the checked path computes them where it is not (rotvecs, raw joints).
+    """
+    if type(body) is not dict:
+        return None
+    get = body.get
+    body_id, root_bytes, valid_bits, rv, st, raw_bits, raw_bytes, bl, ab = (
+        get("id"), get("root"), get("ok"), get("rv"), get("st"), get("rm"), get("raw"), get("bl"), get("ab"))
+    if not (type(body_id) is int and 0 <= body_id <= UINT64_MAX
+            and type(valid_bits) is int and 0 <= valid_bits <= _BONES_MASK
+            and type(raw_bits) is int and 0 <= raw_bits <= _JOINTS_MASK and not raw_bits & _ROOT_BIT
+            and type(root_bytes) is bytes and len(root_bytes) == 12
+            and type(rv) is bytes and len(rv) == 6 * valid_bits.bit_count()
+            and type(st) is bytes and len(st) == _STATUS_BYTES
+            and type(raw_bytes) is bytes and len(raw_bytes) == 6 * raw_bits.bit_count()
+            and type(bl) is bytes and len(bl) == 2 * N_BONES
+            and type(ab) is bytes and len(ab) == 4):
+        return None
+    facts = 0
+    for position, byte in enumerate(st):
+        facts |= _STATUS_FACTS[position][byte]
+    if facts >> _BAD_STATUS_BIT or valid_bits & facts:  # a status of 3; a valid angle on an untracked joint
+        return None
+    angle_joints = _ROOT_BIT | _ANGLE_JOINTS_LOW[valid_bits & 0x3FF] | _ANGLE_JOINTS_HIGH[valid_bits >> _HALF_BONES]
+    required_bits = facts >> _KNOWN_SHIFT & _JOINTS_MASK & ~angle_joints
+    if required_bits & ~raw_bits:  # a joint with no angle and a known status travels raw
+        return None
+    x, y, z = _ROOT_STRUCT.unpack(root_bytes)
+    if not (-MAX_COORDINATE_M <= x <= MAX_COORDINATE_M and -MAX_COORDINATE_M <= y <= MAX_COORDINATE_M
+            and -MAX_COORDINATE_M <= z <= MAX_COORDINATE_M):  # False for NaN too
+        return None
+    alpha_units, beta_units = _ANGLES_STRUCT.unpack(ab)
+    if not (-_MAX_ANGLE_UNITS <= alpha_units <= _MAX_ANGLE_UNITS or alpha_units == ANGLE_NAN) or not (
+            -_MAX_ANGLE_UNITS <= beta_units <= _MAX_ANGLE_UNITS or beta_units == ANGLE_NAN):
+        return None
+    length_units = np.frombuffer(bl, dtype="<u2")
+    bone_length = length_units / BONE_LENGTH_UNITS_PER_M
+    bone_length[length_units == BONE_LENGTH_NAN] = np.nan
+    if np.fmax.reduce(bone_length) > MAX_BONE_LENGTH_M:  # fmax skips NaN: not measured passes
+        return None
+
+    valid = _bits_array(valid_bits, N_BONES)
+    rotvec = np.zeros((N_BONES, 3))
+    if valid_bits:
+        sent = np.frombuffer(rv, dtype="<i2").reshape(-1, 3) / ROTVEC_UNITS_PER_RAD
+        # int16 units are never NaN, so max() is the whole check
+        if np.abs(sent).max() > MAX_ROTVEC_RAD or _rotation_rad(sent).max() > MAX_ROTVEC_RAD:
+            return None
+        rotvec[valid] = sent
+    raw = np.full((N_UNIFORM_JOINTS, 3), np.nan)
+    root = np.array((x, y, z))
+    if raw_bits:
+        offset_units = np.frombuffer(raw_bytes, dtype="<i2").reshape(-1, 3).astype(np.int32)  # abs(-32768) fits
+        if np.abs(offset_units).max() > _MAX_RAW_OFFSET_UNITS:
+            return None
+        joints = root + offset_units / RAW_UNITS_PER_M  # the checked path's expression, value for value
+        if np.abs(joints).max() > MAX_COORDINATE_M:  # finite: a checked root plus int16 offsets
+            return None
+        if raw_bits == required_bits:
+            raw[_bits_array(raw_bits, N_UNIFORM_JOINTS)] = joints
+        else:  # a later minor version may send more raw joints than this one needs; keep exactly the documented
+            required = _bits_array(required_bits, N_UNIFORM_JOINTS)
+            raw[required] = joints[required[_bits_array(raw_bits, N_UNIFORM_JOINTS)]]
+    return BodyPacket(
+        body_id=body_id,
+        root_m=root,
+        rotvec=rotvec,
+        valid=valid,
+        raw_joints_m=raw,
+        status=_STATUS_OF_BYTE[np.frombuffer(st, dtype=np.uint8)].reshape(N_UNIFORM_JOINTS),
+        bone_length_m=bone_length,
+        alpha_deg=math.nan if alpha_units == ANGLE_NAN else alpha_units / ANGLE_UNITS_PER_DEG,
+        beta_deg=math.nan if beta_units == ANGLE_NAN else beta_units / ANGLE_UNITS_PER_DEG,
+    )
+
+
+def _checked_bodies_from_wire(maps: Any) -> tuple[BodyPacket, ...]:
+    """_bodies_from_wire on whatever the fast path refused, vectorised over bodies: every check in turn, raising a
+    ProtocolError that names the first failing field of the first bad body."""
     if not isinstance(maps, list | tuple):
         _reject("field", f"FRAME.bodies: expected a list, got {type(maps).__name__}")
     if len(maps) > MAX_BODIES:
