@@ -55,9 +55,13 @@ import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from mocap_hub.posegraph import (
-    kabsch,
+    MOMENT_SIZE,
+    kabsch_from_moments,
     matrix_from_rotvec,
+    pair_moments,
+    residual_ss_from_moments,
     rotation_angle_rad,
+    rotation_information_from_moments,
     rotvec_from_matrix,
     solve_pose_graph,
 )
@@ -73,6 +77,7 @@ _NS_PER_S = 1_000_000_000
 _SPINE = UNIFORM.index("Spine")
 _HIP_CENTER = UNIFORM.index("HipCenter")
 _MIRROR = np.asarray(UNIFORM.mirror)
+_JOINT_BITS = np.left_shift(np.int64(1), np.arange(N_UNIFORM_JOINTS, dtype=np.int64))
 
 
 class CalibrationState(enum.Enum):
@@ -348,6 +353,15 @@ class RuntimeCalibrator:
         self._e = _EdgeTable.empty(0, self.config.spread_solves)
         self._ring_x: FloatArray = np.zeros((0, self._frames, 1, N_UNIFORM_JOINTS, 3))
         self._ring_w: FloatArray = np.zeros((0, self._frames, 1, N_UNIFORM_JOINTS))
+        # per stored frame and edge: the correspondence moments (posegraph.pair_moments) and a bit mask of the
+        # joints co-observed; a window solve sums these, whatever the number of joints and people under them
+        self._ring_m: FloatArray = np.zeros((self._frames, 0, MOMENT_SIZE))
+        self._ring_joints: npt.NDArray[np.int64] = np.zeros((self._frames, 0), dtype=np.int64)
+        #: bumped whenever a pose, state or edge changes: report() is cached against it
+        self._version = 0
+        self._report_cache: tuple[int, list[SensorCalibration]] | None = None
+        self._rows_cache: dict[tuple[str, ...], npt.NDArray[np.intp]] = {}
+        self._frame: tuple[Any, ...] | None = None  # the newest stored frame's pairs and moments (_check_jumps)
         self._tilt: dict[str, tuple[float, float] | None] = {}
         self._departed: dict[str, FloatArray] = {}  # removed sensors' last poses
         self._new_slot = 0
@@ -365,14 +379,21 @@ class RuntimeCalibrator:
         edges = _EdgeTable.empty(capacity * (capacity - 1) // 2, self.config.spread_solves)
         ring_x = np.zeros((capacity, self._frames, self._persons, N_UNIFORM_JOINTS, 3))
         ring_w = np.zeros((capacity, self._frames, self._persons, N_UNIFORM_JOINTS))
+        n_edges = capacity * (capacity - 1) // 2
+        ring_m = np.zeros((self._frames, n_edges, MOMENT_SIZE))
+        ring_joints = np.zeros((self._frames, n_edges), dtype=np.int64)
         if old:
             sensors.copy_rows(self._s, np.arange(old), np.arange(old))
             # an edge's row depends on the capacity: map pair by pair
             i, j = np.triu_indices(old, k=1)
-            edges.copy_rows(self._e, self._pair_rows(i, j, capacity), self._pair_rows(i, j, old))
+            to_rows, from_rows = self._pair_rows(i, j, capacity), self._pair_rows(i, j, old)
+            edges.copy_rows(self._e, to_rows, from_rows)
             ring_x[:old], ring_w[:old] = self._ring_x, self._ring_w
+            ring_m[:, to_rows], ring_joints[:, to_rows] = self._ring_m[:, from_rows], self._ring_joints[:, from_rows]
         self._s, self._e, self._ring_x, self._ring_w = sensors, edges, ring_x, ring_w
+        self._ring_m, self._ring_joints = ring_m, ring_joints
         self._capacity = capacity
+        self._rows_cache.clear()
 
     def _grow_persons(self, persons: int) -> None:
         pad = persons - self._persons
@@ -454,9 +475,14 @@ class RuntimeCalibrator:
 
     def _clear_sensor(self, k: int, keep_pose: bool = False) -> None:
         self._graph_dirty = True
+        self._version += 1
+        self._rows_cache.clear()
         self._reset_edges_of(k, self._last_store_ns)
         self._ring_w[k] = 0.0
         self._ring_x[k] = 0.0
+        rows = self._edges_of(k)
+        self._ring_m[:, rows] = 0.0
+        self._ring_joints[:, rows] = 0
         if not keep_pose:
             self._s.pose[k] = np.nan
             self._s.state[k] = _STATES.index(CalibrationState.UNCALIBRATED)
@@ -472,6 +498,7 @@ class RuntimeCalibrator:
         return self._pair_rows(np.minimum(others, k), np.maximum(others, k), self._capacity)
 
     def _reset_edges_of(self, k: int, valid_from_ns: int | None) -> None:
+        self._version += 1
         rows = self._edges_of(k)
         self._e.has[rows] = False
         self._e.locked[rows] = False
@@ -511,9 +538,7 @@ class RuntimeCalibrator:
             raise ValueError(f"joints_m must be (S={n}, P, {N_UNIFORM_JOINTS}, 3), got {joints.shape}")
         if weights.shape != joints.shape[:3]:
             raise ValueError(f"weight must be {joints.shape[:3]}, got {weights.shape}")
-        rows = np.array([self._require(s) for s in sensor_ids], dtype=np.intp)
-        if len(set(rows.tolist())) != len(rows):
-            raise ValueError(f"sensor_ids must be distinct, got {list(sensor_ids)}")
+        rows = self._rows_of(sensor_ids)
         reference_index = self._require(reference)
         t = int(t_ns)
         if self._anchor is None:
@@ -541,6 +566,20 @@ class RuntimeCalibrator:
         elif graph_due:
             self._run_graph(t)
 
+    def _rows_of(self, sensor_ids: Sequence[str]) -> npt.NDArray[np.intp]:
+        """(S,) the slots of distinct registered sensors (cached per id tuple until sensors come or go)."""
+        key = tuple(sensor_ids)
+        rows = self._rows_cache.get(key)
+        if rows is None:
+            rows = np.array([self._require(s) for s in key], dtype=np.intp)
+            if len(set(rows.tolist())) != len(rows):
+                raise ValueError(f"sensor_ids must be distinct, got {list(sensor_ids)}")
+            rows.setflags(write=False)
+            if len(self._rows_cache) > 64:
+                self._rows_cache.clear()
+            self._rows_cache[key] = rows
+        return rows
+
     def _run_solves(self, t: int) -> None:
         self._graph_dirty |= self._solve_due(t)
         self._solve_pending = False
@@ -563,6 +602,7 @@ class RuntimeCalibrator:
         self._s.fixed[self._anchor] = True
 
     def _store(self, t: int, rows: npt.NDArray[np.intp], joints: FloatArray, weights: FloatArray) -> None:
+        cfg = self.config
         persons = joints.shape[1]
         if persons > self._persons:
             self._grow_persons(persons)
@@ -574,21 +614,71 @@ class RuntimeCalibrator:
         self._ring_w[:, slot] = 0.0
         finite = np.all(np.isfinite(joints), axis=-1)
         w = np.where(finite, np.clip(np.nan_to_num(weights, nan=0.0), 0.0, 1.0), 0.0)
-        self._ring_x[rows, slot, :persons] = np.where((w > 0)[..., None], joints, 0.0)
+        x = np.where((w > 0)[..., None], joints, 0.0)
+        self._ring_x[rows, slot, :persons] = x
         self._ring_w[rows, slot, :persons] = w
         self._new_slot = slot
-
-        # which pairs co-observe in this frame
+        self._ring_m[slot] = 0.0
+        self._ring_joints[slot] = 0
+        self._frame = None
         if len(rows) < 2:
             return
-        i, j = _pairs_of(len(rows))
-        a, b = np.minimum(rows[i], rows[j]), np.maximum(rows[i], rows[j])
-        pw = _pair_weight(self._ring_w[a, slot], self._ring_w[b, slot], self.config.min_weight)
-        seen = (pw > 0).sum(axis=(-1, -2)) >= self.config.min_joints
-        edge = self._pair_rows(a, b, self._capacity)
+
+        # Every pair's moments of this frame at once (posegraph.pair_moments). A joint counts when both sensors
+        # give it at least min_weight, at the product of the two weights.
+        n = len(rows)
+        # the pair weight is the geometric mean of the two (separable, and exact for equal weights; the harmonic
+        # mean 2 w_a w_b / (w_a + w_b) of two variances adding is not separable)
+        source_w = np.sqrt(np.where(w >= cfg.min_weight, w, 0.0)).reshape(n, -1)  # (S, N), N = P * 20
+        points = x.reshape(n, -1, 3)
+        source_w = source_w * self._joint_agreement(rows, points, source_w)
+        target_w = source_w
+        if cfg.joint_weight is not None:
+            target_w = source_w * np.tile(np.asarray(cfg.joint_weight, dtype=np.float64), persons)
+        moments = pair_moments(points, target_w, points, source_w)  # (S, S, K): [target, source]
+        i, j = _pairs_of(n)
+        # edge (a, b), a < b, is T_a_from_b: a's points are the target
+        a_first = rows[i] < rows[j]
+        target, source = np.where(a_first, i, j), np.where(a_first, j, i)
+        edge = self._pair_rows(rows[target], rows[source], self._capacity)
+        present = source_w > 0
+        bits = (present.reshape(n, persons, N_UNIFORM_JOINTS) * _JOINT_BITS).sum(-1)  # (S, P) joint bit masks
+        joint_bits = np.bitwise_or.reduce(bits[target] & bits[source], axis=-1)
+        co_observed = present.astype(np.float64) @ present.T.astype(np.float64)  # (S, S) joints seen by both
+        self._ring_m[slot, edge] = moments[target, source]
+        self._ring_joints[slot, edge] = joint_bits
+        seen = co_observed[target, source] >= cfg.min_joints
         self._e.new_data[edge[seen]] += 1
-        for ends in (a[seen], b[seen]):
-            self._s.last_seen_ns[ends] = t
+        self._s.last_seen_ns[rows[target[seen]]] = t
+        self._s.last_seen_ns[rows[source[seen]]] = t
+        # kept for the jump check of this frame
+        self._frame = (target, source, edge, seen, points, target_w, source_w, moments)
+
+    def _joint_agreement(self, rows: npt.NDArray[np.intp], points: FloatArray, weight: FloatArray) -> FloatArray:
+        """(S, N) Tukey biweights of each sensor's joints by their distance, in the world, from the other placed
+        sensors' weighted mean of the same joint (1 where no other placed sensor sees it, or for an unplaced
+        sensor). A per sensor and joint factor keeps the pair weights separable (pair_moments), and with two
+        sensors it is the pairwise Tukey weight of the joint's residual. The scale is each sensor's weighted RMS
+        distance (at least residual_floor_mm), so a sensor whose pose is still rough is not cut to nothing."""
+        cfg = self.config
+        pose = self._s.pose[rows]
+        placed = np.isfinite(pose[:, 0, 0])
+        if placed.sum() < 2:
+            return np.ones_like(weight)
+        pose = np.where(placed[:, None, None], pose, 0.0)
+        w = np.where(placed[:, None], weight, 0.0)
+        world = points @ np.swapaxes(pose[:, :3, :3], 1, 2) + pose[:, None, :3, 3]  # (S, N, 3)
+        total_w = w.sum(0)  # (N,)
+        total = (w[..., None] * world).sum(0)  # (N, 3)
+        others_w = total_w[None] - w
+        has_others = (others_w > 1e-9) & (w > 0)
+        others = (total[None] - w[..., None] * world) / np.where(has_others, others_w, 1.0)[..., None]
+        distance = np.where(has_others, np.linalg.norm(world - others, axis=-1), 0.0)
+        w_used = np.where(has_others, w, 0.0)
+        scale = np.sqrt((w_used * distance**2).sum(-1) / np.maximum(w_used.sum(-1), 1e-12))
+        scale = np.maximum(scale, cfg.residual_floor_mm / 1000.0)
+        u = np.minimum(distance / (cfg.tukey_c * scale[:, None]), 1.0)
+        return np.where(has_others, (1.0 - u * u) ** 2, 1.0)
 
     def _check_stale(self, t: int) -> None:
         """A placed sensor that has not co-observed anyone for lost_after_s is LOST (its pose is kept)."""
@@ -605,40 +695,35 @@ class RuntimeCalibrator:
 
     # --- jumps: a sensor moved ---------------------------------------------------------------------------------
     def _check_jumps(self, t: int, rows: npt.NDArray[np.intp]) -> None:
+        """Each locked edge's residual on the newest frame against its window residual (from the frame's moments)."""
         cfg = self.config
-        if len(rows) < 2:
+        if self._frame is None:
             return
-        i, j = _pairs_of(len(rows))
-        a, b = np.minimum(rows[i], rows[j]), np.maximum(rows[i], rows[j])
-        edge = self._pair_rows(a, b, self._capacity)
-        check = self._e.locked[edge]
+        target, source, edge, seen, points, target_w, source_w, moments = self._frame
+        check = self._e.locked[edge] & seen
         if not check.any():
             return
-        a, b, edge = a[check], b[check], edge[check]
-        slot = self._new_slot
-        xa, xb = self._ring_x[a, slot], self._ring_x[b, slot]  # (E, P, 20, 3)
-        pw = _pair_weight(self._ring_w[a, slot], self._ring_w[b, slot], cfg.min_weight)
-        present = (pw > 0).sum(axis=(-1, -2)) >= cfg.min_joints
-        if not present.any():
-            return
-        a, b, edge, xa, xb, pw = a[present], b[present], edge[present], xa[present], xb[present], pw[present]
+        target, source, edge = target[check], source[check], edge[check]
         rotation, translation = self._e.rotation[edge], self._e.translation[edge]
-        mapped = xb @ np.swapaxes(rotation, 1, 2)[:, None] + translation[:, None, None, :]
-        residual = np.linalg.norm(mapped - xa, axis=-1)
-        mirrored = np.linalg.norm(mapped[:, :, _MIRROR] - xa, axis=-1)
-        pw_mirrored = np.minimum(pw, pw[:, :, _MIRROR])
-        total = pw.sum(axis=(-1, -2))
-        mean_mm = 1000.0 * (pw * residual).sum(axis=(-1, -2)) / total
-        mean_mirrored_mm = 1000.0 * (pw_mirrored * mirrored).sum(axis=(-1, -2)) / np.maximum(
-            pw_mirrored.sum(axis=(-1, -2)), 1e-9
+        frame = moments[target, source]
+        rms_mm = 1000.0 * np.sqrt(residual_ss_from_moments(frame, rotation, translation) / frame[:, 0])
+        # a flipped skeleton is not a moved sensor: the source's left/right-swapped joints may fit instead
+        persons = points.shape[1] // N_UNIFORM_JOINTS
+        mirror = (np.arange(persons)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
+        flipped = pair_moments(points, target_w, points[:, mirror], source_w[:, mirror], second_moment=False)
+        flipped = flipped[target, source]
+        flipped_mm = 1000.0 * np.sqrt(
+            residual_ss_from_moments(flipped, rotation, translation) / np.maximum(flipped[:, 0], 1e-12)
         )
-        frame_mm = np.minimum(mean_mm, mean_mirrored_mm)  # a flipped skeleton is not a moved sensor
+        frame_mm = np.minimum(rms_mm, np.where(flipped[:, 0] > 0, flipped_mm, np.inf))
         edge_mm = self._e.residual_mm[edge]
         bad = frame_mm > np.maximum(cfg.jump_factor * edge_mm, edge_mm + cfg.jump_margin_mm)
         self._e.first_bad_ns[edge[bad & (self._e.bad[edge] == 0)]] = t
         self._e.bad[edge] = np.where(bad, self._e.bad[edge] + 1, 0)
         broken = edge[self._e.bad[edge] >= cfg.jump_frames]
         if len(broken):
+            a = np.minimum(rows[target], rows[source])
+            b = np.maximum(rows[target], rows[source])
             self._blame(broken, a, b, edge, bad)
 
     def _blame(
@@ -698,10 +783,10 @@ class RuntimeCalibrator:
         due = active & (t - self._e.last_solve_ns[edge] >= 0.999 * _NS_PER_S / rate_hz)
         if not due.any():
             return False
-        # spread the pairs over the stored frames so every call costs about the same
+        # spread the pairs over the stored frames so every call costs about the same; converging pairs first
         budget = min(cfg.max_pairs_per_solve, max(1, math.ceil(active.sum() * cfg.solve_hz / cfg.sample_hz)))
         a, b, edge = a[due], b[due], edge[due]
-        order = np.argsort(self._e.last_solve_ns[edge], kind="stable")[:budget]
+        order = np.lexsort((self._e.last_solve_ns[edge], self._e.locked[edge]))[:budget]
         a, b, edge = a[order], b[order], edge[order]
         new_frames = self._e.new_data[edge].copy()
         self._e.new_data[edge] = 0
@@ -710,78 +795,89 @@ class RuntimeCalibrator:
         in_window = (self._ring_t > t - int(self.window_s * _NS_PER_S))[None, :] & (
             self._ring_t[None, :] >= self._e.valid_from_ns[edge][:, None]
         )  # (B, F)
-        xa, xb = self._ring_x[a], self._ring_x[b]  # (B, F, P, 20, 3)
-        pw = _pair_weight(self._ring_w[a], self._ring_w[b], cfg.min_weight) * in_window[:, :, None, None]
-        if cfg.joint_weight is not None:
-            pw = pw * np.asarray(cfg.joint_weight)
         if self.method == "robust":
-            solve = self._solve_robust(xa, xb, pw, a, b, edge)
+            moments = np.swapaxes(self._ring_m[:, edge], 0, 1) * in_window[..., None]  # (B, F, K)
+            joint_bits = np.where(in_window, self._ring_joints[:, edge].T, 0)
+            solve = self._solve_robust(moments, joint_bits, a, b, edge)
         else:
+            xa, xb = self._ring_x[a], self._ring_x[b]  # (B, F, P, 20, 3)
+            pw = _pair_weight(self._ring_w[a], self._ring_w[b], cfg.min_weight) * in_window[:, :, None, None]
+            if cfg.joint_weight is not None:
+                pw = pw * np.asarray(cfg.joint_weight)
             solve = self._solve_paper(xa, xb, pw)
         self._accept(t, edge, solve, new_frames)
         return True
 
     def _solve_robust(
-        self, xa: FloatArray, xb: FloatArray, pw: FloatArray, a: npt.NDArray[np.intp], b: npt.NDArray[np.intp],
-        edge: npt.NDArray[np.intp],
+        self, moments: FloatArray, joint_bits: npt.NDArray[np.int64], a: npt.NDArray[np.intp],
+        b: npt.NDArray[np.intp], edge: npt.NDArray[np.intp],
     ) -> _Solve:
-        """IRLS rigid registration of b's joints onto a's over the window: T_a_from_b per pair."""
+        """Robust rigid registration of b's joints onto a's over the window, from per-frame moments: T_a_from_b.
+
+        moments: (B, F, K) per pair and stored frame (zero outside the window); joint_bits: (B, F) co-observed
+        joints. Frames that do not fit (mirrored, mismatched: a frame RMS above frame_reject_factor times the
+        median frame's) are dropped, irls_iterations rounds (one fewer from a warm start)."""
         cfg = self.config
-        n_pairs, n_frames = pw.shape[:2]
-        frame_shape = pw.shape
-        x = xb.reshape(n_pairs, -1, 3)
-        y = xa.reshape(n_pairs, -1, 3)
-        w0 = pw.reshape(n_pairs, -1)
-        frames_with_data = (pw.sum(axis=(-1, -2)) > 0)
-        joints_seen = (pw.sum(axis=(1, 2)) > 0).sum(axis=-1)
-        ok = (frames_with_data.sum(axis=-1) >= cfg.min_frames) & (joints_seen >= cfg.min_joints)
+        n_pairs = len(moments)
+        frame_w = moments[..., 0]
+        has_frame = frame_w > 0
+        joints_seen = np.bitwise_count(np.bitwise_or.reduce(joint_bits, axis=1))
+        ok = (has_frame.sum(axis=-1) >= cfg.min_frames) & (joints_seen >= cfg.min_joints)
         rotation = np.tile(np.eye(3), (n_pairs, 1, 1))
         translation = np.zeros((n_pairs, 3))
         result = _Solve(rotation, translation, np.full(n_pairs, np.nan), np.zeros(n_pairs, np.intp),
                         np.zeros(n_pairs, np.intp), ok, np.full(n_pairs, np.inf))
         if not ok.any():
             return result
-        x, y, w0 = x[ok], y[ok], w0[ok]
-        both_up = np.all(np.isfinite(self._s.up[a[ok]]), axis=-1) & np.all(np.isfinite(self._s.up[b[ok]]), axis=-1)
-        up_a, up_b = np.nan_to_num(self._s.up[a[ok]]), np.nan_to_num(self._s.up[b[ok]])
+        moments, joint_bits, frame_w, has_frame = moments[ok], joint_bits[ok], frame_w[ok], has_frame[ok]
+        up_a, up_b = self._s.up[a[ok]], self._s.up[b[ok]]
+        both_up = np.all(np.isfinite(up_a), axis=-1) & np.all(np.isfinite(up_b), axis=-1)
+        up_a, up_b = np.nan_to_num(up_a), np.nan_to_num(up_b)
         # The level prior |R u_b - u_a|^2 weighs like the data when scaled by the points' noise: (tilt_sigma)^-2
         # information times sigma_axis^2 / the correlation factor, in the data's weight units. The noise is not
         # known before the solve: the first pass takes a 50 mm guess, later passes the residual scale.
         tilt_information = np.where(both_up, np.radians(cfg.tilt_sigma_deg) ** -2, 0.0)
-        sigma_axis_m = np.full(len(x), 0.05)
+        sigma_axis_m = np.full(len(moments), 0.05)
 
-        def prior(weight: FloatArray) -> FloatArray:
-            n_eff = weight.sum(-1) ** 2 / np.maximum((weight**2).sum(-1), 1e-12) / cfg.correlation_factor
-            return tilt_information * sigma_axis_m**2 * weight.sum(-1) / np.maximum(n_eff, 1e-12)
+        def prior(total: FloatArray) -> FloatArray:
+            n_eff = total[:, 0] ** 2 / np.maximum(total[:, 1], 1e-12) / cfg.correlation_factor
+            return tilt_information * sigma_axis_m**2 * total[:, 0] / np.maximum(n_eff, 1e-12)
 
-        # start from the current estimate where there is one: its residuals give the first robust weights
+        total = moments.sum(axis=1)
+        # start from the current estimate where there is one
         has = self._e.has[edge[ok]]
         if has.all():
             r_est, t_est = self._e.rotation[edge[ok]], self._e.translation[edge[ok]]
         else:
-            r_est, t_est = kabsch(x, y, w0, up_b, up_a, prior(w0))
+            r_est, t_est = kabsch_from_moments(total, up_b, up_a, prior(total))
             r_est = np.where(has[:, None, None], self._e.rotation[edge[ok]], r_est)
             t_est = np.where(has[:, None], self._e.translation[edge[ok]], t_est)
         floor_m = cfg.residual_floor_mm / 1000.0
-        w = w0
-        # a warm start (the estimate so far) needs fewer rounds
+        n_frames = has_frame.shape[1]
+        count = has_frame.sum(-1)
+        use = has_frame
         for _ in range(cfg.irls_iterations - (1 if has.all() else 0)):
-            residual = self._residual(r_est, t_est, x, y)
-            w = self._robust_weights(residual, w0, w, n_frames, floor_m)
-            total = np.maximum(w.sum(-1), 1e-12)
-            sigma_axis_m = np.sqrt((w * residual**2).sum(-1) / total / 3.0)
-            r_est, t_est = kabsch(x, y, w, up_b, up_a, prior(w))
-        residual = self._residual(r_est, t_est, x, y)
-        used = w > 0
-        total = np.maximum(w.sum(-1), 1e-12)
-        rms_m = np.sqrt((w * residual**2).sum(-1) / total)
+            frame_ms = residual_ss_from_moments(moments, r_est[:, None], t_est[:, None]) / np.maximum(frame_w, 1e-12)
+            # the median frame's mean square (frames without data sort last)
+            ordered = np.sort(np.where(has_frame, frame_ms, np.inf), axis=-1)
+            median_ms = np.take_along_axis(ordered, np.minimum(count // 2, n_frames - 1)[:, None], axis=-1)[:, 0]
+            limit_ms = cfg.frame_reject_factor**2 * np.maximum(median_ms, floor_m**2)
+            use = has_frame & (frame_ms <= limit_ms[:, None])
+            total = (moments * use[..., None]).sum(axis=1)
+            sigma_axis_m = np.sqrt(residual_ss_from_moments(total, r_est, t_est) / total[:, 0] / 3.0)
+            r_est, t_est = kabsch_from_moments(total, up_b, up_a, prior(total))
+        rms_m = np.sqrt(residual_ss_from_moments(total, r_est, t_est) / total[:, 0])
         result.rotation[ok] = r_est
         result.translation[ok] = t_est
         result.residual_mm[ok] = 1000.0 * rms_m
-        result.sigma_deg[ok] = self._rotation_sigma_deg(x, w, rms_m, up_b, tilt_information)
-        used_shape = used.reshape(len(w), *frame_shape[1:])
-        result.joints_used[ok] = (used_shape.any(axis=(1, 2))).sum(-1)
-        result.frames_used[ok] = (used_shape.any(axis=(2, 3))).sum(-1)
+        # the expected error: the points' information about a rotation (see _rotation_sigma_deg) plus the prior's
+        sigma_axis = np.maximum(rms_m, floor_m) / np.sqrt(3.0)
+        information = rotation_information_from_moments(total, cfg.correlation_factor) / sigma_axis[:, None, None] ** 2
+        information += tilt_information[:, None, None] * (np.eye(3) - up_b[:, :, None] * up_b[:, None, :])
+        smallest = np.linalg.eigvalsh(information)[:, 0]
+        result.sigma_deg[ok] = np.degrees(1.0 / np.sqrt(np.maximum(smallest, 1e-12)))
+        result.joints_used[ok] = np.bitwise_count(np.bitwise_or.reduce(np.where(use, joint_bits, 0), axis=1))
+        result.frames_used[ok] = use.sum(-1)
         return result
 
     def _rotation_sigma_deg(
@@ -808,36 +904,6 @@ class RuntimeCalibrator:
         information += tilt_information[:, None, None] * (np.eye(3) - up[:, :, None] * up[:, None, :])
         smallest = np.linalg.eigvalsh(information)[:, 0]
         return np.degrees(1.0 / np.sqrt(np.maximum(smallest, 1e-12)))
-
-    @staticmethod
-    def _residual(rotation: FloatArray, translation: FloatArray, x: FloatArray, y: FloatArray) -> FloatArray:
-        """(B, N) |R x + t - y| in metres."""
-        return np.linalg.norm(x @ np.swapaxes(rotation, 1, 2) + translation[:, None, :] - y, axis=-1)
-
-    def _robust_weights(
-        self, residual: FloatArray, w0: FloatArray, w_prev: FloatArray, n_frames: int, floor_m: float
-    ) -> FloatArray:
-        """Tukey biweights on joint residuals, and zero for whole frames that do not fit (mirrored, mismatched).
-
-        residual, w0: (B, N) with N = n_frames * joints per frame. Falls back to w0 for a pair left with nothing.
-        """
-        cfg = self.config
-        # scales from weighted means, not medians: no sorting on the hot path (Tukey and the frame test are
-        # robust enough on their own once the first round has cut the worst)
-        total = np.maximum(w_prev.sum(-1), 1e-12)
-        scale = np.maximum(np.sqrt((w_prev * residual**2).sum(-1) / total), floor_m)
-        u = np.minimum(residual / (cfg.tukey_c * scale)[:, None], 1.0)
-        w = w0 * (1.0 - u**2) ** 2
-        per_frame_w = w0.reshape(len(w0), n_frames, -1)
-        frame_total = per_frame_w.sum(-1)
-        has_frame = frame_total > 0
-        frame_sum = (per_frame_w * residual.reshape(per_frame_w.shape)).sum(-1)
-        frame_mean = np.divide(frame_sum, frame_total, out=np.zeros_like(frame_sum), where=has_frame)
-        typical = frame_sum.sum(-1) / np.maximum(frame_total.sum(-1), 1e-12)
-        reject = has_frame & (frame_mean > cfg.frame_reject_factor * np.maximum(typical, floor_m)[:, None])
-        w = (w.reshape(per_frame_w.shape) * ~reject[:, :, None]).reshape(w0.shape)
-        empty = w.sum(-1) <= 0
-        return np.where(empty[:, None], w0, w)
 
     def _solve_paper(self, xa: FloatArray, xb: FloatArray, pw: FloatArray) -> _Solve:
         """Section 4.5: yaw from the body-plane normals, translation from Spine and HipCenter; window averages."""

@@ -4,6 +4,10 @@
   prior: each sensor's measured up axis). scipy's `Rotation.align_vectors` solves the same problem for one pair; it
   is the reference the tests check this against, but it is not vectorised over pairs, and the calibrator solves up
   to dozens of pairs per call.
+- `pair_moments`, `kabsch_from_moments`, `residual_ss_from_moments`: the same registration from the weighted
+  moments of the correspondences (28 numbers per pair and frame), computed for every sensor pair of a frame at once
+  by a few matrix products, so a sliding window is a sum of per-frame moments and a window solve costs the same
+  whatever the number of joints, frames and people under it.
 - `solve_pose_graph`: world poses of every sensor from pairwise relative poses: a shortest-path spanning tree from
   the fixed sensors (edge cost = 1 / information) for the initial guess, then chordal L2 rotation averaging and
   linear least-squares translations over all edges, so loops of co-observing sensors share out their errors.
@@ -40,12 +44,67 @@ def kabsch(
     used = (w > 0)[..., None]
     x = np.where(used, source_m, 0.0)
     y = np.where(used, target_m, 0.0)
-    total = w.sum(axis=-1)
     wx = w[..., None] * x
-    centre_x = wx.sum(axis=1) / total[:, None]
-    centre_y = (w[..., None] * y).sum(axis=1) / total[:, None]
-    # sum w (x - cx)(y - cy)^T = sum w x y^T - W cx cy^T: no centred copies of the points
-    cross = np.swapaxes(wx, 1, 2) @ y - total[:, None, None] * centre_x[:, :, None] * centre_y[:, None, :]
+    moments = np.zeros((len(w), MOMENT_SIZE))
+    moments[:, _W] = w.sum(axis=-1)
+    moments[:, _SX] = wx.sum(axis=1)
+    moments[:, _SY] = (w[..., None] * y).sum(axis=1)
+    moments[:, _SXY] = (np.swapaxes(wx, 1, 2) @ y).reshape(len(w), 9)
+    return kabsch_from_moments(moments, prior_source, prior_target, prior_weight)
+
+
+#: the moments of a weighted correspondence set {(w, x, y)}, on the last axis: sum w, sum w^2, sum w x (3),
+#: sum w y (3), sum w x y^T (3x3 row-major), sum w x x^T (3x3), sum w |y|^2, sum w |x|^2
+MOMENT_SIZE = 28
+_W, _W2, _SX, _SY, _SXY, _SXX, _SYY, _SXX_TRACE = 0, 1, slice(2, 5), slice(5, 8), slice(8, 17), slice(17, 26), 26, 27
+
+
+def pair_moments(
+    target_m: FloatArray, target_weight: FloatArray, source_m: FloatArray, source_weight: FloatArray,
+    second_moment: bool = True,
+) -> FloatArray:
+    """(S, S, MOMENT_SIZE) the correspondence moments of every ordered pair of S point sets, by matrix products.
+
+    target_m, source_m: (S, N, 3) metres, zero where the weight is 0 (no NaN); target_weight, source_weight:
+    (S, N) >= 0. Pair (i, j) matches target_m[i, n] with source_m[j, n] at weight target_weight[i, n] *
+    source_weight[j, n] (the product: separable, so every pair comes from one product of (S, N) by (N, S) arrays).
+    second_moment=False leaves sum w^2 and sum w x x^T at zero (the residual test does not need them).
+    """
+    n_sets, n_points = target_weight.shape
+    wt, ws = target_weight, source_weight
+    wx = ws[..., None] * source_m  # (S, N, 3)
+    wy = wt[..., None] * target_m
+    out = np.zeros((n_sets, n_sets, MOMENT_SIZE))
+    out[..., _W] = wt @ ws.T
+    # [i, j] = sum_n wt[i, n] (ws x)[j, n]: one (S, N) by (N, 3S) product; the target sums the other way round
+    out[..., _SX] = (wt @ wx.transpose(1, 0, 2).reshape(n_points, 3 * n_sets)).reshape(n_sets, n_sets, 3)
+    out[..., _SY] = (ws @ wy.transpose(1, 0, 2).reshape(n_points, 3 * n_sets)).reshape(n_sets, n_sets, 3).swapaxes(0, 1)
+    cross = wy.transpose(0, 2, 1).reshape(3 * n_sets, n_points) @ wx.transpose(1, 0, 2).reshape(n_points, 3 * n_sets)
+    out[..., _SXY] = cross.reshape(n_sets, 3, n_sets, 3).transpose(0, 2, 3, 1).reshape(n_sets, n_sets, 9)
+    out[..., _SYY] = (wt * (target_m * target_m).sum(-1)) @ ws.T
+    out[..., _SXX_TRACE] = wt @ (ws * (source_m * source_m).sum(-1)).T
+    if second_moment:
+        out[..., _W2] = (wt * wt) @ (ws * ws).T
+        wxx = (wx[..., :, None] * source_m[..., None, :]).reshape(n_sets, n_points, 9)
+        out[..., _SXX] = (wt @ wxx.transpose(1, 0, 2).reshape(n_points, 9 * n_sets)).reshape(n_sets, n_sets, 9)
+    return out
+
+
+def kabsch_from_moments(
+    moments: FloatArray,
+    prior_source: FloatArray | None = None,
+    prior_target: FloatArray | None = None,
+    prior_weight: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """Weighted rigid registration from correspondence moments (B, MOMENT_SIZE), each with a positive sum w.
+
+    prior_source, prior_target: (B, 3), prior_weight: (B,) as in kabsch. Returns R (B, 3, 3), t (B, 3).
+    """
+    total = moments[:, _W]
+    centre_x = moments[:, _SX] / total[:, None]
+    centre_y = moments[:, _SY] / total[:, None]
+    # sum w (x - cx)(y - cy)^T = sum w x y^T - W cx cy^T
+    cross = moments[:, _SXY].reshape(-1, 3, 3) - total[:, None, None] * centre_x[:, :, None] * centre_y[:, None, :]
     if prior_source is not None and prior_target is not None and prior_weight is not None:
         cross = cross + prior_weight[:, None, None] * prior_source[:, :, None] * prior_target[:, None, :]
     u, _, vt = np.linalg.svd(cross)
@@ -58,6 +117,37 @@ def kabsch(
     rotation = v @ ut
     translation = centre_y - (rotation @ centre_x[:, :, None])[..., 0]
     return rotation, translation
+
+
+def residual_ss_from_moments(moments: FloatArray, rotation: FloatArray, translation: FloatArray) -> FloatArray:
+    """(...) sum w |R x + t - y|^2 (m^2) of correspondence moments (..., MOMENT_SIZE) under R (..., 3, 3), t (..., 3).
+
+    Expanded: sum w |x|^2 + sum w |y|^2 + W |t|^2 + 2 t.(R sum w x) - 2 t.(sum w y) - 2 tr(R sum w x y^T);
+    clipped at 0 (the expansion cancels to rounding when the fit is exact)."""
+    sum_x = moments[..., _SX]
+    rotated_sum_x = (rotation @ sum_x[..., None])[..., 0]
+    cross = moments[..., _SXY].reshape(*moments.shape[:-1], 3, 3)
+    # tr(R C) with C = sum w x y^T: sum_dc R_dc C_cd
+    trace = (rotation * np.swapaxes(cross, -1, -2)).sum(axis=(-1, -2))
+    ss = (
+        moments[..., _SXX_TRACE] + moments[..., _SYY] + moments[..., _W] * (translation * translation).sum(-1)
+        + 2.0 * (translation * (rotated_sum_x - moments[..., _SY])).sum(-1) - 2.0 * trace
+    )
+    return np.maximum(ss, 0.0)
+
+
+def rotation_information_from_moments(moments: FloatArray, correlation_factor: float = 1.0) -> FloatArray:
+    """(B, 3, 3) sum w~ (|xc|^2 I - xc xc^T) times n_eff, the shape part of a registration's rotation information.
+
+    moments: (B, MOMENT_SIZE) with second moments. w~ = w / sum w, xc the source points about their weighted
+    centre, n_eff = (sum w)^2 / sum w^2 / correlation_factor. Divide by the per-axis noise variance (m^2) for the
+    information about a small rotation (1 / rad^2)."""
+    total = np.maximum(moments[:, _W], 1e-12)
+    centre = moments[:, _SX] / total[:, None]
+    second = moments[:, _SXX].reshape(-1, 3, 3) / total[:, None, None] - centre[:, :, None] * centre[:, None, :]
+    spread = np.trace(second, axis1=1, axis2=2)[:, None, None] * np.eye(3) - second
+    n_eff = total**2 / np.maximum(moments[:, _W2], 1e-12) / correlation_factor
+    return n_eff[:, None, None] * spread
 
 
 def rotation_angle_rad(m: FloatArray) -> FloatArray:
