@@ -28,6 +28,8 @@ from shared.topology import (
     LOWER_BODY_JOINTS,
     N_BONES,
     N_UNIFORM_JOINTS,
+    PARENT_BONE,
+    ROOT,
     UNIFORM,
     UPPER_BODY_JOINTS,
     JointStatus,
@@ -42,6 +44,8 @@ _UPPER[UPPER_BODY_JOINTS] = True
 _LOWER = np.zeros(N_UNIFORM_JOINTS, dtype=bool)
 _LOWER[LOWER_BODY_JOINTS] = True
 _BOTH = ~(_UPPER | _LOWER)
+#: (20,) which of (|alpha|, |beta|, their mean) governs each joint (see joint_angles_deg)
+_GOVERNING_ANGLE = np.where(_UPPER, 0, np.where(_LOWER, 1, 2)).astype(np.intp)
 
 #: (20,) +1 for the actor's left joints, -1 for the right, 0 central; and the shoulder/hip pair that tells which
 #: side of the body faces a sensor.
@@ -77,13 +81,25 @@ SOURCE_SHARE = 0.05
 #: at the earlier 8 cm scale cost it another 60 % of its weight, which left the fused result to the sensors it
 #: already agreed with (arc3 and ring4 seeds 1-3: ring4's seeds 2 and 3 reached the full turn with 0.3 m).
 AGREEMENT_SCALE_M = 0.3
-#: Jacobi rounds of `project_bone_lengths` the engine runs on the merged skeleton before imposing bone lengths.
-BONE_PROJECTION_ROUNDS = 12
-#: (20, 19) incidence of joints on bones (+1 the bone's child, -1 its parent) and each joint's number of bones.
-_INCIDENCE = np.zeros((N_UNIFORM_JOINTS, N_BONES))
-_INCIDENCE[BONE_CHILD, np.arange(N_BONES)] = 1.0
-_INCIDENCE[BONE_PARENT, np.arange(N_BONES)] = -1.0
-_DEGREE = np.abs(_INCIDENCE).sum(axis=1)
+#: Gauss-Newton steps of `project_bone_lengths` the engine runs on the merged skeleton before imposing bone
+#: lengths: the second leaves length errors of a few millimetres (from centimetres), which the walk then closes.
+BONE_PROJECTION_ROUNDS = 2
+#: (19, 20) the bone vectors as a linear map of the joints (+1 at each bone's child, -1 at its parent) ...
+_BONE_FROM_JOINT = np.zeros((N_BONES, N_UNIFORM_JOINTS))
+_BONE_FROM_JOINT[np.arange(N_BONES), BONE_CHILD] = 1.0
+_BONE_FROM_JOINT[np.arange(N_BONES), BONE_PARENT] = -1.0
+_JOINT_FROM_BONE = np.ascontiguousarray(_BONE_FROM_JOINT.T)
+#: ... (19, 19) the joints two bones share, signed (2 on the diagonal, +-1 for bones that meet) ...
+_BONES_SHARING = _BONE_FROM_JOINT @ _BONE_FROM_JOINT.T
+_EYE_BONES = np.eye(N_BONES)
+#: ... and (20, 19) which bones lie on the path from the root to each joint (a walk out from the root in one
+#: product: joint = root + the sum of the bone vectors on its path).
+_PATH = np.zeros((N_UNIFORM_JOINTS, N_BONES))
+for _bone in range(N_BONES):  # import-time only, over the tree's 19 bones
+    _up = _bone
+    while _up >= 0:
+        _PATH[BONE_CHILD[_bone], _up] = 1.0
+        _up = int(PARENT_BONE[_up])
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,10 +121,13 @@ class MergeResult:
 def joint_angles_deg(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike) -> FloatArray:
     """(..., 20) the facing angle governing each joint: |alpha| for the upper body, |beta| for the lower body, the
     mean of the two (or whichever is known) for the Spine. alpha_deg, beta_deg: (...)."""
-    a = np.abs(np.asarray(alpha_deg, dtype=np.float64))[..., None]
-    b = np.abs(np.asarray(beta_deg, dtype=np.float64))[..., None]
-    both = np.where(np.isfinite(a) & np.isfinite(b), 0.5 * (a + b), np.where(np.isfinite(a), a, b))
-    return np.where(_UPPER, a, np.where(_LOWER, b, both))
+    a = np.abs(np.asarray(alpha_deg, dtype=np.float64))
+    b = np.abs(np.asarray(beta_deg, dtype=np.float64))
+    angles = np.empty((*np.broadcast_shapes(a.shape, b.shape), 3))
+    angles[..., 0] = a
+    angles[..., 1] = b
+    angles[..., 2] = np.where(np.isnan(a), b, np.where(np.isnan(b), a, 0.5 * (a + b)))
+    return angles[..., _GOVERNING_ANGLE]
 
 
 def facing_weight(angle_deg: npt.ArrayLike, zero_at_deg: float = ZERO_AT_DEG) -> FloatArray:
@@ -123,13 +142,11 @@ def error_variance_mm2(angle_deg: npt.ArrayLike, status: npt.ArrayLike) -> Float
     """Per-axis error variance (mm^2) of a joint seen at facing angle angle_deg (NaN: a view of the back) with
     status (0 unknown: inf; 1 inferred; 2 tracked), by the error model above. Shapes broadcast."""
     angle = np.abs(np.asarray(angle_deg, dtype=np.float64))
-    angle = np.where(np.isfinite(angle), angle, 180.0)
-    x = np.minimum(angle, 90.0) / 90.0
-    sigma = np.where(angle > 90.0, SIGMA_BACK_MM, SIGMA_FACE_ON_MM * (1.0 + 2.0 * x * x))
+    x = np.minimum(angle, 90.0)  # NaN stays NaN, and is a view of the back below (NaN <= 90 is False)
+    sigma = np.where(angle <= 90.0, SIGMA_FACE_ON_MM + (2.0 * SIGMA_FACE_ON_MM / 8100.0) * (x * x), SIGMA_BACK_MM)
     states = np.asarray(status)
     sigma = np.where(states == JointStatus.INFERRED, np.maximum(sigma, SIGMA_INFERRED_MM), sigma)
-    variance = sigma * sigma + BIAS_MM * BIAS_MM
-    return np.where(states == JointStatus.UNKNOWN, np.inf, variance)
+    return np.where(states == JointStatus.UNKNOWN, np.inf, sigma * sigma + BIAS_MM * BIAS_MM)
 
 
 def variance_weight(angle_deg: npt.ArrayLike, status: npt.ArrayLike) -> FloatArray:
@@ -146,26 +163,39 @@ def _check(joints_m: npt.ArrayLike, status: npt.ArrayLike, where: str) -> tuple[
         raise ValueError(
             f"{where}: joints_m must be (P, S, 20, 3) and status (P, S, 20); got {joints.shape} and {states.shape}"
         )
-    return joints, states.astype(np.int8)
+    return joints, states.astype(np.int8, copy=False)
 
 
-def _weighted_mean(joints: FloatArray, weight: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """(P, 20, 3) mean over sensors and (P, 20) total weight; NaN joints must carry zero weight."""
-    total = weight.sum(axis=1)
-    summed = np.einsum("psj,psjk->pjk", weight, np.where(np.isfinite(joints), joints, 0.0))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = summed / total[..., None]
-    return np.where(total[..., None] > 0, mean, np.nan), total
+def _known_joints(joints: FloatArray) -> tuple[BoolArray, FloatArray]:
+    """(P, S, 20) which joints are finite, and the joints (P, S, 20, 3) with the others set to 0 (so that a
+    weighted sum over sensors with zero weights there stays finite)."""
+    # A coordinate sum is NaN when any coordinate is: cheaper than a reduction over 3-vectors. A joint with one
+    # unknown coordinate keeps the others, which its zero weight ignores.
+    total = joints[..., 0] + joints[..., 1]
+    total += joints[..., 2]
+    finite = np.isfinite(total)
+    return finite, (joints if finite.all() else np.where(np.isfinite(joints), joints, 0.0))
 
 
-def _finish(joints: FloatArray, states: npt.NDArray[np.int8], weight: FloatArray, quality: FloatArray) -> MergeResult:
-    mean, total = _weighted_mean(joints, weight)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        share = np.where(total[:, None, :] > 0, weight / total[:, None, :], 0.0)
-    sources = share >= SOURCE_SHARE
+def _weighted_sum(joints0: FloatArray, weight: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(P, 20, 3) the weighted sum over sensors of joints0 (P, S, 20, 3), finite everywhere, and (P, 20) the
+    total weight."""
+    return np.einsum("psj,psjk->pjk", weight, joints0), weight.sum(axis=1)
+
+
+def _finish(joints0: FloatArray, states: npt.NDArray[np.int8], weight: FloatArray, quality: FloatArray) -> MergeResult:
+    """The merge's result from the final weights; joints0 as from _known_joints (zero weight where unknown)."""
+    summed, total = _weighted_sum(joints0, weight)
+    # Dividing by at least _TINY instead of testing total > 0: where the total is 0 every weight is 0 too.
+    divisor = np.maximum(total, _TINY)
+    mean = np.where(total[..., None] > 0, summed / divisor[..., None], np.nan)
+    sources = weight / divisor[:, None, :] >= SOURCE_SHARE
     fused_status = np.where(sources, states, 0).max(axis=1).astype(np.int8)
     confidence = np.clip(np.where(sources, quality, 0.0).max(axis=1), 0.0, 1.0)
     return MergeResult(mean, fused_status, confidence, np.swapaxes(sources, 1, 2), weight)
+
+
+_TINY = 1e-300
 
 
 def merge_weighted(
@@ -205,19 +235,22 @@ def merge_weighted(
         )
     if facing not in FACING_MODES:
         raise ValueError(f"merge_weighted: facing must be one of {FACING_MODES}, got {facing!r}")
-    present = np.all(np.isfinite(joints), axis=-1) & ok[..., None]
+    finite, joints0 = _known_joints(joints)
     angles = joint_angles_deg(alpha_deg, beta_deg)
     if facing == "variance":
-        quality = variance_weight(angles, states) * health[None, :, None]
+        quality = variance_weight(angles, states) * health[:, None]
     else:
-        quality = STATUS_WEIGHT[np.clip(states, 0, 2)] * facing_weight(angles, zero_at_deg) * health[None, :, None]
-    prior = np.where(present, quality * agree[..., None], 0.0)
+        quality = STATUS_WEIGHT[np.clip(states, 0, 2)] * facing_weight(angles, zero_at_deg) * health[:, None]
+    prior = np.where(finite & ok[..., None], quality * agree[..., None], 0.0)
     weight = prior
+    inverse_scale2 = 1.0 / (robust_scale_m * robust_scale_m)
     for _ in range(robust_rounds):
-        mean, _total = _weighted_mean(joints, weight)
-        residual = np.linalg.norm(joints - mean[:, None], axis=-1)
-        weight = np.where(present & np.isfinite(residual), prior / (1.0 + (residual / robust_scale_m) ** 2), 0.0)
-    return _finish(joints, states, weight, quality)
+        # Cauchy reweighting against the weighted mean. Where a joint's total weight is 0 so is every prior,
+        # so the mean there (0, from dividing by _TINY) never matters; unknown joints have zero prior.
+        summed, total = _weighted_sum(joints0, weight)
+        off = joints0 - (summed / np.maximum(total, _TINY)[..., None])[:, None]
+        weight = prior / (1.0 + np.einsum("...k,...k->...", off, off) * inverse_scale2)
+    return _finish(joints0, states, weight, quality)
 
 
 def merge_table(
@@ -244,7 +277,8 @@ def merge_table(
     lead = np.asarray(lead_index, dtype=np.intp)
     # Per joint, the rank of the angle that governs it (alpha upper, beta lower; the Spine takes the better one).
     rank = np.where(_UPPER, ru[..., None], np.where(_LOWER, rl[..., None], np.minimum(ru, rl)[..., None]))
-    present = np.all(np.isfinite(joints), axis=-1) & ok[..., None]
+    finite, joints0 = _known_joints(joints)
+    present = finite & ok[..., None]
     tracked = present & (states == JointStatus.TRACKED)
     inferred = present & (states == JointStatus.INFERRED)
 
@@ -270,7 +304,7 @@ def merge_table(
     chosen = (priority == best) & (best < big)
     weight = chosen.astype(np.float64)
     quality = np.where(tracked, 1.0 / rank.astype(np.float64), np.where(inferred, 0.1, 0.0))
-    return _finish(joints, states, weight, quality)
+    return _finish(joints0, states, weight, quality)
 
 
 def agreement_update(
@@ -287,30 +321,51 @@ def agreement_update(
     return np.where(np.isfinite(r), prev + rate * (now - prev), prev)
 
 
+def _bone_vectors(joints: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(..., 19, 3) bone vectors (child minus parent) and (..., 19) their lengths, of finite joints (..., 20, 3)."""
+    d = _BONE_FROM_JOINT @ joints
+    return d, np.sqrt(np.einsum("...bk,...bk->...b", d, d))
+
+
 def project_bone_lengths(
     joints_m: npt.ArrayLike, bone_length_m: npt.ArrayLike, rounds: int = BONE_PROJECTION_ROUNDS
 ) -> FloatArray:
-    """Skeletons brought near their bone lengths by moving both ends of every bone: Jacobi rounds of the
-    position-based length constraint, each bone's length error shared half and half by its two joints and each
-    joint's corrections averaged over its bones. The correction spreads over the skeleton where a walk out from
-    the root would pile it onto the extremities. The lengths come close, not exact (a few rounds).
+    """Skeletons moved to the nearest skeletons with the given bone lengths, by Gauss-Newton steps.
+
+    Each step is the smallest joint displacement (least squares over all joints) that sets every bone's length
+    to first order: with u_b the bone's unit direction and e_b its length error, displacements along the bones
+    delta = C^T lambda, where C delta = e (C: u_b at the bone's child, -u_b at its parent) gives the 19 x 19
+    system (C C^T) lambda = e. The correction spreads over both ends of every bone and along whole limbs, where a
+    walk out from the root would pile it onto the extremities. Two steps leave millimetres (from centimetres).
 
     joints_m: (..., 20, 3) metres, NaN where unknown (bones with an unknown end do not act, unknown joints stay
     NaN); bone_length_m: (..., 19) or (19,), NaN or 0 where unknown. Returns (..., 20, 3).
     """
     joints = np.asarray(joints_m, dtype=np.float64)
-    known = np.all(np.isfinite(joints), axis=-1)
-    out = np.where(known[..., None], joints, 0.0)
-    lengths = np.broadcast_to(np.asarray(bone_length_m, dtype=np.float64), (*known.shape[:-1], N_BONES))[..., None]
-    acting = (known[..., BONE_CHILD] & known[..., BONE_PARENT])[..., None] & np.isfinite(lengths) & (lengths > 0)
-    lengths = np.where(acting, lengths, 0.0)
+    lengths = np.asarray(bone_length_m, dtype=np.float64)
+    known = np.isfinite(joints)
+    everything = bool(known.all()) and bool(np.isfinite(lengths).all()) and bool((lengths > 0).all())
+    out = joints if everything else np.where(known, joints, 0.0)
+    acting: npt.NDArray[np.bool_] | bool = True  # every bone, or (..., 19) those with both ends and a length
+    if not everything:
+        joint_known = np.all(known, axis=-1)
+        acting = joint_known[..., BONE_CHILD] & joint_known[..., BONE_PARENT] & np.isfinite(lengths) & (lengths > 0)
+        lengths = np.where(acting, lengths, 0.0)
     for _ in range(rounds):
-        d = out[..., BONE_CHILD, :] - out[..., BONE_PARENT, :]
-        norm = np.sqrt(np.sum(d * d, axis=-1, keepdims=True))
+        d, norm = _bone_vectors(out)
         live = acting & (norm > 1e-9)
-        fix = np.where(live, 0.5 * (lengths / np.where(live, norm, 1.0) - 1.0) * d, 0.0)  # (..., 19, 3)
-        out = out + np.einsum("jb,...bk->...jk", _INCIDENCE, fix) / _DEGREE[:, None]
-    return np.where(known[..., None], out, joints)
+        if everything and live.all():
+            u = d / norm[..., None]
+            error = lengths - norm
+            system = _BONES_SHARING * (u @ np.swapaxes(u, -1, -2))
+        else:
+            # Bones that do not act move nothing: zero directions, and an identity row so the system stays solvable.
+            u = np.where(live[..., None], d, 0.0) / np.where(live, norm, 1.0)[..., None]
+            error = np.where(live, lengths - norm, 0.0)
+            system = _BONES_SHARING * (u @ np.swapaxes(u, -1, -2)) + _EYE_BONES * ~live[..., None, :]
+        step = np.linalg.solve(system, error[..., None])  # (..., 19, 1)
+        out = out + _JOINT_FROM_BONE @ (step * u)
+    return out if everything else np.where(known, out, joints)
 
 
 def impose_bone_lengths(
@@ -320,19 +375,25 @@ def impose_bone_lengths(
     uniform skeleton of section 4.4: the merge averages joints, which shortens bones; this restores them).
 
     The walk alone piles every bone's length error onto the joints beyond it (a hand moves by the errors of
-    five bones: arc3 face-on, fused 50 mm against 37 mm); `rounds` of `merge.project_bone_lengths` first, which
-    move both ends of each bone, bring the lengths nearly right where the merge put the joints, so the exact
-    walk that follows moves little.
+    five bones: arc3 face-on, fused 50 mm against 37 mm); `rounds` Gauss-Newton steps of
+    `merge.project_bone_lengths` first move the skeleton to the nearest one with the right lengths, so the exact
+    walk that follows moves it by millimetres.
 
     joints_m: (..., 20, 3), NaN where unknown (a bone with an unknown end keeps its joint as is);
     bone_length_m: (..., 19) or (19,). Returns (..., 20, 3).
     """
     if rounds > 0:
         joints_m = project_bone_lengths(joints_m, bone_length_m, rounds)
+    lengths = np.asarray(bone_length_m, dtype=np.float64)
+    d, norm = _bone_vectors(np.where(np.isfinite(joints_m), joints_m, 0.0))
+    if np.isfinite(joints_m).all() and np.isfinite(lengths).all() and (norm > 1e-9).all():
+        # Every joint and length known: the walk is one product with the root-to-joint paths.
+        step = d * (lengths / norm)[..., None]
+        return joints_m[..., ROOT : ROOT + 1, :] + _PATH @ step
     d = joints_m[..., BONE_CHILD, :] - joints_m[..., BONE_PARENT, :]
     norm = np.sqrt(np.sum(d * d, axis=-1, keepdims=True))
     with np.errstate(invalid="ignore", divide="ignore"):
-        step = d * (np.broadcast_to(bone_length_m, d.shape[:-1])[..., None] / norm)
+        step = d * (np.broadcast_to(lengths, d.shape[:-1])[..., None] / norm)
     step = np.where(norm > 1e-9, step, np.nan)  # NaN where either end is unknown
     out = joints_m.copy()
     for level in BONE_LEVELS:  # five levels: each joint placed from its (already placed) parent

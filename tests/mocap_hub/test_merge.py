@@ -9,6 +9,7 @@ from skeletons import standing_skeleton
 from mocap_hub.merge import (
     agreement_update,
     facing_weight,
+    impose_bone_lengths,
     joint_angles_deg,
     merge_table,
     merge_weighted,
@@ -173,8 +174,9 @@ def test_agreement_update_moves_toward_the_tick() -> None:
 
 
 def test_bone_projection_spreads_the_correction(rng: np.random.Generator) -> None:
-    """Lengths come near the target while joints stay near where they were: the correction is shared by both
-    ends of each bone rather than walked out to the extremities; unknown joints stay unknown."""
+    """Lengths come to the target while joints stay near where they were: the correction is shared by both
+    ends of each bone and along the limbs rather than walked out to the extremities; unknown joints stay
+    unknown."""
     truth = standing_skeleton()
     target = bone_lengths(truth)
     noisy = truth + rng.normal(0.0, 0.02, size=(4, 20, 3))
@@ -184,7 +186,27 @@ def test_bone_projection_spreads_the_correction(rng: np.random.Generator) -> Non
     before = np.abs(bone_lengths(noisy) - target)
     after = np.abs(bone_lengths(out) - target)
     known = np.isfinite(before)
-    assert np.nanmean(after[known]) < 0.5 * np.nanmean(before[known])
+    assert np.nanmax(after[known]) < 1e-9  # Gauss-Newton converges
+    # two steps (the default) leave under a millimetre of the centimetres there were
+    assert np.nanmax(np.abs(bone_lengths(project_bone_lengths(noisy, target)) - target)[known]) < 1e-3
     moved = np.linalg.norm(out - noisy, axis=-1)
-    assert np.nanmax(moved) < 0.05
+    walked = np.linalg.norm(impose_bone_lengths(noisy, target, rounds=0) - noisy, axis=-1)
+    assert np.nanmax(moved) < 0.06 and np.nanmax(moved) < 0.7 * np.nanmax(walked)
+    assert np.sqrt(np.nanmean(moved**2)) < 0.6 * np.sqrt(np.nanmean(walked**2))
+    assert np.nanmean(np.linalg.norm(out - truth, axis=-1)) < np.nanmean(np.linalg.norm(noisy - truth, axis=-1))
     np.testing.assert_allclose(project_bone_lengths(truth, target), truth, atol=1e-12)  # nothing to fix
+
+
+def test_imposed_lengths_the_same_whether_the_walk_is_one_product_or_level_by_level(rng: np.random.Generator) -> None:
+    """Skeletons with every joint known take the one-product walk; a batch with an unknown joint takes the
+    level-by-level walk for all: the known skeletons come out the same, with the target lengths."""
+    truth = standing_skeleton()
+    target = bone_lengths(truth) * 1.1
+    noisy = truth + rng.normal(0.0, 0.02, size=(3, 20, 3))
+    whole = impose_bone_lengths(noisy, target)
+    holed = noisy.copy()
+    holed[2, HAND_L] = np.nan
+    partial = impose_bone_lengths(holed, target)
+    np.testing.assert_allclose(partial[:2], whole[:2], atol=1e-12)
+    np.testing.assert_allclose(bone_lengths(whole), np.broadcast_to(target, (3, 19)), atol=1e-9)
+    assert np.isnan(partial[2, HAND_L]).all() and np.isfinite(np.delete(partial[2], HAND_L, axis=0)).all()
