@@ -336,7 +336,8 @@ class RuntimeCalibrator:
             raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
         if not window_s > 0:
             raise ValueError(f"window_s must be positive, got {window_s}")
-        self.method = method
+        self._method = method
+        self._version = 0
         self.window_s = float(window_s)
         self.config = config or CalibratorConfig()
         self._ids: list[str] = []
@@ -367,10 +368,23 @@ class RuntimeCalibrator:
         self._new_slot = 0
         self._graph_dirty = True
         self._solve_pending = False
+        self._last_call_ns: int | None = None
         self._graph_solved_ns = np.iinfo(np.int64).min // 2
         #: how many times a sensor was found moved (a residual jump) and re-solved
         self.moves_detected = 0
         self._grow(4)
+
+    @property
+    def method(self) -> str:
+        """The pairwise estimator, "robust" or "paper" (may be changed between updates)."""
+        return self._method
+
+    @method.setter
+    def method(self, value: str) -> None:
+        if value not in METHODS:
+            raise ValueError(f"calibration method must be one of {METHODS}, got {value!r}")
+        self._method = value
+        self._version += 1
 
     # --- sensors -----------------------------------------------------------------------------------------------
     def _grow(self, capacity: int) -> None:
@@ -437,6 +451,7 @@ class RuntimeCalibrator:
                 self._s.pose[k] = previous
                 self._s.loaded[k] = True
                 self._s.state[k] = _STATES.index(CalibrationState.CONVERGING)
+        self._version += 1
         self.set_tilt(sensor_id, tilt_deg)
 
     def set_tilt(self, sensor_id: str, tilt_deg: tuple[float, float] | None) -> None:
@@ -466,6 +481,8 @@ class RuntimeCalibrator:
             self._anchor = None
         del self._index[sensor_id]
         self._ids[k] = ""
+        self._version += 1
+        self._rows_cache.clear()
 
     def _require(self, sensor_id: str) -> int:
         try:
@@ -544,27 +561,32 @@ class RuntimeCalibrator:
         if self._anchor is None:
             self._choose_anchor(reference_index, rows)
 
-        # The work is spread over the calls: a call that stores a frame checks for jumps; the next one re-solves
-        # the due pairs; the one after re-solves the pose graph. At 30 Hz ticks and 10 Hz storage each call does
-        # at most one of the three. With slower ticks, whatever is still pending runs before the next store.
-        period_ns = _NS_PER_S / self.config.sample_hz
-        graph_due = self._graph_dirty and t - self._graph_solved_ns >= 0.999 * _NS_PER_S / self.config.solve_hz
+        # The work is spread over the calls, one piece per call: a call that stores a frame checks it for jumps;
+        # a call between two stores re-solves the due pairs, or the pose graph when no pair is due (or when the
+        # graph has waited a whole solve period). When calls come no faster than frames are stored (no call in
+        # between), everything pending runs with the store.
+        cfg = self.config
+        period_ns = _NS_PER_S / cfg.sample_hz
+        graph_period_ns = _NS_PER_S / cfg.solve_hz
+        graph_due = self._graph_dirty and t - self._graph_solved_ns >= 0.999 * graph_period_ns
+        slow_calls = self._last_call_ns is None or t - self._last_call_ns >= 0.9 * period_ns
+        self._last_call_ns = t
         if self._last_store_ns is None or t - self._last_store_ns >= 0.9 * period_ns:
-            if self._solve_pending:
-                self._run_solves(t)
-                graph_due = self._graph_dirty and t - self._graph_solved_ns >= 2 * _NS_PER_S / self.config.solve_hz
-            if graph_due:  # starved: no free call came since it fell due
-                self._run_graph(t)
+            if slow_calls:
+                if self._solve_pending:
+                    self._run_solves(t)
+                if self._graph_dirty and t - self._graph_solved_ns >= 0.999 * graph_period_ns:
+                    self._run_graph(t)
             self._last_store_ns = t
             self._store(t, rows, joints, weights)
             self._stored += 1
             self._check_jumps(t, rows)
             self._check_stale(t)
             self._solve_pending = True
-        elif self._solve_pending:
-            self._run_solves(t)
-        elif graph_due:
-            self._run_graph(t)
+        else:
+            starved = graph_due and t - self._graph_solved_ns >= 2 * graph_period_ns
+            if starved or (not (self._solve_pending and self._run_solves(t)) and graph_due):
+                self._run_graph(t)
 
     def _rows_of(self, sensor_ids: Sequence[str]) -> npt.NDArray[np.intp]:
         """(S,) the slots of distinct registered sensors (cached per id tuple until sensors come or go)."""
@@ -580,9 +602,12 @@ class RuntimeCalibrator:
             self._rows_cache[key] = rows
         return rows
 
-    def _run_solves(self, t: int) -> None:
-        self._graph_dirty |= self._solve_due(t)
+    def _run_solves(self, t: int) -> bool:
+        """Re-solve the due pairs; whether any was."""
+        solved = self._solve_due(t)
+        self._graph_dirty |= solved
         self._solve_pending = False
+        return solved
 
     def _run_graph(self, t: int) -> None:
         self._solve_graph(t)
@@ -600,6 +625,7 @@ class RuntimeCalibrator:
             tilt = self._tilt.get(self._ids[reference])
             self._s.pose[reference] = level_from_tilt(tilt)
         self._s.fixed[self._anchor] = True
+        self._version += 1
 
     def _store(self, t: int, rows: npt.NDArray[np.intp], joints: FloatArray, weights: FloatArray) -> None:
         cfg = self.config
@@ -689,6 +715,7 @@ class RuntimeCalibrator:
         going = stale & placed & ~self._s.fixed[:n]
         if going.any():
             self._s.state[:n][going] = _STATES.index(CalibrationState.LOST)
+            self._version += 1
         # data again after being lost: the graph decides the state anew
         back = ~stale & (self._s.state[:n] == _STATES.index(CalibrationState.LOST)) & self._s.reached[:n]
         self._graph_dirty |= bool(back.any())
@@ -1029,6 +1056,7 @@ class RuntimeCalibrator:
             & (solve.residual_mm[keep] <= cfg.lock_residual_mm)
         )
         self._e.locked[edge] = (self._e.locked[edge] & ~restart) | can_lock
+        self._version += 1
 
     # --- the pose graph ----------------------------------------------------------------------------------------
     def _solve_graph(self, t: int) -> None:
@@ -1075,11 +1103,12 @@ class RuntimeCalibrator:
             if t - int(self._s.last_seen_ns[k]) > stale_ns:
                 state = CalibrationState.LOST
             self._s.state[k] = _STATES.index(state)
+        self._version += 1
 
     # --- queries -------------------------------------------------------------------------------------------------
     def world_from_sensor(self, sensor_ids: Sequence[str]) -> FloatArray:
         """(S, 4, 4) world_from_sensor per sensor, NaN for a sensor without a pose."""
-        return self._s.pose[[self._require(s) for s in sensor_ids]].copy()
+        return self._s.pose[self._rows_of(sensor_ids)]  # fancy indexing: a copy
 
     def state(self, sensor_id: str) -> CalibrationState:
         return _STATES[self._s.state[self._require(sensor_id)]]
@@ -1090,7 +1119,11 @@ class RuntimeCalibrator:
         return None if self._anchor is None else self._ids[self._anchor]
 
     def report(self) -> list[SensorCalibration]:
-        """Per registered sensor, in registration order."""
+        """Per registered sensor, in registration order. Cached until a pose, state or edge changes; the
+        entries' world_from_sensor arrays are read-only (copy to modify)."""
+        cached = self._report_cache
+        if cached is not None and cached[0] == self._version:
+            return list(cached[1])
         out = []
         for k, sensor_id in enumerate(self._ids):
             if not sensor_id:
@@ -1106,18 +1139,21 @@ class RuntimeCalibrator:
                 method = "loaded"
             else:
                 method = self.method
+            pose = self._s.pose[k].copy()
+            pose.setflags(write=False)
             out.append(
                 SensorCalibration(
                     sensor_id=sensor_id,
                     state=_STATES[self._s.state[k]],
-                    world_from_sensor=self._s.pose[k].copy(),
+                    world_from_sensor=pose,
                     residual_mm=float(self._e.residual_mm[e]) if e >= 0 else math.nan,
                     joints_used=int(self._e.joints[e]) if e >= 0 else 0,
                     frames_used=int(self._e.frames[e]) if e >= 0 else 0,
                     method=method,
                 )
             )
-        return out
+        self._report_cache = (self._version, out)
+        return list(out)
 
     # --- by hand, reset, persistence ---------------------------------------------------------------------------
     def reset(self, sensor_id: str | None = None) -> None:
@@ -1143,6 +1179,7 @@ class RuntimeCalibrator:
         self._s.loaded[k] = False
         self._s.state[k] = _STATES.index(CalibrationState.LOCKED)
         self._graph_dirty = True
+        self._version += 1
         if self._anchor is None:
             self._anchor = k
 
@@ -1214,6 +1251,7 @@ class RuntimeCalibrator:
                     CalibrationState.LOCKED if state == CalibrationState.LOCKED else CalibrationState.CONVERGING
                 )
         self._anchor = None
+        self._version += 1
         if anchor in self._index and parsed.get(anchor, (None,))[0] is not None:
             self._anchor = self._index[anchor]
             self._s.fixed[self._anchor] = True
