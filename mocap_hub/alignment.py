@@ -15,6 +15,7 @@ shared.packets.rebuild_bodies does per frame) and interpolation run once for eve
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -45,14 +46,100 @@ _PLL_PHASE_GAIN = 0.05
 _PLL_PERIOD_GAIN = 0.002
 
 
-# Per tree level (forward kinematics walks the five levels): the level's bones, their parent bones (clipped to a
-# valid index), whether they have one, and their parent and child joints. Computed once.
+# Forward kinematics works on the bones sorted by tree level, so that each of the five levels is a slice (a view,
+# not a gather) of every per-bone array. Computed once.
+_LEVEL_ORDER = np.concatenate(BONE_LEVELS)  # level-order position -> bone
+_LEVEL_POSITION = np.argsort(_LEVEL_ORDER)  # bone -> level-order position
+_HAS_PARENT_BONE = PARENT_BONE[_LEVEL_ORDER] >= 0
+# Level-order position of each bone's parent bone (0 for root bones, which never use it).
+_PARENT_POSITION = np.where(_HAS_PARENT_BONE, _LEVEL_POSITION[np.maximum(PARENT_BONE[_LEVEL_ORDER], 0)], 0)
+_PARENT_JOINT = BONE_PARENT[_LEVEL_ORDER]
+_CHILD_JOINT = BONE_CHILD[_LEVEL_ORDER]
+_GRANDPARENT_JOINT = np.maximum(BONE_GRANDPARENT[_LEVEL_ORDER], 0)
+_LEVEL_BOUNDS = np.cumsum([0] + [len(level) for level in BONE_LEVELS])
+# Per level: its slice of level-order positions, its bones' parent-bone positions, parent and child joints.
 _LEVELS = tuple(
-    (level, np.maximum(PARENT_BONE[level], 0), PARENT_BONE[level] >= 0, BONE_PARENT[level], BONE_CHILD[level])
-    for level in BONE_LEVELS
+    (slice(int(lo), int(hi)), _PARENT_POSITION[lo:hi], _PARENT_JOINT[lo:hi], _CHILD_JOINT[lo:hi])
+    for lo, hi in itertools.pairwise(_LEVEL_BOUNDS)
 )
-_GRANDPARENT = np.maximum(BONE_GRANDPARENT, 0)
-_HAS_GRANDPARENT = (BONE_GRANDPARENT >= 0)[:, None]
+if not (_LEVELS[0][0] == slice(0, len(BONE_LEVELS[0])) and not _HAS_PARENT_BONE[_LEVELS[0][0]].any()):
+    raise ImportError("alignment: the first tree level must hold exactly the root bones")
+# path[j, k]: the bone at level-order position k lies on the chain from the root to joint j (its own bone included).
+_PATH = np.zeros((N_UNIFORM_JOINTS, N_BONES))
+for _k in range(N_BONES):
+    _PATH[_CHILD_JOINT[_k], _k] = 1.0
+    _PATH[_CHILD_JOINT[_k]] += _PATH[_PARENT_JOINT[_k]]  # parents come first in level order
+# Rodrigues' matrix entries (row-major, 9) from the rotation vector r: the cross-product matrix [r]x is _SKEW @ r,
+# the outer product r r^T has entries r[i] * r[j].
+_SKEW = np.zeros((9, 3))
+for _entry, _component, _sign in ((1, 2, -1.0), (2, 1, 1.0), (3, 2, 1.0), (5, 0, -1.0), (6, 1, -1.0), (7, 0, 1.0)):
+    _SKEW[_entry, _component] = _sign
+_OUTER_I = np.repeat(np.arange(3), 3)
+_OUTER_J = np.tile(np.arange(3), 3)
+_EYE9 = np.eye(3).reshape(9, 1)
+_MINUS_ROOT_REFERENCE = -np.asarray(ROOT_REFERENCE, dtype=np.float64)[:, None]
+
+
+def _minus_rotation_matrices(rotvec: FloatArray) -> FloatArray:
+    """Rotation vectors (K, 3, N) to minus their rotation matrices (K, 3, 3, N), by Rodrigues' formula in terms of
+    the vector itself, R = cos(t) I + sin(t)/t [r]x + (1 - cos(t))/t^2 r r^T, so no axis is divided out."""
+    theta = np.sqrt(np.einsum("kin,kin->kn", rotvec, rotvec))
+    safe = np.maximum(theta, 1e-150)  # theta = 0: the skew and outer terms vanish with r, any finite factor does
+    cos = np.cos(theta)
+    minus = (_SKEW @ rotvec) * (-np.sin(safe) / safe)[:, None]
+    minus += rotvec.take(_OUTER_I, axis=1) * rotvec.take(_OUTER_J, axis=1) * ((cos - 1.0) / (safe * safe))[:, None]
+    minus -= _EYE9 * cos[:, None]
+    return minus.reshape(len(rotvec), 3, 3, -1)
+
+
+def _forward_kinematics(
+    root_m: FloatArray, rotvec: FloatArray, rebuilt: npt.NDArray[np.bool_], bone_length_m: FloatArray,
+    raw_joints_m: FloatArray,
+) -> FloatArray:
+    """rebuild()'s joints, components before bodies so that every operation runs along the bodies (numpy is slow
+    on arrays whose innermost axis is a 3-vector): root_m (3, N); rotvec (19, 3, N), rebuilt (19, N) and
+    bone_length_m (19, N), all three in level order; raw_joints_m (N, 20, 3) as given. Returns (20, 3, N)."""
+    n = root_m.shape[1]
+    every_bone = bool(rebuilt.all())
+    # Directions are carried against minus the matrices: d = R a with a = -d(parent bone), so -R takes the parent's
+    # direction as it is.
+    minus_rotation = _minus_rotation_matrices(rotvec)
+    if not every_bone:
+        raw = raw_joints_m.transpose(1, 2, 0)
+        from_rebuilt = (_HAS_PARENT_BONE[:, None] & rebuilt[_PARENT_POSITION])[:, None]
+        # Minus the reference direction where the parent bone is not rebuilt: from the raw joints.
+        minus_reference = raw.take(_PARENT_JOINT, axis=0) - raw.take(_GRANDPARENT_JOINT, axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):  # a raw joint unknown or two on one spot
+            minus_reference /= np.sqrt(np.einsum("kin,kin->kn", minus_reference, minus_reference))[:, None]
+    directions = np.empty((N_BONES, 3, n))
+    for level, parent_position, _, _ in _LEVELS:
+        if level.start == 0:  # the root bones turn the fixed reference direction
+            directions[level] = np.einsum("kijn,j->kin", minus_rotation[level], _MINUS_ROOT_REFERENCE[:, 0])
+            continue
+        a = directions.take(parent_position, axis=0)
+        if not every_bone:
+            a = np.where(from_rebuilt[level], a, minus_reference[level])
+        directions[level] = np.einsum("kijn,kjn->kin", minus_rotation[level], a)
+    offsets = bone_length_m[:, None] * directions
+    if every_bone:
+        return (_PATH @ offsets.reshape(N_BONES, -1)).reshape(N_UNIFORM_JOINTS, 3, n) + root_m
+    joints = np.empty((N_UNIFORM_JOINTS, 3, n))
+    joints[ROOT] = root_m
+    raw_child = raw.take(_CHILD_JOINT, axis=0)
+    for level, _, parent, child in _LEVELS:
+        placed = joints.take(parent, axis=0) + offsets[level]
+        joints[child] = np.where(rebuilt[level, None], placed, raw_child[level])
+    return joints
+
+
+def _status(raw_status: npt.NDArray[np.int8], rebuilt: npt.NDArray[np.bool_]) -> npt.NDArray[np.int8]:
+    """(N, 20): TRACKED where a joint's bone is rebuilt (rebuilt: (19, N) in level order), else the raw status at
+    most INFERRED; the root keeps its own."""
+    status = np.minimum(raw_status, np.int8(JointStatus.INFERRED))
+    # TRACKED is the largest status, so where a bone is rebuilt the maximum sets it, elsewhere it keeps the raw one.
+    status[:, _CHILD_JOINT] = np.maximum(status[:, _CHILD_JOINT], rebuilt.T * np.int8(JointStatus.TRACKED))
+    status[:, ROOT] = raw_status[:, ROOT]
+    return status
 
 
 def rebuild(
@@ -65,40 +152,19 @@ def rebuild(
 ) -> tuple[FloatArray, npt.NDArray[np.int8]]:
     """Forward kinematics of N body packets at once: shared.kinematics.forward_kinematics's result (the same
     rule, section 4.4), written for the hub's hot path: every bone's rotation matrix is built once from the
-    rotation vectors as sent (Rodrigues), then each of the five tree levels is one matrix-vector product.
+    rotation vectors as sent (Rodrigues), then each of the five tree levels is one matrix-vector product; when
+    every bone is rebuilt the joints are one product of the bone offsets with the tree's root-to-joint paths.
 
     root_m: (N, 3); rotvec: (N, 19, 3); valid: (N, 19); raw_joints_m: (N, 20, 3) with the root at ROOT;
     raw_status: (N, 20); bone_length_m: (N, 19). Returns joints (N, 20, 3) and status (N, 20).
     A bone whose length is not finite cannot be rebuilt: its joint keeps the raw position.
     """
-    valid = valid & np.isfinite(bone_length_m)
-    theta = np.sqrt(np.sum(rotvec * rotvec, axis=-1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(theta[..., None] > 0, rotvec / theta[..., None], 0.0)
-    cos, sin = np.cos(theta)[..., None, None], np.sin(theta)[..., None, None]
-    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    zero = np.zeros_like(kx)
-    skew = np.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], axis=-1).reshape(*k.shape, 3)
-    rotation = cos * np.eye(3) + sin * skew + (1.0 - cos) * (k[..., :, None] * k[..., None, :])
-    # Reference directions from the raw joints, for bones whose parent bone is not rebuilt.
-    a_raw = raw_joints_m[:, _GRANDPARENT] - raw_joints_m[:, BONE_PARENT]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        a_raw = a_raw / np.sqrt(np.sum(a_raw * a_raw, axis=-1, keepdims=True))
-    a_raw = np.where(_HAS_GRANDPARENT, a_raw, ROOT_REFERENCE)
-    joints = raw_joints_m.copy()
-    joints[:, ROOT] = root_m
-    directions = np.empty(rotvec.shape)
-    for level, parent_bone, has_parent, parent, child in _LEVELS:
-        from_rebuilt = (has_parent & valid[:, parent_bone])[..., None]
-        a = np.where(from_rebuilt, -directions[:, parent_bone], a_raw[:, level])
-        d = np.einsum("nlij,nlj->nli", rotation[:, level], a)
-        directions[:, level] = d
-        placed = joints[:, parent] + bone_length_m[:, level, None] * d
-        joints[:, child] = np.where(valid[:, level, None], placed, raw_joints_m[:, child])
-    status = np.minimum(raw_status, np.int8(JointStatus.INFERRED))
-    status[:, BONE_CHILD] = np.where(valid, np.int8(JointStatus.TRACKED), status[:, BONE_CHILD])
-    status[:, ROOT] = raw_status[:, ROOT]
-    return joints, status.astype(np.int8)
+    lengths = bone_length_m.T.take(_LEVEL_ORDER, axis=0)
+    rebuilt = valid.T.take(_LEVEL_ORDER, axis=0) & np.isfinite(lengths)
+    joints = _forward_kinematics(
+        root_m.T, rotvec.transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0), rebuilt, lengths, raw_joints_m
+    )
+    return np.ascontiguousarray(joints.transpose(2, 0, 1)), _status(raw_status, rebuilt)
 
 
 class CaptureDejitter:
@@ -168,7 +234,19 @@ class AlignedBodies:
 BoneLengthLookup = Callable[[IntArray, IntArray], FloatArray]
 """(sensor_index (N,), body_id (N,)) -> (N, 19) the bone lengths to rebuild each body with."""
 
-_EMPTY = np.iinfo(np.int64).min
+#: The hub time of an empty ring slot: so far in the past that it is beyond every deadline, yet subtracting a
+#: tick's time from it cannot overflow int64.
+_EMPTY = -(2**62)
+
+# A stored frame's bodies as the ticks read them, one float64 row per body: the rebuilt joints (flattened), their
+# status, the bone lengths the packet carries, its alpha and beta. One row means one gather per bracketing frame.
+_JOINTS = slice(0, 3 * N_UNIFORM_JOINTS)
+_STATUS = slice(_JOINTS.stop, _JOINTS.stop + N_UNIFORM_JOINTS)
+_BONES = slice(_STATUS.stop, _STATUS.stop + N_BONES)
+_ALPHA = _BONES.stop
+_BETA = _ALPHA + 1
+_ROW = _BETA + 1
+_AFTER_JOINTS = slice(_STATUS.start, _ROW)  # everything but the joints: taken from the nearer frame
 
 
 class FrameAligner:
@@ -178,6 +256,11 @@ class FrameAligner:
     deadline_ns: a frame serves a tick only within this distance of the tick's time. own_lengths: rebuild each
     body with the bone lengths its packet carries where it has them (which gives back the sensor's own joints),
     the lookup's lengths only for the others; False: the lookup's lengths for every bone (section 4.4).
+
+    Each frame is rebuilt (forward kinematics) once, at the first tick that needs it, with the lengths then; all
+    frames a tick needs are rebuilt in one batch. With own_lengths the lookup is asked only for the bodies that
+    have a rebuildable bone without a length of their own (a bone the node measured longer than the wire allows),
+    since the lengths of bones that are not rebuilt do not matter.
     """
 
     def __init__(
@@ -205,21 +288,20 @@ class FrameAligner:
         self._seq = np.full((n, c), -1, dtype=np.int64)
         self._next = np.zeros(n, dtype=np.intp)
         self._body_id = np.full((n, c, b), -1, dtype=np.int64)
+        # The packets as sent, for the rebuild.
         self._root = np.full((n, c, b, 3), np.nan)
         self._rotvec = np.zeros((n, c, b, N_BONES, 3))
         self._valid = np.zeros((n, c, b, N_BONES), dtype=bool)
         self._raw = np.full((n, c, b, N_UNIFORM_JOINTS, 3), np.nan)
         self._status = np.zeros((n, c, b, N_UNIFORM_JOINTS), dtype=np.int8)
-        self._bones = np.full((n, c, b, N_BONES), np.nan)
-        self._angles = np.full((n, c, b, 2), np.nan)  # the node's alpha, beta (section 4.6)
-        # Each frame's skeletons rebuilt (once, at the first tick that needs them) with the bone lengths then.
-        self._joints = np.full((n, c, b, N_UNIFORM_JOINTS, 3), np.nan)
-        self._jstatus = np.zeros((n, c, b, N_UNIFORM_JOINTS), dtype=np.int8)
+        # What the ticks read (see _ROW): bone lengths and angles from the packet, joints once rebuilt.
+        self._rows = np.full((n, c, b, _ROW), np.nan)
         self._built = np.zeros((n, c), dtype=bool)
+        self._sensor_rows = np.arange(n)
         self._used_bodies = 0  # the largest body count held, so ticks gather only that many
 
-    _ARRAYS = ("_t_hub", "_seq", "_next", "_body_id", "_root", "_rotvec", "_valid", "_raw", "_status", "_bones",
-               "_angles", "_joints", "_jstatus", "_built")  # fmt: skip
+    _ARRAYS = ("_t_hub", "_seq", "_next", "_body_id", "_root", "_rotvec", "_valid", "_raw", "_status", "_rows",
+               "_built")  # fmt: skip
 
     def _grow(self) -> None:
         old = {name: getattr(self, name) for name in self._ARRAYS}
@@ -275,127 +357,145 @@ class FrameAligner:
         self._built[i, c] = False
         bodies = frame.bodies[: self.max_bodies]
         self.dropped_bodies += len(frame.bodies) - len(bodies)
-        self._body_id[i, c] = -1
-        for b, body in enumerate(bodies):
-            self._body_id[i, c, b] = body.body_id
-            self._root[i, c, b] = body.root_m
-            self._rotvec[i, c, b] = body.rotvec
-            self._valid[i, c, b] = body.valid
-            self._raw[i, c, b] = body.raw_joints_m
-            self._raw[i, c, b, ROOT] = body.root_m  # the root travels apart from the raw joints
-            self._status[i, c, b] = body.status
-            self._bones[i, c, b] = body.bone_length_m
-            self._angles[i, c, b] = (body.alpha_deg, body.beta_deg)
-        self._used_bodies = max(self._used_bodies, len(bodies))
+        ids = self._body_id[i, c]
+        ids[:] = -1
+        if bodies:
+            root, rotvec, valid, raw = self._root[i, c], self._rotvec[i, c], self._valid[i, c], self._raw[i, c]
+            status, rows = self._status[i, c], self._rows[i, c]
+            for b, body in enumerate(bodies):
+                ids[b] = body.body_id
+                root[b] = body.root_m
+                rotvec[b] = body.rotvec
+                valid[b] = body.valid
+                raw[b] = body.raw_joints_m
+                raw[b, ROOT] = body.root_m  # the root travels apart from the raw joints
+                status[b] = body.status
+                rows[b, _BONES] = body.bone_length_m
+                rows[b, _ALPHA] = body.alpha_deg
+                rows[b, _BETA] = body.beta_deg
+            if len(bodies) > self._used_bodies:
+                self._used_bodies = len(bodies)
         late = self.last_tick_ns is not None and t_hub_ns < self.last_tick_ns
         if late:
             self.late_frames += 1
         return not late
 
     def _build(self, sensor: IntArray, slot: IntArray, bone_length_of: BoneLengthLookup) -> None:
-        """Rebuild (forward kinematics, once per frame) the frames (sensor, slot) not built yet, all at once."""
-        todo = ~self._built[sensor, slot]
-        if not todo.any():
-            return
-        key = np.unique(sensor[todo] * self.capacity + slot[todo])
-        fs, fc = key // self.capacity, key % self.capacity
-        used = max(self._used_bodies, 1)
-        ids = self._body_id[fs, fc, :used]
+        """Rebuild (forward kinematics) the frames (sensor, slot), (F,) each, all at once."""
+        ids = self._body_id[sensor, slot, : max(self._used_bodies, 1)]
         fi, bi = np.nonzero(ids >= 0)
-        s_b, c_b = fs[fi], fc[fi]
-        if len(fi):
-            lengths = bone_length_of(s_b.astype(np.intp), ids[fi, bi].astype(np.intp))
-            if self.own_lengths:
-                own = self._bones[s_b, c_b, bi]
-                lengths = np.where(np.isfinite(own), own, lengths)
-            joints, status = rebuild(
-                self._root[s_b, c_b, bi], self._rotvec[s_b, c_b, bi], self._valid[s_b, c_b, bi],
-                self._raw[s_b, c_b, bi], self._status[s_b, c_b, bi], lengths,
-            )  # fmt: skip
-            self._joints[s_b, c_b, bi] = joints
-            self._jstatus[s_b, c_b, bi] = status
-        self._built[fs, fc] = True
+        self._built[sensor, slot] = True
+        if not len(fi):
+            return
+        s_b, c_b = sensor[fi], slot[fi]
+        valid = self._valid[s_b, c_b, bi]
+        if self.own_lengths:
+            lengths = self._rows[s_b, c_b, bi, _BONES]
+            missing = valid & np.isnan(lengths)
+            if missing.any():
+                ask = np.flatnonzero(missing.any(axis=1))
+                looked_up = bone_length_of(s_b[ask].astype(np.intp), ids[fi[ask], bi[ask]].astype(np.intp))
+                lengths[ask] = np.where(missing[ask], looked_up, lengths[ask])
+        else:
+            lengths = np.asarray(bone_length_of(s_b.astype(np.intp), ids[fi, bi].astype(np.intp)), dtype=np.float64)
+        level_lengths = lengths.T.take(_LEVEL_ORDER, axis=0)
+        rebuilt = valid.T.take(_LEVEL_ORDER, axis=0) & np.isfinite(level_lengths)
+        joints = _forward_kinematics(
+            self._root[s_b, c_b, bi].T, self._rotvec[s_b, c_b, bi].transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0),
+            rebuilt, level_lengths, self._raw[s_b, c_b, bi],
+        )  # fmt: skip
+        rows = self._rows[s_b, c_b, bi]  # a copy: filled, then put back
+        rows[:, _JOINTS] = joints.transpose(2, 0, 1).reshape(len(fi), -1)
+        rows[:, _STATUS] = _status(self._status[s_b, c_b, bi], rebuilt)
+        self._rows[s_b, c_b, bi] = rows
 
     def align(self, t_tick_ns: int, bone_length_of: BoneLengthLookup) -> AlignedBodies:
         """Every sensor's bodies at t_tick_ns (hub clock), rebuilt with bone_length_of's lengths."""
         self.last_tick_ns = t_tick_ns if self.last_tick_ns is None else max(self.last_tick_ns, t_tick_ns)
         n_sensors = len(self.sensor_ids)
         n_bodies = max(self._used_bodies, 1)
+        rows = self._sensor_rows[:n_sensors]
         times = self._t_hub[:n_sensors]
-        filled = times != _EMPTY
-        dt = np.where(filled, (times - np.int64(t_tick_ns)).astype(np.float64), np.nan)
-        within = filled & (np.abs(dt) <= self.deadline_ns)
-        before_score = np.where(within & (dt <= 0), dt, -np.inf)
-        after_score = np.where(within & (dt > 0), dt, np.inf)
-        rows = np.arange(n_sensors)
-        before = np.argmax(before_score, axis=1) if n_sensors else np.zeros(0, dtype=np.intp)
-        after = np.argmin(after_score, axis=1) if n_sensors else np.zeros(0, dtype=np.intp)
-        has_before = np.isfinite(before_score[rows, before]) if n_sensors else np.zeros(0, dtype=bool)
-        has_after = np.isfinite(after_score[rows, after]) if n_sensors else np.zeros(0, dtype=bool)
-
-        # Gather both bracketing frames, (2, S, B, ...): index 0 the earlier, 1 the later.
-        frame_index = np.stack([before, after])
-        sensor_rows = np.broadcast_to(rows, frame_index.shape)
-        body_id = self._body_id[sensor_rows, frame_index, :n_bodies]
-        has = np.stack([has_before, has_after])[..., None] & (body_id >= 0)
+        dt = times - np.int64(t_tick_ns)  # empty slots: far in the past, beyond any deadline
+        deadline = self.deadline_ns
+        # The bracketing frames: the latest at or before the tick and the earliest after it; each serves only
+        # within the deadline (when the nearest one on a side is beyond it, all on that side are).
+        before = np.argmax(np.where(dt <= 0, dt, _EMPTY), axis=1)
+        after = np.argmin(np.where(dt > 0, dt, -_EMPTY), axis=1)
+        dt_before, dt_after = dt[rows, before], dt[rows, after]
+        has_before = (dt_before <= 0) & (dt_before >= -deadline)
+        has_after = (dt_after > 0) & (dt_after <= deadline)
+        both = np.concatenate([has_before, has_after])
+        frames = np.concatenate([before, after])
+        sensors = np.concatenate([rows, rows])
+        todo = both & ~self._built[sensors, frames]
+        if todo.any():
+            self._build(sensors[todo], frames[todo], bone_length_of)
         t_b = np.where(has_before, times[rows, before], np.int64(t_tick_ns))
         t_a = np.where(has_after, times[rows, after], t_b)
-        span = np.maximum((t_a - t_b).astype(np.float64), 1.0)
-        w_lerp = np.clip((t_tick_ns - t_b).astype(np.float64) / span, 0.0, 1.0)
-        # Bodies are matched across the two frames by body id (a body may sit in another slot in each frame).
-        match = (body_id[0][:, :, None] == body_id[1][:, None, :]) & has[0][:, :, None] & has[1][:, None, :]
-        same = match.any(axis=2)  # (S, B) earlier-frame body also in the later frame
-        partner = np.argmax(match, axis=2)  # (S, B) its slot in the later frame
-        use_before = has[0]  # every body of the earlier frame, interpolated or held
-        use_after_only = has[1] & ~match.any(axis=1)  # later-frame bodies new at this tick, held
+        w_lerp = np.minimum(np.maximum((t_tick_ns - t_b) / np.maximum(t_a - t_b, 1), 0.0), 1.0)
+        id_before = np.where(has_before[:, None], self._body_id[rows, before, :n_bodies], -1)
+        id_after = np.where(has_after[:, None], self._body_id[rows, after, :n_bodies], -1)
 
-        # Bodies at this tick: earlier-frame bodies (with their later partners) and later-only bodies.
-        s_idx, b_idx = np.nonzero(use_before)
-        s_new, b_new = np.nonzero(use_after_only)
-        sensor_index = np.concatenate([s_idx, s_new]).astype(np.intp)
-        ids = np.concatenate([body_id[0, s_idx, b_idx], body_id[1, s_new, b_new]]).astype(np.intp)
-        later_slot = np.concatenate([partner[s_idx, b_idx], b_new])
-        earlier_slot = np.concatenate([b_idx, b_new])
-        pair = np.concatenate([same[s_idx, b_idx], np.zeros(len(s_new), dtype=bool)])
-        earlier_frame = np.concatenate([np.zeros(len(s_idx), dtype=np.intp), np.ones(len(s_new), dtype=np.intp)])
-        n = len(sensor_index)
-        # Rows 0..n-1: the held (or earlier) skeleton; rows n..2n-1: the later partner (same as held when none).
-        later_frame = np.where(pair, 1, earlier_frame)
-        f_all = np.concatenate([earlier_frame, later_frame])
-        s_all = np.concatenate([sensor_index, sensor_index])
-        b_all = np.concatenate([earlier_slot, np.where(pair, later_slot, earlier_slot)])
-        c_all = frame_index[f_all, s_all]
-        self._build(s_all, c_all, bone_length_of)
-        joints = self._joints[s_all, c_all, b_all]
-        states = self._jstatus[s_all, c_all, b_all]
-        bones = self._bones[s_all, c_all, b_all]
-        angles = self._angles[s_all, c_all, b_all]
-        first, second = joints[:n], joints[n:]
-        w = np.where(pair, w_lerp[sensor_index], 0.0)
-        lerp = first + w[:, None, None] * (second - first)
-        # A joint known in only one of the two frames is held from that frame.
-        lerp = np.where(np.isfinite(lerp), lerp, np.where(np.isfinite(first), first, second))
-        nearer_later = w >= 0.5
-        out_status = np.where(nearer_later[:, None], states[n:], states[:n])
-        out_bones = np.where(nearer_later[:, None], bones[n:], bones[:n])
-        out_angles = np.where(nearer_later[:, None], angles[n:], angles[:n])
-        seq = self._seq[:n_sensors]
-        seq_b = np.where(earlier_frame == 0, seq[sensor_index, before[sensor_index]], -1)
-        seq_a = np.where(later_frame == 1, seq[sensor_index, after[sensor_index]], -1)
-        t_first = np.where(earlier_frame == 0, t_b[sensor_index], t_a[sensor_index])
-        t_second = np.where(later_frame == 1, t_a[sensor_index], t_first)
-        weight_after = np.where(pair, w, np.where(earlier_frame == 1, 1.0, 0.0))
+        if ((id_after == id_before) | (id_after < 0)).all():
+            # The usual tick: each body of a sensor's earlier frame sits in the same slot of its later frame (then it
+            # is interpolated) or the later frame does not have it (held), and the later frame has no new bodies.
+            # (A body found in another slot of the later frame would break this: its id is in no other slot there.)
+            s_idx, b_idx = np.nonzero(id_before >= 0)
+            pair = id_after[s_idx, b_idx] >= 0
+            c_first = before[s_idx]
+            c_second = np.where(pair, after[s_idx], c_first)
+            first = self._rows[s_idx, c_first, b_idx]
+            second = self._rows[s_idx, c_second, b_idx]
+            ids = id_before[s_idx, b_idx]
+            w = np.where(pair, w_lerp[s_idx], 0.0)
+            weight_after = w
+            seq_b = self._seq[s_idx, c_first]
+            seq_a = np.where(pair, self._seq[s_idx, c_second], -1)
+            t_first = t_b[s_idx]
+            t_second = np.where(pair, t_a[s_idx], t_first)
+        else:
+            # Bodies are matched across the two frames by body id (a body may sit in another slot in each frame):
+            # every body of the earlier frame (interpolated, or held), then the later frame's new ones (held).
+            match = (id_before[:, :, None] == id_after[:, None, :]) & (id_before >= 0)[:, :, None]
+            s_0, b_0 = np.nonzero(id_before >= 0)
+            s_1, b_1 = np.nonzero((id_after >= 0) & ~match.any(axis=1))
+            pair = match.any(axis=2)[s_0, b_0]
+            partner = np.argmax(match, axis=2)[s_0, b_0]
+            s_idx = np.concatenate([s_0, s_1])
+            first = self._rows[s_idx, np.concatenate([before[s_0], after[s_1]]), np.concatenate([b_0, b_1])]
+            c_pair = np.where(pair, after[s_0], before[s_0])
+            second = self._rows[
+                s_idx, np.concatenate([c_pair, after[s_1]]), np.concatenate([np.where(pair, partner, b_0), b_1])
+            ]
+            ids = np.concatenate([id_before[s_0, b_0], id_after[s_1, b_1]])
+            w = np.concatenate([np.where(pair, w_lerp[s_0], 0.0), np.zeros(len(s_1))])
+            weight_after = np.concatenate([w[: len(s_0)], np.ones(len(s_1))])
+            seq = self._seq[:n_sensors]
+            seq_b = np.concatenate([seq[s_0, before[s_0]], np.full(len(s_1), -1, dtype=np.int64)])
+            seq_a = np.concatenate([np.where(pair, seq[s_0, after[s_0]], -1), seq[s_1, after[s_1]]])
+            t_first = np.concatenate([t_b[s_0], t_a[s_1]])
+            t_second = np.concatenate([np.where(pair, t_a[s_0], t_b[s_0]), t_a[s_1]])
+
+        n = len(s_idx)
+        joints_first = first[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
+        joints_second = second[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
+        joints = joints_first + w[:, None, None] * (joints_second - joints_first)
+        unknown = np.isnan(joints)
+        if unknown.any():  # a joint known in only one of the two frames is held from that frame
+            joints = np.where(unknown, np.where(np.isfinite(joints_first), joints_first, joints_second), joints)
+        nearer = np.where((w >= 0.5)[:, None], second[:, _AFTER_JOINTS], first[:, _AFTER_JOINTS])
         return AlignedBodies(
-            sensor_index=sensor_index,
-            body_id=ids,
-            joints_m=lerp,
-            status=out_status.astype(np.int8),
-            bone_length_m=out_bones,
-            alpha_deg=out_angles[:, 0],
-            beta_deg=out_angles[:, 1],
+            sensor_index=s_idx.astype(np.intp, copy=False),
+            body_id=ids.astype(np.intp),
+            joints_m=joints,
+            status=nearer[:, : N_UNIFORM_JOINTS].astype(np.int8),
+            bone_length_m=nearer[:, _BONES.start - _STATUS.start : _BONES.stop - _STATUS.start],
+            alpha_deg=nearer[:, _ALPHA - _STATUS.start],
+            beta_deg=nearer[:, _BETA - _STATUS.start],
             weight_after=weight_after,
-            seq_before=seq_b.astype(np.int64),
-            seq_after=seq_a.astype(np.int64),
-            t_before_hub_ns=t_first.astype(np.int64),
-            t_after_hub_ns=t_second.astype(np.int64),
+            seq_before=seq_b.astype(np.int64, copy=False),
+            seq_after=seq_a.astype(np.int64, copy=False),
+            t_before_hub_ns=t_first.astype(np.int64, copy=False),
+            t_after_hub_ns=t_second.astype(np.int64, copy=False),
         )
