@@ -149,8 +149,9 @@ class Hub:
         self.log.close()
 
 
-async def _client(url: str, latencies_ns: list[int], recording: asyncio.Event, done: asyncio.Event) -> None:
-    async with websockets.connect(url, max_size=None) as ws:
+async def _client(url: str, latencies_ns: list[int], recording: asyncio.Event, done: asyncio.Event,
+                  compression: str | None = "deflate") -> None:
+    async with websockets.connect(url, max_size=None, compression=compression) as ws:
         while not done.is_set():
             try:
                 data = await asyncio.wait_for(ws.recv(), 1.0)
@@ -164,15 +165,15 @@ async def _client(url: str, latencies_ns: list[int], recording: asyncio.Event, d
 
 
 async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seconds: float, warmup: float,
-                    prefix: str, measure_cpu: bool = False) -> dict[str, float]:
+                    prefix: str, measure_cpu: bool = False, compression: str | None = "deflate") -> dict[str, float]:
     stop = mp.Event()
     sent = mp.Value("q", 0)
     senders = mp.Process(target=_senders_main, args=(hub.zmq, n_sensors, rate_hz, prefix, stop, sent))
     senders.start()
     latencies: list[list[int]] = [[] for _ in range(clients)]
     recording, done = asyncio.Event(), asyncio.Event()
-    tasks = [asyncio.create_task(_client(hub.http.replace("http://", "ws://") + "/ws/skeleton", lat, recording, done))
-             for lat in latencies]
+    url = hub.http.replace("http://", "ws://") + "/ws/skeleton"
+    tasks = [asyncio.create_task(_client(url, lat, recording, done, compression)) for lat in latencies]
     try:
         async with httpx.AsyncClient(base_url=hub.http, timeout=10) as http:
             await asyncio.sleep(warmup)

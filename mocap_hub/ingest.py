@@ -171,6 +171,7 @@ class Ingest:
         self._socket: zmq.asyncio.Socket | None = None
         self._raw: zmq.Socket[bytes] | None = None
         self._peer_keys = False
+        self._drain_again: asyncio.Handle | None = None
 
     # --- the socket -----------------------------------------------------------------------------------------
     def bind(self, ctx: zmq.asyncio.Context, endpoint: str,
@@ -216,34 +217,58 @@ class Ingest:
             self._raw = None
 
     async def run(self) -> None:
-        """Receive until cancelled: wait for input (or the next housekeeping), drain everything queued, repeat."""
+        """Receive until cancelled: drain the socket whenever it becomes readable, and keep house every 20 ms.
+
+        The draining runs in a reader callback on the socket's file descriptor, not in an awaited poll: at 32
+        sensors x 30 Hz nearly every message is a wake-up of its own, and a poll future plus a task switch per
+        wake-up cost more than decoding the message. This task owns the callback: it adds it and removes it.
+        """
         if self._socket is None or self._raw is None:
             raise RuntimeError("Ingest.run() before bind()")
-        socket, raw = self._socket, self._raw
-        next_housekeeping_ns = self._now_ns()
-        while True:
-            timeout_ms = max(0, (next_housekeeping_ns - self._now_ns()) // 1_000_000)
-            if await socket.poll(timeout_ms):
-                drain_until_ns = self._now_ns() + MAX_DRAIN_NS
-                for count in range(MAX_DRAIN_BATCH):
-                    try:
-                        if self._peer_keys:
-                            parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
-                            peer_key = str(parts[0].get("User-Id"))
-                            self.receive([p.bytes for p in parts], self._now_ns(), peer_key)
-                        else:
-                            self.receive(raw.recv_multipart(zmq.NOBLOCK), self._now_ns())
-                    except zmq.Again:
-                        break
-                    if count % 16 == 15 and self._now_ns() >= drain_until_ns:
-                        await asyncio.sleep(0)  # a long batch: let the tick loop run, then drain on
-                        break
+        loop = asyncio.get_running_loop()
+        fd = int(self._raw.getsockopt(zmq.FD))
+        loop.add_reader(fd, self._drain)
+        try:
+            self._drain()  # what was queued before the callback was in place
+            while True:
+                await asyncio.sleep(HOUSEKEEPING_PERIOD_NS / 1e9)
+                self.housekeeping(self._now_ns())
+                # ZeroMQ's descriptor signals edges: a send (the pings above) may have taken in messages whose
+                # edge no callback will see, so look again.
+                self._drain()
+        finally:
+            if self._drain_again is not None:
+                self._drain_again.cancel()
+                self._drain_again = None
+            loop.remove_reader(fd)
+
+    def _drain(self) -> None:
+        """Receive and handle every queued message, up to MAX_DRAIN_BATCH messages or MAX_DRAIN_NS.
+
+        When the budget runs out with messages left, the rest is drained from a callback scheduled behind what
+        is ready now (the tick loop among them), so a flood never stalls the ticks. The descriptor is
+        edge-triggered, so a drain always ends on zmq.Again or with that callback scheduled.
+        """
+        self._drain_again = None
+        raw = self._raw
+        if raw is None:
+            return
+        now_ns = self._now_ns
+        drain_until_ns = now_ns() + MAX_DRAIN_NS
+        receive = self.receive
+        for count in range(MAX_DRAIN_BATCH):
+            try:
+                if self._peer_keys:
+                    parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
+                    peer_key = str(parts[0].get("User-Id"))
+                    receive([p.bytes for p in parts], now_ns(), peer_key)
                 else:
-                    await asyncio.sleep(0)  # a full batch: let the tick loop run, then drain on
-            now_ns = self._now_ns()
-            if now_ns >= next_housekeeping_ns:
-                self.housekeeping(now_ns)
-                next_housekeeping_ns = now_ns + HOUSEKEEPING_PERIOD_NS
+                    receive(raw.recv_multipart(zmq.NOBLOCK), now_ns())
+            except zmq.Again:
+                return
+            if count % 16 == 15 and now_ns() >= drain_until_ns:
+                break
+        self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
 
     def _send(self, identity: bytes, message: protocol.Message) -> bool:
         if self._raw is None:

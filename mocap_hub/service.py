@@ -30,7 +30,7 @@ from mocap_hub.config import HubConfig
 from mocap_hub.ingest import Ingest
 from mocap_hub.recording import Recorder, RecordingManager
 from mocap_hub.security import HubKeys, IngestSecurity, warn_posture
-from mocap_hub.ws import SkeletonBroadcaster, tick_message
+from mocap_hub.ws import SkeletonBroadcaster, encode_json, tick_message
 
 log = logging.getLogger(__name__)
 
@@ -245,8 +245,7 @@ class HubService:
             self._recording_failed(recorder)
             recorder = None
         if recorder is not None:
-            message = json.dumps(tick_message(tick, self.seq, with_skeletons=True), separators=(",", ":"),
-                                 allow_nan=False).encode()
+            message = encode_json(tick_message(tick, self.seq, with_skeletons=True))
             recorder.write_fused(self._now_ns(), t_tick_ns, self.seq, message)
         for sink in self.sinks:
             try:

@@ -14,11 +14,13 @@ import asyncio
 import json
 import logging
 from dataclasses import dataclass, field
+from itertools import compress
 from typing import Any
 
 import msgpack
 import numpy as np
 import numpy.typing as npt
+import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from shared.topology import BONE_CHILD, BONE_PARENT, UNIFORM
@@ -76,13 +78,13 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
     n_joints = len(UNIFORM.joint_names)
     persons = []
     for person in tick.persons:
-        sources = np.asarray(person.sources, dtype=bool).reshape(n_joints, len(sensor_ids))
+        sources = np.asarray(person.sources, dtype=bool).reshape(n_joints, len(sensor_ids)).tolist()
         persons.append({
             "id": int(person.person_id),
             "joints_m": nan_to_none(person.joints_m, 5),
             "status": np.asarray(person.status, dtype=np.int64).tolist(),
             "confidence": nan_to_none(person.confidence, 3),
-            "sources": [[sensor_ids[s] for s in np.flatnonzero(row)] for row in sources],
+            "sources": [list(compress(sensor_ids, row)) for row in sources],
             "lead_sensor": person.lead_sensor,
             "reference_sensor": person.reference_sensor,
             "bone_length_m": nan_to_none(person.bone_length_m, 4),
@@ -130,7 +132,16 @@ def encode(message: dict[str, Any], format: str) -> str | bytes:
     """A message as a JSON text frame or a msgpack binary frame."""
     if format == "msgpack":
         return msgpack.packb(message, use_bin_type=True)
-    return json.dumps(message, separators=(",", ":"), allow_nan=False)
+    return encode_json(message).decode()
+
+
+def encode_json(message: dict[str, Any]) -> bytes:
+    """A message as compact UTF-8 JSON, by orjson (about ten times json.dumps, and this runs every tick).
+
+    NaN and infinities come out as null, which is what the schema says an unknown number is; numpy scalars and
+    arrays are written as numbers and lists. TypeError (orjson.JSONEncodeError) for anything else JSON cannot carry.
+    """
+    return orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 # --- fan-out ----------------------------------------------------------------------------------------------------
