@@ -14,6 +14,7 @@ consensus of the other views is mirrored. Everything is vectorised over the sens
 from __future__ import annotations
 
 from collections.abc import Hashable, Sequence
+from itertools import repeat
 
 import numpy as np
 import numpy.typing as npt
@@ -24,6 +25,9 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 _LATERAL = np.flatnonzero(UNIFORM.mirror != np.arange(UNIFORM.n_joints))
+_ONES3 = np.ones(3)
+#: (2, L) the lateral joints as reported and their mirror partners, to fit both labellings in one pass
+_BOTH_LABELLINGS = np.stack([_LATERAL, UNIFORM.mirror[_LATERAL]])
 _SPINE = UNIFORM.index("Spine")
 _SHOULDER_L, _SHOULDER_R = UNIFORM.index("ShoulderLeft"), UNIFORM.index("ShoulderRight")
 _HIP_L, _HIP_R = UNIFORM.index("HipLeft"), UNIFORM.index("HipRight")
@@ -42,11 +46,16 @@ def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatA
     """
     a = np.asarray(joints_m, dtype=np.float64)[..., _LATERAL, :]
     b = np.asarray(reference_m, dtype=np.float64)[..., _LATERAL, :]
-    distance = np.linalg.norm(a - b, axis=-1)
+    return _mean_known_distance(a - b)
+
+
+def _mean_known_distance(offset: FloatArray) -> FloatArray:
+    """(...,) the mean length of the finite vectors among offset (..., L, 3); NaN where none is."""
+    distance = np.sqrt((offset * offset) @ _ONES3)  # a product with ones: the cheapest sum over 3-vectors
     known = np.isfinite(distance)
     count = known.sum(axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0, np.where(known, distance, 0.0).sum(axis=-1) / count, np.nan)
+    total = np.where(known, distance, 0.0).sum(axis=-1)
+    return np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0)
 
 
 def forward_direction(joints_m: npt.ArrayLike, part: str = "both") -> FloatArray:
@@ -65,10 +74,11 @@ def forward_direction(joints_m: npt.ArrayLike, part: str = "both") -> FloatArray
     else:
         raise ValueError(f"part must be 'upper', 'lower' or 'both', got {part!r}")
     # right = forward x up, so forward = up x right = (right_z, 0, -right_x) for up = +Y (right-handed frame)
-    forward = np.stack([right[..., 2], np.zeros(right.shape[:-1]), -right[..., 0]], axis=-1)
-    norm = np.linalg.norm(forward, axis=-1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return forward / norm
+    forward = np.zeros(right.shape)
+    forward[..., 0] = right[..., 2]
+    forward[..., 2] = -right[..., 0]
+    norm = np.hypot(right[..., 0], right[..., 2])[..., None]
+    return np.divide(forward, norm, out=np.full(forward.shape, np.nan), where=norm > 0)
 
 
 class FlipRepair:
@@ -93,8 +103,7 @@ class FlipRepair:
                 del self._mirrored[key]
 
     def previous(self, keys: Sequence[Hashable]) -> BoolArray:
-        get = self._mirrored.get
-        return np.fromiter((get(k, False) for k in keys), dtype=bool, count=len(keys))
+        return np.fromiter(map(self._mirrored.get, keys, repeat(False)), dtype=bool, count=len(keys))
 
     def decide(
         self,
@@ -119,9 +128,10 @@ class FlipRepair:
                 f"{fused.shape}"
             )
         before = self.previous(keys)
-        as_reported = lateral_fit_m(joints, fused)
-        swapped = lateral_fit_m(joints[:, UNIFORM.mirror], fused)
-        gain = as_reported - swapped  # > 0: the swapped labels fit better
+        # (N, 2): the fit as reported and with the left/right labels swapped
+        # (np.take: several times cheaper than fancy indexing over many bodies)
+        fit = _mean_known_distance(np.take(joints, _BOTH_LABELLINGS, axis=1) - np.take(fused, _LATERAL, axis=1)[:, None])
+        gain = fit[:, 0] - fit[:, 1]  # > 0: the swapped labels fit better
         by_fit = np.where(before, gain > -self.hysteresis_m, gain > self.hysteresis_m)
         have_fit = np.isfinite(gain)
 
@@ -134,8 +144,7 @@ class FlipRepair:
             use_facing = ~have_fit & np.isfinite(cos)
             decided = np.where(use_facing, by_facing, decided)
         self.flips += int(np.count_nonzero(decided != before))
-        for key, value in zip(keys, decided.tolist(), strict=True):
-            self._mirrored[key] = value
+        self._mirrored.update(zip(keys, decided.tolist(), strict=True))
         return decided
 
 

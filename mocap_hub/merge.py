@@ -138,12 +138,40 @@ def facing_weight(angle_deg: npt.ArrayLike, zero_at_deg: float = ZERO_AT_DEG) ->
     return np.maximum(np.cos(scaled) ** 2, FACING_FLOOR)
 
 
+def _tracked_sigma_mm(angle_deg: FloatArray) -> FloatArray:
+    """A tracked joint's per-axis sigma (mm) at facing angles |angle_deg| (NaN: a view of the back)."""
+    x = np.minimum(angle_deg, 90.0)  # NaN stays NaN, and is a view of the back below (NaN <= 90 is False)
+    return np.where(angle_deg <= 90.0, SIGMA_FACE_ON_MM + (2.0 * SIGMA_FACE_ON_MM / 8100.0) * (x * x), SIGMA_BACK_MM)
+
+
+def _view_variance_weight(
+    alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, states: npt.NDArray[np.int8], health: FloatArray
+) -> FloatArray:
+    """(P, S, 20) variance_weight(joint_angles_deg(alpha_deg, beta_deg), states) x health (S,), worked out per
+    view: the three governing angles of each view, a (status x angle) table of their weights, one gather by
+    each joint's status (0..2; above 2 counts as tracked) and governing angle."""
+    a = np.abs(np.asarray(alpha_deg, dtype=np.float64))
+    b = np.abs(np.asarray(beta_deg, dtype=np.float64))
+    angles = np.empty((*a.shape, 3))
+    angles[..., 0] = a
+    angles[..., 1] = b
+    angles[..., 2] = 0.5 * (np.fmax(a, b) + np.fmin(a, b))  # the mean, or whichever is known (fmax/fmin skip NaN)
+    sigma = _tracked_sigma_mm(angles)
+    best = SIGMA_FACE_ON_MM * SIGMA_FACE_ON_MM + BIAS_MM * BIAS_MM
+    inferred = np.maximum(sigma, SIGMA_INFERRED_MM)
+    table = np.zeros((*a.shape, 3, 3))  # [..., status, governing angle]
+    table[..., JointStatus.INFERRED, :] = best / (inferred * inferred + BIAS_MM * BIAS_MM)
+    table[..., JointStatus.TRACKED, :] = best / (sigma * sigma + BIAS_MM * BIAS_MM)
+    table *= health[:, None, None]
+    # Flat indices into the table (np.take: far cheaper than take_along_axis): view, status, governing angle.
+    view = (np.arange(0, 9 * a.size, 9).reshape(*a.shape, 1) + _GOVERNING_ANGLE)
+    return np.take(table, view + np.minimum(states, 2) * 3, mode="clip")
+
+
 def error_variance_mm2(angle_deg: npt.ArrayLike, status: npt.ArrayLike) -> FloatArray:
     """Per-axis error variance (mm^2) of a joint seen at facing angle angle_deg (NaN: a view of the back) with
     status (0 unknown: inf; 1 inferred; 2 tracked), by the error model above. Shapes broadcast."""
-    angle = np.abs(np.asarray(angle_deg, dtype=np.float64))
-    x = np.minimum(angle, 90.0)  # NaN stays NaN, and is a view of the back below (NaN <= 90 is False)
-    sigma = np.where(angle <= 90.0, SIGMA_FACE_ON_MM + (2.0 * SIGMA_FACE_ON_MM / 8100.0) * (x * x), SIGMA_BACK_MM)
+    sigma = _tracked_sigma_mm(np.abs(np.asarray(angle_deg, dtype=np.float64)))
     states = np.asarray(status)
     sigma = np.where(states == JointStatus.INFERRED, np.maximum(sigma, SIGMA_INFERRED_MM), sigma)
     return np.where(states == JointStatus.UNKNOWN, np.inf, sigma * sigma + BIAS_MM * BIAS_MM)
@@ -196,6 +224,7 @@ def _finish(joints0: FloatArray, states: npt.NDArray[np.int8], weight: FloatArra
 
 
 _TINY = 1e-300
+_ONES3 = np.ones(3)
 
 
 def merge_weighted(
@@ -236,10 +265,10 @@ def merge_weighted(
     if facing not in FACING_MODES:
         raise ValueError(f"merge_weighted: facing must be one of {FACING_MODES}, got {facing!r}")
     finite, joints0 = _known_joints(joints)
-    angles = joint_angles_deg(alpha_deg, beta_deg)
     if facing == "variance":
-        quality = variance_weight(angles, states) * health[:, None]
+        quality = _view_variance_weight(alpha_deg, beta_deg, states, health)
     else:
+        angles = joint_angles_deg(alpha_deg, beta_deg)
         quality = STATUS_WEIGHT[np.clip(states, 0, 2)] * facing_weight(angles, zero_at_deg) * health[:, None]
     prior = np.where(finite & ok[..., None], quality * agree[..., None], 0.0)
     weight = prior
@@ -249,7 +278,7 @@ def merge_weighted(
         # so the mean there (0, from dividing by _TINY) never matters; unknown joints have zero prior.
         summed, total = _weighted_sum(joints0, weight)
         off = joints0 - (summed / np.maximum(total, _TINY)[..., None])[:, None]
-        weight = prior / (1.0 + np.einsum("...k,...k->...", off, off) * inverse_scale2)
+        weight = prior / (1.0 + ((off * off) @ _ONES3) * inverse_scale2)  # @ ones: the cheapest sum of 3-vectors
     return _finish(joints0, states, weight, quality)
 
 

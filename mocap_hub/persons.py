@@ -20,6 +20,7 @@ of the tracked bone lengths every sensor measured, left and right averaged, the 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -187,11 +188,19 @@ class PersonTracker:
         assigned = np.full(n, -1, dtype=np.intp)
         if n == 0:
             return assigned
+        keys = list(zip([sensor_ids[s] for s in body_sensor.tolist()], body_ids.tolist(), strict=True))
+        get = self._pairing.get
+        previous = np.fromiter((get(key, -1) for key in keys), dtype=np.intp, count=n)  # last tick's person ids
         everything = np.arange(n)
-        self._match(t_ns, sensor_ids, body_sensor, body_ids, roots_world_m, size_m, calibrated, everything, assigned)
+        self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, everything, assigned)
 
         # Unmatched bodies of creating sensors start persons: greedy clusters within the gate.
-        fresh = np.flatnonzero((assigned < 0) & may_create[body_sensor] & np.all(np.isfinite(roots_world_m), axis=1))
+        unmatched = assigned < 0
+        fresh = (
+            np.flatnonzero(unmatched & may_create[body_sensor] & np.isfinite(roots_world_m).all(axis=1))
+            if unmatched.any()
+            else np.zeros(0, dtype=np.intp)
+        )
         new_roots: list[FloatArray] = []
         new_index: list[int] = []
         for b in fresh:
@@ -210,29 +219,41 @@ class PersonTracker:
         if new_roots:
             # The other sensors' bodies may belong to the persons just created.
             rest = np.flatnonzero(assigned < 0)
-            self._match(t_ns, sensor_ids, body_sensor, body_ids, roots_world_m, size_m, calibrated, rest, assigned)
+            self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, rest, assigned)
 
-        for k in np.flatnonzero(assigned >= 0).tolist():
-            person = self.persons[int(assigned[k])]
-            self._pairing[(sensor_ids[int(body_sensor[k])], int(body_ids[k]))] = person.person_id
-            size = float(size_m[k])
-            if np.isfinite(size) and size > 0:
-                person.size_m = size if not np.isfinite(person.size_m) else person.size_m + 0.1 * (size - person.size_m)
+        matched = np.flatnonzero(assigned >= 0)
+        person_ids = [p.person_id for p in self.persons]
+        self._pairing.update(
+            zip([keys[k] for k in matched.tolist()], [person_ids[i] for i in assigned[matched].tolist()], strict=True)
+        )
+        self._update_sizes(assigned, size_m)
         return assigned
+
+    def _update_sizes(self, assigned: IntArray, size_m: FloatArray) -> None:
+        """Each person's running mean size moves 0.1 of the way to each of their bodies' sizes, in body order (the
+        first measurement sets it). Python floats: cheaper than numpy scalars one body at a time."""
+        rows = np.flatnonzero((assigned >= 0) & np.isfinite(size_m) & (size_m > 0))
+        persons = self.persons
+        for k, size in zip(assigned[rows].tolist(), size_m[rows].tolist(), strict=True):
+            person = persons[k]
+            current = person.size_m
+            person.size_m = size if math.isnan(current) else current + 0.1 * (size - current)
 
     def _match(
         self,
         t_ns: int,
-        sensor_ids: Sequence[str],
+        n_sensors: int,
         body_sensor: IntArray,
-        body_ids: IntArray,
+        previous: IntArray,
         roots_world_m: FloatArray,
         size_m: FloatArray,
         calibrated: npt.NDArray[np.bool_],
         subset: IntArray,
         assigned: IntArray,
     ) -> None:
-        """Assign the bodies `subset` to persons not yet taken by another body of the same sensor (in place)."""
+        """Assign the bodies `subset` to persons not yet taken by another body of the same sensor (in place).
+
+        previous: (N,) the person id each body was paired with last tick, -1 for none."""
         if not self.persons or len(subset) == 0:
             return
         n_persons = len(self.persons)
@@ -240,28 +261,36 @@ class PersonTracker:
         predicted = np.array([p.predicted_root(t_ns) for p in self.persons])
         person_ids = np.array([p.person_id for p in self.persons], dtype=np.intp)
         sizes = np.array([p.size_m for p in self.persons])
-        get = self._pairing.get
-        previous = np.fromiter(
-            (get((sensor_ids[s], b), -1) for s, b in zip(sensor.tolist(), body_ids[subset].tolist(), strict=True)),
-            dtype=np.intp,
-            count=len(subset),
-        )
-        sticky = previous[:, None] == person_ids[None, :]
+        sticky = previous[subset][:, None] == person_ids[None, :]
         body_calibrated = calibrated[sensor]
-        distance = np.linalg.norm(roots_world_m[subset][:, None, :] - predicted[None, :, :], axis=-1)
-        # Before calibration there is no common frame: match by size instead (and keep last pairing).
-        size_cost = np.abs(size_m[subset][:, None] - sizes[None, :]) * 0.1
-        size_cost = np.where(np.isfinite(size_cost), size_cost, 0.0)
-        cost = np.where(body_calibrated[:, None], distance, size_cost)
-        gate = np.where(body_calibrated[:, None], distance <= self.gate_m, True)
-        taken = np.zeros((len(sensor_ids), n_persons), dtype=bool)
+        all_calibrated = bool(body_calibrated.all())
+        if body_calibrated.any():
+            offset = roots_world_m[subset][:, None, :] - predicted[None, :, :]
+            distance = np.sqrt(np.einsum("bpk,bpk->bp", offset, offset))
+            within = distance <= self.gate_m  # False for NaN
+        if not all_calibrated:
+            # Before calibration there is no common frame: match by size instead (and keep last pairing).
+            size_cost = np.abs(size_m[subset][:, None] - sizes[None, :]) * 0.1
+            size_cost = np.where(np.isfinite(size_cost), size_cost, 0.0)
+            if body_calibrated.any():
+                cost = np.where(body_calibrated[:, None], distance, size_cost)
+                gate = np.where(body_calibrated[:, None], within, True)
+            else:
+                cost, gate = size_cost, np.ones(size_cost.shape, dtype=bool)
+        else:
+            cost, gate = distance, within
         done = np.flatnonzero(assigned >= 0)
-        taken[body_sensor[done], assigned[done]] = True
-        gate &= ~taken[sensor]
-        cost = np.where(np.isfinite(cost), cost, 1e6) - self.sticky_bonus_m * sticky
-        cost = np.where(gate, cost, 1e6)
+        if len(done):
+            taken = np.zeros((n_sensors, n_persons), dtype=bool)
+            taken[body_sensor[done], assigned[done]] = True
+            gate = gate & ~taken[sensor]
+        # Gated-out pairs (and so every unknown distance) cost 1e6; the others are finite.
+        cost = np.where(gate, cost - self.sticky_bonus_m * sticky, 1e6)
         if n_persons == 1:
             # One person: each sensor gives it its best body within the gate (vectorised, no assignment).
+            if np.bincount(sensor).max() == 1:  # one body per sensor: each is its sensor's best
+                assigned[subset[gate[:, 0]]] = 0
+                return
             order = np.lexsort((cost[:, 0], sensor))
             first = np.ones(len(subset), dtype=bool)
             first[1:] = sensor[order][1:] != sensor[order][:-1]
@@ -269,9 +298,29 @@ class PersonTracker:
             best = best[gate[best, 0]]
             assigned[subset[best]] = 0
             return
-        order = np.argsort(sensor, kind="stable")
-        bounds = np.flatnonzero(np.diff(sensor[order])) + 1
-        for group in np.split(order, bounds):
+        # Per sensor, the Hungarian assignment of its bodies to the persons. Where every body's cheapest person
+        # is strictly cheapest in its row and no other body of the sensor has the same cheapest person, taking
+        # each row's minimum is the unique optimum, which is what the assignment would return: the common case
+        # (each body near its own person) needs no solve.
+        best = np.argmin(cost, axis=1)
+        two = np.partition(cost, 1, axis=1)
+        pair = sensor * n_persons + best
+        order = np.argsort(pair, kind="stable")
+        clash = np.zeros(len(subset), dtype=bool)
+        same = pair[order][1:] == pair[order][:-1]
+        clash[order[1:][same]] = True
+        clash[order[:-1][same]] = True
+        unsure = np.zeros(n_sensors, dtype=bool)
+        unsure[sensor[clash | (two[:, 0] >= two[:, 1])]] = True
+        easy = np.flatnonzero(~unsure[sensor])
+        easy = easy[gate[easy, best[easy]]]
+        assigned[subset[easy]] = best[easy]
+        hard = np.flatnonzero(unsure[sensor])
+        if len(hard) == 0:
+            return
+        hard = hard[np.argsort(sensor[hard], kind="stable")]
+        bounds = np.flatnonzero(np.diff(sensor[hard])) + 1
+        for group in np.split(hard, bounds):
             rows, cols = linear_sum_assignment(cost[group])
             keep = gate[group[rows], cols]
             assigned[subset[group[rows[keep]]]] = cols[keep]

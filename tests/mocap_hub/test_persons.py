@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mocap_hub.persons import PersonTracker, estimate_person_bones
 from shared.kinematics import default_bone_lengths
@@ -101,3 +102,41 @@ def test_bone_estimate_pools_left_and_right_and_falls_back_to_defaults(rng: np.r
     assert got[head] == default_bone_lengths()[head]
     others = np.setdiff1d(np.arange(19), head)
     np.testing.assert_allclose(got[others], truth[others], atol=0.006)
+
+
+def _two_persons(tracker: PersonTracker) -> None:
+    """Persons 0 and 1 at x = 0 and x = 1 (2.5 m in front of the sensors), from the reference's bodies."""
+    roots = np.array([[0.0, 1.0, 2.5], [1.0, 1.0, 2.5]])
+    index = tracker.associate(0, IDS, np.array([0, 0]), np.array([0, 1]), roots, np.full(2, 3.0),
+                              np.ones(3, bool), np.array([True, False, False]))  # fmt: skip
+    assert [tracker.persons[i].person_id for i in index] == [0, 1]
+    for i in index.tolist():
+        tracker.observe(0, i, roots[i], np.full((20, 3), np.nan), np.full((1, 19), np.nan))
+
+
+def test_bodies_nearest_the_same_person_are_split_by_the_assignment() -> None:
+    """Sensor 1's bodies at x = 0.35 and 0.45 are both nearest person 0: the Hungarian assignment (least total
+    distance) gives the first to person 0 and the second to person 1, whatever the order of the bodies;
+    sensor 2's bodies, each nearest its own person, pair directly."""
+    for order in ([0, 1], [1, 0]):
+        tracker = PersonTracker(sticky_bonus_m=0.0)
+        _two_persons(tracker)
+        roots = np.array([[0.35, 1.0, 2.5], [0.45, 1.0, 2.5], [0.95, 1.0, 2.5], [0.05, 1.0, 2.5]])
+        roots[:2] = roots[order]
+        index = tracker.associate(TICK_NS, IDS, np.array([1, 1, 2, 2]), np.array([3, 4, 5, 6]), roots,
+                                  np.full(4, 3.0), np.ones(3, bool), np.array([True, False, False]))  # fmt: skip
+        got = [tracker.persons[i].person_id for i in index]
+        assert got[2:] == [1, 0]
+        assert [got[order.index(0)], got[order.index(1)]] == [0, 1]
+
+
+def test_a_body_outside_the_gate_pairs_with_nobody_and_sizes_average_in_body_order() -> None:
+    tracker = PersonTracker()
+    _two_persons(tracker)
+    roots = np.array([[0.02, 1.0, 2.5], [3.0, 1.0, 2.5], [0.01, 1.0, 2.5]])
+    index = tracker.associate(TICK_NS, IDS, np.array([1, 1, 2]), np.array([3, 4, 5]), roots,
+                              np.array([4.0, 9.0, 5.0]), np.ones(3, bool), np.array([True, False, False]))  # fmt: skip
+    assert index[1] == -1 and index[0] == index[2] == tracker.person_index(0)
+    # Person 0's size (3.0) moves 0.1 of the way to 4.0, then 0.1 of the way to 5.0; person 1 keeps 3.0.
+    assert tracker.persons[index[0]].size_m == pytest.approx(3.1 + 0.1 * (5.0 - 3.1), abs=1e-12)
+    assert tracker.persons[tracker.person_index(1)].size_m == 3.0
