@@ -138,6 +138,12 @@ class CalibratorConfig:
     residual_floor_mm: float = 2.0
     #: a frame whose mean residual exceeds this multiple of the median frame's is dropped (mirrored, mismatched)
     frame_reject_factor: float = 2.5
+    #: a stored frame is taken as mirrored (one of the two views left/right swapped) when a rigid fit of it with
+    #: the source's left and right swapped leaves an RMS residual below this fraction of the fit as labelled, and
+    #: the latter is above mirror_min_mm (a correct frame of the typical trackers fits to 30-60 mm; a mirrored
+    #: one, read as labelled, to about the body's depth and more)
+    mirror_fit_ratio: float = 0.6
+    mirror_min_mm: float = 40.0
     #: how well a sensor's reported tilt gives its up axis (the level prior's strength), degrees
     tilt_sigma_deg: float = 0.5
     #: a reported tilt changing by more than this means the sensor moved
@@ -358,6 +364,9 @@ class RuntimeCalibrator:
         # joints co-observed; a window solve sums these, whatever the number of joints and people under them
         self._ring_m: FloatArray = np.zeros((self._frames, 0, MOMENT_SIZE))
         self._ring_joints: npt.NDArray[np.int64] = np.zeros((self._frames, 0), dtype=np.int64)
+        # ... and the moments with the source's left and right swapped: a frame that fits better that way is a
+        # mirrored view (section 5) of one of the two sensors, and is used swapped back
+        self._ring_flip: FloatArray = np.zeros((self._frames, 0, MOMENT_SIZE))
         #: bumped whenever a pose, state or edge changes: report() is cached against it
         self._version = 0
         self._report_cache: tuple[int, list[SensorCalibration]] | None = None
@@ -396,6 +405,7 @@ class RuntimeCalibrator:
         n_edges = capacity * (capacity - 1) // 2
         ring_m = np.zeros((self._frames, n_edges, MOMENT_SIZE))
         ring_joints = np.zeros((self._frames, n_edges), dtype=np.int64)
+        ring_flip = np.zeros((self._frames, n_edges, MOMENT_SIZE))
         if old:
             sensors.copy_rows(self._s, np.arange(old), np.arange(old))
             # an edge's row depends on the capacity: map pair by pair
@@ -404,8 +414,9 @@ class RuntimeCalibrator:
             edges.copy_rows(self._e, to_rows, from_rows)
             ring_x[:old], ring_w[:old] = self._ring_x, self._ring_w
             ring_m[:, to_rows], ring_joints[:, to_rows] = self._ring_m[:, from_rows], self._ring_joints[:, from_rows]
+            ring_flip[:, to_rows] = self._ring_flip[:, from_rows]
         self._s, self._e, self._ring_x, self._ring_w = sensors, edges, ring_x, ring_w
-        self._ring_m, self._ring_joints = ring_m, ring_joints
+        self._ring_m, self._ring_joints, self._ring_flip = ring_m, ring_joints, ring_flip
         self._capacity = capacity
         self._rows_cache.clear()
 
@@ -500,6 +511,7 @@ class RuntimeCalibrator:
         rows = self._edges_of(k)
         self._ring_m[:, rows] = 0.0
         self._ring_joints[:, rows] = 0
+        self._ring_flip[:, rows] = 0.0
         if not keep_pose:
             self._s.pose[k] = np.nan
             self._s.state[k] = _STATES.index(CalibrationState.UNCALIBRATED)
@@ -646,6 +658,7 @@ class RuntimeCalibrator:
         self._new_slot = slot
         self._ring_m[slot] = 0.0
         self._ring_joints[slot] = 0
+        self._ring_flip[slot] = 0.0
         self._frame = None
         if len(rows) < 2:
             return
@@ -673,6 +686,10 @@ class RuntimeCalibrator:
         co_observed = present.astype(np.float64) @ present.T.astype(np.float64)  # (S, S) joints seen by both
         self._ring_m[slot, edge] = moments[target, source]
         self._ring_joints[slot, edge] = joint_bits
+        persons_n = points.shape[1] // N_UNIFORM_JOINTS
+        mirror = (np.arange(persons_n)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
+        flipped = pair_moments(points, target_w, points[:, mirror], source_w[:, mirror])
+        self._ring_flip[slot, edge] = flipped[target, source]
         seen = co_observed[target, source] >= cfg.min_joints
         self._e.new_data[edge[seen]] += 1
         self._s.last_seen_ns[rows[target[seen]]] = t
@@ -824,8 +841,9 @@ class RuntimeCalibrator:
         )  # (B, F)
         if self.method == "robust":
             moments = np.swapaxes(self._ring_m[:, edge], 0, 1) * in_window[..., None]  # (B, F, K)
+            flipped = np.swapaxes(self._ring_flip[:, edge], 0, 1) * in_window[..., None]
             joint_bits = np.where(in_window, self._ring_joints[:, edge].T, 0)
-            solve = self._solve_robust(moments, joint_bits, a, b, edge)
+            solve = self._solve_robust(self._unmirror(moments, flipped), joint_bits, a, b, edge)
         else:
             xa, xb = self._ring_x[a], self._ring_x[b]  # (B, F, P, 20, 3)
             pw = _pair_weight(self._ring_w[a], self._ring_w[b], cfg.min_weight) * in_window[:, :, None, None]
@@ -834,6 +852,30 @@ class RuntimeCalibrator:
             solve = self._solve_paper(xa, xb, pw)
         self._accept(t, edge, solve, new_frames)
         return True
+
+    def _unmirror(self, moments: FloatArray, flipped: FloatArray) -> FloatArray:
+        """(B, F, K) each frame's moments as they are or with left and right swapped, whichever a rigid fit of that
+        frame alone explains far better (mirror_fit_ratio): a mirrored view (the actor's back to a sensor) claims
+        the front, and before a sensor is placed nothing else can tell; swapped back, its joints are good data.
+        (Swapping the source's labels repairs either sensor's mirroring: the correspondences are physical again.)"""
+        cfg = self.config
+        frame_w = moments[..., 0]
+        rows = np.flatnonzero((frame_w > 0).ravel() & (flipped[..., 0] > 0).ravel())
+        if len(rows) == 0:
+            return moments
+        flat = moments.reshape(-1, MOMENT_SIZE)[rows]
+        flat_flipped = flipped.reshape(-1, MOMENT_SIZE)[rows]
+        r_plain, t_plain = kabsch_from_moments(flat)
+        r_flip, t_flip = kabsch_from_moments(flat_flipped)
+        ms_plain = residual_ss_from_moments(flat, r_plain, t_plain) / flat[:, 0]
+        ms_flip = residual_ss_from_moments(flat_flipped, r_flip, t_flip) / flat_flipped[:, 0]
+        floor_m = cfg.residual_floor_mm / 1000.0
+        swap = (ms_flip < cfg.mirror_fit_ratio**2 * ms_plain) & (ms_plain > (cfg.mirror_min_mm / 1000.0) ** 2 + floor_m**2)
+        if not swap.any():
+            return moments
+        out = moments.reshape(-1, MOMENT_SIZE).copy()
+        out[rows[swap]] = flat_flipped[swap]
+        return out.reshape(moments.shape)
 
     def _solve_robust(
         self, moments: FloatArray, joint_bits: npt.NDArray[np.int64], a: npt.NDArray[np.intp],
