@@ -16,6 +16,7 @@ shared.packets.rebuild_bodies does per frame) and interpolation run once for eve
 from __future__ import annotations
 
 import itertools
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -38,12 +39,6 @@ from shared.topology import (
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
-
-#: A frame's stamp may be at most this far from the regular beat before the de-jitter loop restarts on it.
-_PLL_RESTART_FRACTION = 0.3
-#: Loop gains: phase correction per frame and period correction per frame (relative to the phase error).
-_PLL_PHASE_GAIN = 0.05
-_PLL_PERIOD_GAIN = 0.002
 
 
 # Forward kinematics works on the bones sorted by tree level, so that each of the five levels is a slice (a view,
@@ -168,37 +163,109 @@ def rebuild(
 
 
 class CaptureDejitter:
-    """Removes timestamp jitter from a regular frame stream (node clock, ns): an alpha-beta phase-locked loop."""
+    """Removes timestamp jitter from a regular frame stream (node clock, ns).
 
-    def __init__(self, rate_hz: float = 30.0) -> None:
+    A tracker captures on a regular beat; its host stamps the frames with a few ms of jitter. Each stamp is
+    replaced by its beat's time on a least-squares line through the stamps of the last window_s against their beat
+    numbers (a dropped frame counts its beat), evaluated at the newest beat. The line's slope, the period, is held
+    towards the nominal period by a prior of PERIOD_PRIOR_PPM (how far a sensor's true rate may be from its
+    nominal one on the host's clock: crystals, and rates such as 29.97 Hz announced as 30): N stamps of jitter s
+    fix the period only to s * sqrt(12 / N^3), so for the first second the nominal period is the better guess. Unlike a fixed-gain loop, whose error stays at the level its gain lets through, the error
+    keeps falling as the window fills (about 2 s / sqrt(N) at the newest beat).
+
+    A stamp more than _RESTART_FRACTION of a period off the beat (a clock step) restarts the fit on it, as does a
+    run of stamps all off to one side (the beat's phase moved by less than that: the innovations' running mean is
+    then far beyond what the jitter explains). Sums are exact integers, so hours of stamps lose no precision.
+    """
+
+    PERIOD_PRIOR_PPM = 1000.0
+    #: A stamp this far (fraction of a period) from the predicted beat restarts the fit.
+    _RESTART_FRACTION = 0.3
+    #: Beats before the period is fitted at all (before, the nominal period alone).
+    _MIN_FIT_BEATS = 10
+    #: Gain of the innovations' running mean, and how many of its standard deviations mean a moved phase.
+    _DRIFT_GAIN = 0.1
+    _DRIFT_SIGMAS = 5.0
+
+    def __init__(self, rate_hz: float = 30.0, window_s: float = 20.0) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if not window_s > 0:
+            raise ValueError(f"window_s must be > 0, got {window_s}")
         self.nominal_period_ns = 1e9 / rate_hz
+        self.window_beats = max(self._MIN_FIT_BEATS, round(window_s * rate_hz))
+        self.restarts = 0
         self.reset()
 
     def reset(self) -> None:
         self.period_ns = self.nominal_period_ns
-        self._phase_ns: float | None = None
-        self.restarts = 0
+        self._anchor_ns: int | None = None  # the first stamp since the (re)start: times are relative to it
+        self._beats: deque[tuple[int, int]] = deque()  # (beat number, stamp - anchor)
+        self._sum_n = self._sum_nn = self._sum_t = self._sum_nt = self._sum_tt = 0
+        self._last_beat = 0
+        self._last_fit_ns = 0.0  # the line at the last beat, relative to the anchor
+        self._innovation_mean_ns = 0.0
+        self._jitter_var_ns2: float | None = None
+
+    def _add(self, beat: int, t_rel: int) -> None:
+        self._beats.append((beat, t_rel))
+        self._sum_n += beat
+        self._sum_nn += beat * beat
+        self._sum_t += t_rel
+        self._sum_nt += beat * t_rel
+        self._sum_tt += t_rel * t_rel
+        while beat - self._beats[0][0] >= self.window_beats:
+            old_beat, old_t = self._beats.popleft()
+            self._sum_n -= old_beat
+            self._sum_nn -= old_beat * old_beat
+            self._sum_t -= old_t
+            self._sum_nt -= old_beat * old_t
+            self._sum_tt -= old_t * old_t
+
+    def _fit(self, beat: int) -> float:
+        """The line at `beat` (relative to the anchor), after refitting the period."""
+        n = len(self._beats)
+        # Centred sums times n, exact: n Sxx, n Sxy, n Syy.
+        dxx = n * self._sum_nn - self._sum_n * self._sum_n
+        dxy = n * self._sum_nt - self._sum_n * self._sum_t
+        if n >= self._MIN_FIT_BEATS and dxx > 0:
+            dyy = n * self._sum_tt - self._sum_t * self._sum_t
+            residual = (dyy * dxx - dxy * dxy) / (n * dxx)  # the plain fit's sum of squared residuals
+            self._jitter_var_ns2 = max(residual, 0.0) / (n - 2)
+            prior = self._jitter_var_ns2 / (self.PERIOD_PRIOR_PPM * 1e-6 * self.nominal_period_ns) ** 2
+            self.period_ns = (dxy / n + prior * self.nominal_period_ns) / (dxx / n + prior)
+        else:
+            self.period_ns = self.nominal_period_ns
+        return self._sum_t / n + self.period_ns * ((n * beat - self._sum_n) / n)
+
+    def _restart(self, t_capture_ns: int) -> int:
+        self.reset()
+        self._anchor_ns = t_capture_ns
+        self._add(0, 0)
+        return t_capture_ns
 
     def __call__(self, t_capture_ns: int) -> int:
-        t = float(t_capture_ns)
-        if self._phase_ns is None:
-            self._phase_ns = t
-            return int(t_capture_ns)
-        steps = round((t - self._phase_ns) / self.period_ns)
+        t = int(t_capture_ns)
+        if self._anchor_ns is None:
+            return self._restart(t)
+        t_rel = t - self._anchor_ns
+        steps = round((t_rel - self._last_fit_ns) / self.period_ns)
         if steps <= 0:  # out of order or repeated: leave it as stamped
-            return int(t_capture_ns)
-        predicted = self._phase_ns + steps * self.period_ns
-        error = t - predicted
-        if abs(error) > _PLL_RESTART_FRACTION * self.period_ns:
+            return t
+        beat = self._last_beat + steps
+        innovation = t_rel - (self._last_fit_ns + steps * self.period_ns)
+        self._innovation_mean_ns += self._DRIFT_GAIN * (innovation - self._innovation_mean_ns)
+        moved = False
+        if self._jitter_var_ns2 is not None:
+            spread = np.sqrt(self._jitter_var_ns2 * self._DRIFT_GAIN / (2.0 - self._DRIFT_GAIN))
+            moved = abs(self._innovation_mean_ns) > self._DRIFT_SIGMAS * spread + 1.0
+        if abs(innovation) > self._RESTART_FRACTION * self.period_ns or moved:
             self.restarts += 1
-            self._phase_ns = t
-            self.period_ns = self.nominal_period_ns
-            return int(t_capture_ns)
-        self._phase_ns = predicted + _PLL_PHASE_GAIN * error
-        self.period_ns += _PLL_PERIOD_GAIN * error / steps
-        return round(self._phase_ns)
+            return self._restart(t)
+        self._add(beat, t_rel)
+        self._last_beat = beat
+        self._last_fit_ns = self._fit(beat)
+        return self._anchor_ns + round(self._last_fit_ns)
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,13 +28,19 @@ def _lengths(sensor_index: np.ndarray, body_id: np.ndarray) -> np.ndarray:
     return np.tile(BONES, (len(sensor_index), 1))
 
 
-def test_rebuild_matches_the_packet_rebuild(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("p_untracked", [0.0, 0.4])
+def test_rebuild_matches_the_packet_rebuild(rng: np.random.Generator, p_untracked: float) -> None:
+    """Both of rebuild's ways (every bone rebuilt: one path product; some not: level by level from raw joints)."""
     joints = np.stack([standing_skeleton(yaw_deg=y) + rng.normal(0, 0.03, (20, 3)) for y in range(0, 360, 30)])
-    status = rng.choice([0, 1, 2, 2, 2], size=joints.shape[:2]).astype(np.int8)
+    status = np.where(rng.random(joints.shape[:2]) < p_untracked, rng.choice([0, 1], size=joints.shape[:2]), 2)
+    status = status.astype(np.int8)
     status[:, ROOT] = 2
     joints[status == 0] = np.nan
     packets = pack_bodies(range(len(joints)), joints, status)
     lengths = rng.uniform(0.05, 0.45, size=(len(joints), 19))
+    if p_untracked:
+        lengths[rng.random(lengths.shape) < 0.1] = np.nan  # a bone of unknown length keeps its raw joint
+    assert np.stack([p.valid for p in packets]).all() == (p_untracked == 0)
     want, want_status = rebuild_bodies(packets, lengths)
     raw = np.stack([p.raw_joints_m for p in packets])
     raw[:, ROOT] = np.stack([p.root_m for p in packets])
@@ -50,13 +56,65 @@ def test_dejitter_removes_timestamp_jitter(rng: np.random.Generator) -> None:
     stamped = true_ns + rng.normal(0.0, 2e6, len(true_ns))
     out = np.array([dejitter(int(t)) for t in stamped], dtype=np.float64)
     assert (stamped[300:] - true_ns[300:]).std() > 1.8e6
-    assert np.abs(out[300:] - true_ns[300:]).max() < 1.2e6
-    assert (out[300:] - true_ns[300:]).std() < 0.5e6
-    # A stamp far off the beat (a clock step) restarts the loop on it rather than dragging the beat along.
+    assert np.abs(out[300:] - true_ns[300:]).max() < 0.6e6
+    assert (out[300:] - true_ns[300:]).std() < 0.25e6
+    assert dejitter.period_ns == pytest.approx(PERIOD_NS * (1 + 40e-6), abs=1000)
+    # A stamp far off the beat (a clock step) restarts the fit on it rather than dragging the beat along.
     assert dejitter(int(true_ns[-1] + 10 * PERIOD_NS + 12e6)) == int(true_ns[-1] + 10 * PERIOD_NS + 12e6)
     assert dejitter.restarts == 1
     with pytest.raises(ValueError, match="rate_hz"):
         CaptureDejitter(0.0)
+    with pytest.raises(ValueError, match="window_s"):
+        CaptureDejitter(30.0, window_s=0.0)
+
+
+def _stamps(rng: np.random.Generator, seconds: float, rate_hz: float, jitter_ms: float) -> tuple[np.ndarray, np.ndarray]:
+    """(true capture times, stamps) of a sensor at rate_hz on the host clock: 1 % of frames dropped and one burst
+    of 10, stamps with Gaussian jitter."""
+    n = round(seconds * 30)
+    true_ns = 7_000_000_000 + 0.37 * PERIOD_NS + np.arange(n) * 1e9 / rate_hz
+    keep = rng.random(n) > 0.01
+    keep[n // 3 : n // 3 + 10] = False
+    return true_ns[keep], np.round(true_ns[keep] + rng.normal(0.0, jitter_ms * 1e6, n)[keep]).astype(np.int64)
+
+
+@pytest.mark.parametrize("rate_hz", [30.0, 30.0 / 1.001, 30.0 * (1 + 300e-6)])
+def test_dejitter_error_keeps_falling_as_the_window_fills(rng: np.random.Generator, rate_hz: float) -> None:
+    """Nominal 30 Hz while the sensor runs at 30, 29.97 or 300 ppm fast: from 5 s on every de-jittered stamp is
+    well within 1 ms of its true time (a fixed-gain loop stays near 1 ms at this 2 ms jitter), later better still;
+    the burst of dropped frames costs nothing, no restart."""
+    dejitter = CaptureDejitter(30.0)
+    true_ns, stamps = _stamps(rng, 60.0, rate_hz, 2.0)
+    error_ms = (np.array([dejitter(int(t)) for t in stamps]) - true_ns) / 1e6
+    t_s = (true_ns - true_ns[0]) / 1e9
+    assert dejitter.restarts == 0
+    assert np.abs(error_ms[(t_s >= 5) & (t_s < 12)]).max() < 0.8
+    assert np.percentile(np.abs(error_ms[t_s >= 20]), 99) < 0.5
+    assert dejitter.period_ns == pytest.approx(1e9 / rate_hz, rel=20e-6)
+
+
+def test_dejitter_without_jitter_gives_the_beat_back(rng: np.random.Generator) -> None:
+    dejitter = CaptureDejitter(30.0)
+    _, stamps = _stamps(rng, 20.0, 30.0, 0.0)
+    out = np.array([dejitter(int(t)) for t in stamps])
+    assert np.abs(out - stamps).max() <= 1  # ns: the stamps are rounded to whole ns
+    assert dejitter(int(stamps[-1])) == int(stamps[-1])  # repeated: left as stamped
+    assert dejitter.restarts == 0
+
+
+def test_dejitter_follows_a_beat_moved_by_less_than_the_restart_bound(rng: np.random.Generator) -> None:
+    """The beat's phase moves by 6 ms (too little for the one-stamp restart): the innovations stay on one side,
+    the fit restarts within a second and is back within 1 ms soon after."""
+    dejitter = CaptureDejitter(30.0)
+    true_ns, stamps = _stamps(rng, 40.0, 30.0, 1.0)
+    moved = true_ns - true_ns[0] > 20e9
+    true_ns = true_ns + np.where(moved, 6e6, 0.0)
+    stamps = stamps + np.where(moved, 6_000_000, 0)
+    error_ms = (np.array([dejitter(int(t)) for t in stamps]) - true_ns) / 1e6
+    t_s = (true_ns - true_ns[0]) / 1e9
+    assert dejitter.restarts == 1
+    assert np.abs(error_ms[(t_s > 15) & (t_s < 20)]).max() < 0.5
+    assert np.abs(error_ms[t_s > 23]).max() < 1.0
 
 
 def test_a_body_is_interpolated_between_the_bracketing_frames() -> None:
