@@ -56,6 +56,7 @@ from scipy.spatial.transform import Rotation
 
 from mocap_hub.posegraph import (
     MOMENT_SIZE,
+    best_fit_ss_from_moments,
     kabsch_from_moments,
     matrix_from_rotvec,
     pair_moments,
@@ -686,6 +687,8 @@ class RuntimeCalibrator:
         co_observed = present.astype(np.float64) @ present.T.astype(np.float64)  # (S, S) joints seen by both
         self._ring_m[slot, edge] = moments[target, source]
         self._ring_joints[slot, edge] = joint_bits
+        # the left/right-swapped moments, for the pairs whose solves look for mirrored frames (not yet locked) and
+        # for the jump check of the locked ones (a flipped skeleton is not a moved sensor)
         persons_n = points.shape[1] // N_UNIFORM_JOINTS
         mirror = (np.arange(persons_n)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
         flipped = pair_moments(points, target_w, points[:, mirror], source_w[:, mirror])
@@ -695,7 +698,7 @@ class RuntimeCalibrator:
         self._s.last_seen_ns[rows[target[seen]]] = t
         self._s.last_seen_ns[rows[source[seen]]] = t
         # kept for the jump check of this frame
-        self._frame = (target, source, edge, seen, points, target_w, source_w, moments)
+        self._frame = (target, source, edge, seen, moments)
 
     def _joint_agreement(self, rows: npt.NDArray[np.intp], points: FloatArray, weight: FloatArray) -> FloatArray:
         """(S, N) Tukey biweights of each sensor's joints by their distance, in the world, from the other placed
@@ -743,7 +746,7 @@ class RuntimeCalibrator:
         cfg = self.config
         if self._frame is None:
             return
-        target, source, edge, seen, points, target_w, source_w, moments = self._frame
+        target, source, edge, seen, moments = self._frame
         check = self._e.locked[edge] & seen
         if not check.any():
             return
@@ -752,10 +755,7 @@ class RuntimeCalibrator:
         frame = moments[target, source]
         rms_mm = 1000.0 * np.sqrt(residual_ss_from_moments(frame, rotation, translation) / frame[:, 0])
         # a flipped skeleton is not a moved sensor: the source's left/right-swapped joints may fit instead
-        persons = points.shape[1] // N_UNIFORM_JOINTS
-        mirror = (np.arange(persons)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
-        flipped = pair_moments(points, target_w, points[:, mirror], source_w[:, mirror], second_moment=False)
-        flipped = flipped[target, source]
+        flipped = self._ring_flip[self._new_slot, edge]
         flipped_mm = 1000.0 * np.sqrt(
             residual_ss_from_moments(flipped, rotation, translation) / np.maximum(flipped[:, 0], 1e-12)
         )
@@ -841,9 +841,13 @@ class RuntimeCalibrator:
         )  # (B, F)
         if self.method == "robust":
             moments = np.swapaxes(self._ring_m[:, edge], 0, 1) * in_window[..., None]  # (B, F, K)
-            flipped = np.swapaxes(self._ring_flip[:, edge], 0, 1) * in_window[..., None]
+            flipped = np.swapaxes(self._ring_flip[:, edge], 0, 1) * in_window[..., None]  # (B, F, K)
             joint_bits = np.where(in_window, self._ring_joints[:, edge].T, 0)
-            solve = self._solve_robust(self._unmirror(moments, flipped), joint_bits, a, b, edge)
+            # a locked pair's sensors are placed, and the engine repairs their mirrored views itself
+            converging = ~self._e.locked[edge]
+            if converging.any():
+                moments[converging] = self._unmirror(moments[converging], flipped[converging])
+            solve = self._solve_robust(moments, joint_bits, a, b, edge)
         else:
             xa, xb = self._ring_x[a], self._ring_x[b]  # (B, F, P, 20, 3)
             pw = _pair_weight(self._ring_w[a], self._ring_w[b], cfg.min_weight) * in_window[:, :, None, None]
@@ -865,10 +869,8 @@ class RuntimeCalibrator:
             return moments
         flat = moments.reshape(-1, MOMENT_SIZE)[rows]
         flat_flipped = flipped.reshape(-1, MOMENT_SIZE)[rows]
-        r_plain, t_plain = kabsch_from_moments(flat)
-        r_flip, t_flip = kabsch_from_moments(flat_flipped)
-        ms_plain = residual_ss_from_moments(flat, r_plain, t_plain) / flat[:, 0]
-        ms_flip = residual_ss_from_moments(flat_flipped, r_flip, t_flip) / flat_flipped[:, 0]
+        ms_plain = best_fit_ss_from_moments(flat) / flat[:, 0]
+        ms_flip = best_fit_ss_from_moments(flat_flipped) / flat_flipped[:, 0]
         floor_m = cfg.residual_floor_mm / 1000.0
         swap = (ms_flip < cfg.mirror_fit_ratio**2 * ms_plain) & (ms_plain > (cfg.mirror_min_mm / 1000.0) ** 2 + floor_m**2)
         if not swap.any():
@@ -1120,31 +1122,30 @@ class RuntimeCalibrator:
         )
         stale_ns = int(cfg.lost_after_s * _NS_PER_S)
         self._s.reached[:n] = reached
-        for k in range(n):
-            if not live[k]:
-                continue
-            if self._s.fixed[k]:
-                self._s.state[k] = _STATES.index(CalibrationState.LOCKED)
-                self._s.parent_edge[k] = -1
-                continue
-            if not reached[k]:
-                if np.isfinite(self._s.pose[k, 0, 0]) and not self._s.loaded[k]:
-                    self._s.state[k] = _STATES.index(CalibrationState.LOST)
-                continue
-            self._s.pose[k] = poses[k]
-            self._s.loaded[k] = False
-            self._s.parent_edge[k] = edge[parent_edge[k]]
-            # LOCKED when every edge on the tree path to the fixed set is locked
-            path_locked, node, hops = True, k, 0
-            while node >= 0 and not self._s.fixed[node] and hops <= n:
-                e = int(parent_edge[node])
-                path_locked &= bool(self._e.locked[edge[e]])
-                node = int(i[e]) if int(j[e]) == node else int(j[e])
-                hops += 1
-            state = CalibrationState.LOCKED if path_locked else CalibrationState.CONVERGING
-            if t - int(self._s.last_seen_ns[k]) > stale_ns:
-                state = CalibrationState.LOST
-            self._s.state[k] = _STATES.index(state)
+        fixed_now = self._s.fixed[:n] & live
+        placed = live & ~fixed_now & reached
+        lost_unreached = live & ~fixed_now & ~reached & np.isfinite(self._s.pose[:n, 0, 0]) & ~self._s.loaded[:n]
+        # LOCKED when every edge on the tree path to the fixed set is locked: walk up all paths at once
+        locked_edge = self._e.locked[edge]
+        path_locked = np.ones(n, dtype=bool)
+        node = np.where(placed, np.arange(n), -1)
+        for _ in range(n):
+            walking = (node >= 0) & ~self._s.fixed[np.maximum(node, 0)] & (parent_edge[np.maximum(node, 0)] >= 0)
+            if not walking.any():
+                break
+            e = parent_edge[np.maximum(node, 0)]
+            path_locked &= np.where(walking, locked_edge[np.maximum(e, 0)], True)
+            other = np.where(j[np.maximum(e, 0)] == node, i[np.maximum(e, 0)], j[np.maximum(e, 0)])
+            node = np.where(walking, other, -1)
+        state = np.where(path_locked, _STATES.index(CalibrationState.LOCKED), _STATES.index(CalibrationState.CONVERGING))
+        state = np.where(t - self._s.last_seen_ns[:n] > stale_ns, _STATES.index(CalibrationState.LOST), state)
+        self._s.state[:n][fixed_now] = _STATES.index(CalibrationState.LOCKED)
+        self._s.parent_edge[:n][fixed_now] = -1
+        self._s.state[:n][lost_unreached] = _STATES.index(CalibrationState.LOST)
+        self._s.pose[:n][placed] = poses[placed]
+        self._s.loaded[:n][placed] = False
+        self._s.parent_edge[:n][placed] = edge[parent_edge[placed]]
+        self._s.state[:n][placed] = state[placed]
         self._version += 1
 
     # --- queries -------------------------------------------------------------------------------------------------

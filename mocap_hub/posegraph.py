@@ -119,6 +119,20 @@ def kabsch_from_moments(
     return rotation, translation
 
 
+def best_fit_ss_from_moments(moments: FloatArray) -> FloatArray:
+    """(B,) sum w |R x + t - y|^2 (m^2) of the best rigid fit of each correspondence set (B, MOMENT_SIZE), from the
+    singular values of the centred cross-covariance alone (no rotation is formed): the centred spreads of x and y
+    minus twice (s1 + s2 + sign(det) s3)."""
+    total = np.maximum(moments[:, _W], 1e-12)
+    sum_x, sum_y = moments[:, _SX], moments[:, _SY]
+    cross = moments[:, _SXY].reshape(-1, 3, 3) - sum_x[:, :, None] * sum_y[:, None, :] / total[:, None, None]
+    spread_x = moments[:, _SXX_TRACE] - (sum_x * sum_x).sum(-1) / total
+    spread_y = moments[:, _SYY] - (sum_y * sum_y).sum(-1) / total
+    singular = np.linalg.svd(cross, compute_uv=False)
+    sign = np.where(np.linalg.det(cross) < 0, -1.0, 1.0)
+    return np.maximum(spread_x + spread_y - 2.0 * (singular[:, 0] + singular[:, 1] + sign * singular[:, 2]), 0.0)
+
+
 def residual_ss_from_moments(moments: FloatArray, rotation: FloatArray, translation: FloatArray) -> FloatArray:
     """(...) sum w |R x + t - y|^2 (m^2) of correspondence moments (..., MOMENT_SIZE) under R (..., 3, 3), t (..., 3).
 
@@ -239,19 +253,28 @@ def solve_pose_graph(
         first[1:] = ends_b[1:] != ends_b[:-1]
         distance[ends_b[first]] = cand_b[first]
         via_edge[ends_b[first]] = edge_b[first]
-    for node in np.argsort(distance):  # parents come before children in order of distance
-        if not np.isfinite(distance[node]) or reached[node]:
-            continue
-        e = int(via_edge[node])
-        p = int(edge_i[e]) if int(edge_j[e]) == node else int(edge_j[e])
-        t_ij = np.eye(4)
-        t_ij[:3, :3], t_ij[:3, 3] = rotation_ij[e], translation_ij[e]
+    # Compose the tree level by level (parents first), every node of a level at once.
+    has_path = np.isfinite(distance) & ~reached
+    parent_of = np.where(
+        via_edge >= 0, np.where(edge_j[np.maximum(via_edge, 0)] == np.arange(n_nodes),
+                                edge_i[np.maximum(via_edge, 0)], edge_j[np.maximum(via_edge, 0)]), -1
+    )
+    for _ in range(n_nodes):
+        level = np.flatnonzero(has_path & ~reached & reached[np.maximum(parent_of, 0)] & (parent_of >= 0))
+        if len(level) == 0:
+            break
+        e, p = via_edge[level], parent_of[level]
+        r, t = rotation_ij[e], translation_ij[e]
         # edge e maps j -> i; walking from p to node uses it forwards (p = i) or inverted (p = j)
-        link = t_ij if int(edge_i[e]) == p else np.linalg.inv(t_ij)
-        poses[node] = poses[p] @ link
-        reached[node] = True
-        parent[node] = p
-        parent_edge[node] = e
+        forwards = edge_i[e] == p
+        r_link = np.where(forwards[:, None, None], r, np.swapaxes(r, -1, -2))
+        t_link = np.where(forwards[:, None], t, -(np.swapaxes(r, -1, -2) @ t[:, :, None])[..., 0])
+        link = np.zeros((len(level), 4, 4))
+        link[:, :3, :3], link[:, :3, 3], link[:, 3, 3] = r_link, t_link, 1.0
+        poses[level] = poses[p] @ link
+        reached[level] = True
+        parent[level] = p
+        parent_edge[level] = e
 
     use = reached[edge_i] & reached[edge_j]
     free = reached.copy()
