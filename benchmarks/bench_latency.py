@@ -10,11 +10,13 @@ clock is CLOCK_MONOTONIC, shared by all processes, so times compare across them.
 Latency: each WebSocket client (in this process, 1, 10 or 100 of them) stamps every skeleton message on receipt
 and subtracts the tick's own time `t_tick_ns`. A frame sent before a tick's alignment deadline is fused in that
 tick, so this is the latency from a node's send to a client's receive beyond the deadline: engine tick, JSON
-serialisation, fan-out and the WebSocket hop. (Clients read only the message head, so 100 of them in one Python
+serialisation, fan-out and the WebSocket hop. The clients offer permessage-deflate as browsers do, unless
+--no-deflate: a hub that accepts it compresses every message once per client. (Clients read only the message head, so 100 of them in one Python
 process do not measure their own JSON parsing.) p50 and p99 over `--seconds` after `--warmup`.
 
 CPU: the hub process's user + system time (/proc/PID/stat) over the window, as % of one core, at 32 sensors x
-30 Hz with one client. Frame loss: at 32 sensors x 60 Hz, frames the hub counted (plus sequence-gap drops) against
+30 Hz with one client, split by the hub's own thread-CPU accounts (/api/status cpu_s) into the engine's tick and
+the rest (ingest, which includes the engine's push_frame; serialise + fan-out; event loop, sends and HTTP). Frame loss: at 32 sensors x 60 Hz, frames the hub counted (plus sequence-gap drops) against
 frames sent.
 
 Targets (issue 8): p50 <= 2 ms and p99 <= 5 ms up to 32 sensors and 10 clients, p99 <= 10 ms with 100 clients;
@@ -215,7 +217,13 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
         "load_average": os.getloadavg()[0],
     }
     if measure_cpu:
-        result["cpu_percent"] = 100.0 * (cpu_after - cpu_before) / (wall_after - wall_before)
+        wall_s = wall_after - wall_before
+        result["cpu_percent"] = 100.0 * (cpu_after - cpu_before) / wall_s
+        split_before, split_after = status_before.get("cpu_s"), status.get("cpu_s")
+        if split_before and split_after:  # the hub's own thread-CPU accounts (engine tick, fan-out, ingest)
+            for key in ("engine_tick", "fanout", "ingest"):
+                result[f"cpu_{key}_percent"] = 100.0 * (split_after[key] - split_before[key]) / wall_s
+            result["cpu_outside_engine_percent"] = result["cpu_percent"] - result["cpu_engine_tick_percent"]
     return result
 
 
@@ -224,19 +232,23 @@ async def main_async(args: argparse.Namespace) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, float]] = []
     client_counts = (1, 10) if args.quick else (1, 10, 100)
+    compression = None if args.no_deflate else "deflate"
+    print(f"clients {'refuse' if args.no_deflate else 'offer'} permessage-deflate", flush=True)
     for n_sensors in (3, 32):
         hub = Hub(log_dir / f"hub-{n_sensors}.log")
         try:
             for clients in client_counts:
                 row = await _scenario(hub, n_sensors, 30.0, clients, args.seconds, args.warmup,
-                                      prefix=f"s{n_sensors}c{clients}-", measure_cpu=clients == 1)
+                                      prefix=f"s{n_sensors}c{clients}-", measure_cpu=clients == 1,
+                                      compression=compression)
                 rows.append(row)
                 print(_row_text(row), flush=True)
         finally:
             hub.stop()
     hub = Hub(log_dir / "hub-32x60.log")
     try:
-        loss = await _scenario(hub, 32, 60.0, 1, args.seconds, args.warmup, prefix="l-", measure_cpu=True)
+        loss = await _scenario(hub, 32, 60.0, 1, args.seconds, args.warmup, prefix="l-", measure_cpu=True,
+                               compression=compression)
         print(_row_text(loss), flush=True)
     finally:
         hub.stop()
@@ -250,6 +262,12 @@ async def main_async(args: argparse.Namespace) -> int:
               f"{'ok' if ok else 'MISSED'}")
     cpu = next(r["cpu_percent"] for r in rows if r["sensors"] == 32 and r["clients"] == 1)
     print(f"  hub CPU at 32 x 30 Hz, 1 client: {cpu:.1f} % of one core (target 25 %) {'ok' if cpu <= 25 else 'MISSED'}")
+    row32 = next(r for r in rows if r["sensors"] == 32 and r["clients"] == 1)
+    if "cpu_engine_tick_percent" in row32:
+        print(f"    of which the engine's tick {row32['cpu_engine_tick_percent']:.1f} %, outside it "
+              f"{row32['cpu_outside_engine_percent']:.1f} % (ingest: receive, decode, bookkeeping and the engine's "
+              f"push_frame {row32['cpu_ingest_percent']:.1f} %; serialise + fan-out "
+              f"{row32['cpu_fanout_percent']:.1f} %; the rest: event loop, WebSocket sends, HTTP)")
     lost = loss["frames_sent"] - loss["frames_received"]
     print(f"  32 x 60 Hz: sent {int(loss['frames_sent'])}, hub received {int(loss['frames_received'])}, "
           f"sequence gaps {int(loss['drops'])}, lost {int(lost)} (target 0) {'ok' if lost == 0 else 'MISSED'}; "
@@ -269,6 +287,9 @@ def _row_text(row: dict[str, float]) -> str:
             f"overruns {int(row['tick_overruns'])}; load {row['load_average']:.1f}")
     if "cpu_percent" in row:
         text += f"; hub CPU {row['cpu_percent']:.1f} %"
+    if "cpu_engine_tick_percent" in row:
+        text += (f" (engine tick {row['cpu_engine_tick_percent']:.1f}, ingest {row['cpu_ingest_percent']:.1f}, "
+                 f"fan-out {row['cpu_fanout_percent']:.1f})")
     return text
 
 
@@ -277,6 +298,8 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=8.0, help="measurement window per scenario")
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds before measuring (connect, sync)")
     parser.add_argument("--quick", action="store_true", help="skip the 100-client runs")
+    parser.add_argument("--no-deflate", action="store_true",
+                        help="clients refuse permessage-deflate (browsers offer it; what a hub that declines costs)")
     parser.add_argument("--log-dir", default="/tmp/mocap-bench-latency", help="hub logs and the JSON figures")
     args = parser.parse_args()
     with contextlib.suppress(KeyboardInterrupt):

@@ -50,8 +50,16 @@ MAX_ZMQ_MESSAGE_BYTES = 1 << 16
 #: newest winning). A hub that falls behind must not buffer seconds of stale frames: at 100k per peer, a starved
 #: hub with 32 nodes grew by 220 MiB in a 4-minute soak and answered pongs seconds late.
 RCVHWM_PER_PEER = 256
-ZMTP_HEARTBEAT_IVL_MS = 1000
-ZMTP_HEARTBEAT_TIMEOUT_MS = 3000
+#: A dead connection (node host powered off, cable pulled) is dropped by TCP itself: keepalive probes after 1 s
+#: of silence, and a TCP user timeout (ZMQ_TCP_MAXRT) of 3 s on unacknowledged data, the hub's clock pings. Not
+#: ZMTP heartbeats: with a receive high-water mark, a hub that falls behind stops reading a full pipe, so it
+#: cannot see the PINGs, times the healthy connection out, and libzmq (4.3.5 and earlier) then aborts the whole
+#: process on "Assertion failed: _input_stopped" when the reconnected peer's pipe restarts (libzmq issues #3937,
+#: #4767; fix proposed in PR #4830). TCP probes are answered by the kernel, however far behind the hub is.
+TCP_KEEPALIVE_IDLE_S = 1
+TCP_KEEPALIVE_INTERVAL_S = 1
+TCP_KEEPALIVE_COUNT = 3
+TCP_MAXRT_MS = 3000
 #: rate estimates are over windows of this length
 RATE_WINDOW_NS = 1_000_000_000
 #: a sequence number this far below the last one means the node restarted, not a reordered frame
@@ -160,6 +168,8 @@ class Ingest:
         #: rejects that belong to no known sensor (unknown peers, undecodable identities)
         self.rejects: collections.Counter[str] = collections.Counter()
         self.messages = 0
+        #: CPU time (this thread's) spent receiving, decoding and handling messages, since bind
+        self.cpu_ns = 0
         self.endpoint: str | None = None
         self.on_packet = on_packet
         self.on_event = on_event
@@ -186,10 +196,13 @@ class Ingest:
         socket.setsockopt(zmq.RCVHWM, RCVHWM_PER_PEER)
         socket.setsockopt(zmq.SNDHWM, 1000)
         socket.setsockopt(zmq.MAXMSGSIZE, MAX_ZMQ_MESSAGE_BYTES)
-        # ZMTP heartbeats drop a dead connection (node host powered off) within seconds; while it lingered, its
-        # identity would lock the restarted node out.
-        socket.setsockopt(zmq.HEARTBEAT_IVL, ZMTP_HEARTBEAT_IVL_MS)
-        socket.setsockopt(zmq.HEARTBEAT_TIMEOUT, ZMTP_HEARTBEAT_TIMEOUT_MS)
+        # A dead connection must go within seconds: while it lingered, its identity would lock the restarted node
+        # out. TCP keepalive and user timeout, not ZMTP heartbeats (see TCP_MAXRT_MS for why).
+        socket.setsockopt(zmq.TCP_KEEPALIVE, 1)
+        socket.setsockopt(zmq.TCP_KEEPALIVE_IDLE, TCP_KEEPALIVE_IDLE_S)
+        socket.setsockopt(zmq.TCP_KEEPALIVE_INTVL, TCP_KEEPALIVE_INTERVAL_S)
+        socket.setsockopt(zmq.TCP_KEEPALIVE_CNT, TCP_KEEPALIVE_COUNT)
+        socket.setsockopt(zmq.TCP_MAXRT, TCP_MAXRT_MS)
         if secure is not None:
             secure(socket)
             self._peer_keys = True
@@ -253,22 +266,26 @@ class Ingest:
         raw = self._raw
         if raw is None:
             return
+        cpu0_ns = time.thread_time_ns()
         now_ns = self._now_ns
         drain_until_ns = now_ns() + MAX_DRAIN_NS
         receive = self.receive
-        for count in range(MAX_DRAIN_BATCH):
-            try:
-                if self._peer_keys:
-                    parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
-                    peer_key = str(parts[0].get("User-Id"))
-                    receive([p.bytes for p in parts], now_ns(), peer_key)
-                else:
-                    receive(raw.recv_multipart(zmq.NOBLOCK), now_ns())
-            except zmq.Again:
-                return
-            if count % 16 == 15 and now_ns() >= drain_until_ns:
-                break
-        self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
+        try:
+            for count in range(MAX_DRAIN_BATCH):
+                try:
+                    if self._peer_keys:
+                        parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
+                        peer_key = str(parts[0].get("User-Id"))
+                        receive([p.bytes for p in parts], now_ns(), peer_key)
+                    else:
+                        receive(raw.recv_multipart(zmq.NOBLOCK), now_ns())
+                except zmq.Again:
+                    return
+                if count % 16 == 15 and now_ns() >= drain_until_ns:
+                    break
+            self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
+        finally:
+            self.cpu_ns += time.thread_time_ns() - cpu0_ns
 
     def _send(self, identity: bytes, message: protocol.Message) -> bool:
         if self._raw is None:

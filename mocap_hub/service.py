@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -138,6 +139,9 @@ class HubService:
         self.tick_cost_ns: collections.deque[int] = collections.deque(maxlen=300)
         self.engine_cost_ns: collections.deque[int] = collections.deque(maxlen=300)
         self.fanout_cost_ns: collections.deque[int] = collections.deque(maxlen=300)
+        #: CPU time (this thread's) spent in the engine's tick and in serialising + fan-out, since start
+        self.engine_cpu_ns = 0
+        self.fanout_cpu_ns = 0
         self.started_ns: int | None = None
         self.latest_tick: Any | None = None
         self._now_ns = now_ns
@@ -166,6 +170,10 @@ class HubService:
         self.started_ns = self._now_ns()
         if self.config.record_on_start:
             self.recordings.start()
+        # What exists now (modules, the app, the engine's tables) lives as long as the hub: out of the cyclic
+        # collector's sight, a full collection scans only what the run allocates and stays short (one of the
+        # whole heap took ~30 ms, a missed tick). stop() hands it back.
+        gc.freeze()
         self._runner = asyncio.create_task(self._run(), name="hub")
 
     async def _run(self) -> None:
@@ -201,6 +209,7 @@ class HubService:
         if self._ctx is not None:
             self._ctx.term()
             self._ctx = None
+        gc.unfreeze()
 
     @property
     def running(self) -> bool:
@@ -233,10 +242,11 @@ class HubService:
 
     def tick_once(self, t_tick_ns: int) -> Any:
         """Fuse at t_tick_ns and fan the result out."""
-        t0_ns = self._now_ns()
+        t0_ns, cpu0_ns = self._now_ns(), time.thread_time_ns()
         tick = self.engine.tick(t_tick_ns)
-        t_engine_ns = self._now_ns()
+        t_engine_ns, cpu_engine_ns = self._now_ns(), time.thread_time_ns()
         self.engine_cost_ns.append(t_engine_ns - t0_ns)
+        self.engine_cpu_ns += cpu_engine_ns - cpu0_ns
         self.seq += 1
         self.latest_tick = tick
         self.broadcaster.publish(tick, self.seq)
@@ -258,6 +268,7 @@ class HubService:
         t_end_ns = self._now_ns()
         self.tick_cost_ns.append(t_end_ns - t0_ns)
         self.fanout_cost_ns.append(t_end_ns - t_engine_ns)
+        self.fanout_cpu_ns += time.thread_time_ns() - cpu_engine_ns
         return tick
 
     # --- recording hooks -------------------------------------------------------------------------------------------
@@ -376,6 +387,8 @@ class HubService:
             "tick_cost_ms_p50": float(np.median(costs)) if costs.size else None,
             "tick_cost_ms_max": float(costs.max()) if costs.size else None,
             "fanout_cost_ms_p50": float(np.median(fanout)) if fanout.size else None,
+            "cpu_s": {"engine_tick": self.engine_cpu_ns / 1e9, "fanout": self.fanout_cpu_ns / 1e9,
+                      "ingest": self.ingest.cpu_ns / 1e9},
             "persons": 0 if self.latest_tick is None else len(self.latest_tick.persons),
             "sensors": self.ingest.counts(),
             "messages": self.ingest.messages,

@@ -7,7 +7,9 @@ Not a test (CI's default run does not start it); bounded in time, loopback only.
 process, so 32 Python processes do not swamp a small machine; each agent has its own DEALER socket and speaks
 the protocol exactly as a node process does. Half the clients take JSON, half msgpack.
 
-Prints, after a warm-up: the hub's memory growth (RSS, target < 10%), output ticks missed (the hub's tick
+Prints, after a warm-up (60 s by default; memory grows through it, as sensors, clients and the calibration's history
+arrive, then stays flat): the hub's memory growth from the baseline at the warm-up's end (RSS, target < 10%) and,
+raw, from the hub's start, output ticks missed (the hub's tick
 overruns, and ticks a client never saw, target < 0.1%), latency from the tick's time to a client receiving it
 (p50/p99, same host so the monotonic clocks agree), and the CPU use of the hub and of the node farms.
 """
@@ -20,6 +22,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -88,11 +91,33 @@ def rss_bytes(pid: int) -> int:
     return int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * PAGE_BYTES
 
 
+TICK_HEAD_JSON = re.compile(rb'"seq":(\d+),"t_tick_ns":(\d+)')
+
+
+def tick_head(raw: str | bytes) -> tuple[int, int] | None:
+    """(seq, t_tick_ns) of a skeleton message, read from its head only: 50 clients in this one process would
+    otherwise spend more time parsing whole messages than the hub spends making them, and measure themselves."""
+    if isinstance(raw, str):
+        match = TICK_HEAD_JSON.search(raw[:160].encode())
+        return None if match is None else (int(match.group(1)), int(match.group(2)))
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(raw)
+    fields: dict[str, Any] = {}
+    for _ in range(unpacker.read_map_header()):
+        key = unpacker.unpack()
+        fields[key] = unpacker.unpack()
+        if "t_tick_ns" in fields:
+            break
+    if fields.get("type") != "skeleton":
+        return None
+    return int(fields["seq"]), int(fields["t_tick_ns"])
+
+
 class Client:
     """One WebSocket client: counts what it receives and how late."""
 
-    def __init__(self, url: str, format: str) -> None:
-        self.url, self.format = f"{url}/ws/skeleton?format={format}", format
+    def __init__(self, url: str, format: str, compression: str | None) -> None:
+        self.url, self.format, self.compression = f"{url}/ws/skeleton?format={format}", format, compression
         self.latency_ms: list[float] = []
         self.first_seq: int | None = None
         self.last_seq: int | None = None
@@ -100,15 +125,17 @@ class Client:
         self.measuring = False
 
     async def run(self) -> None:
-        async with websockets.connect(self.url, max_size=None, ping_interval=None) as ws:
+        async with websockets.connect(self.url, max_size=None, ping_interval=None,
+                                      compression=self.compression) as ws:
             async for raw in ws:
                 now_ns = time.monotonic_ns()
-                message: dict[str, Any] = msgpack.unpackb(raw) if isinstance(raw, bytes) else json.loads(raw)
-                if message.get("type") != "skeleton" or not self.measuring:
+                head = tick_head(raw)
+                if head is None or not self.measuring:
                     continue
-                self.latency_ms.append((now_ns - message["t_tick_ns"]) / 1e6)
-                self.first_seq = message["seq"] if self.first_seq is None else self.first_seq
-                self.last_seq = message["seq"]
+                seq, t_tick_ns = head
+                self.latency_ms.append((now_ns - t_tick_ns) / 1e6)
+                self.first_seq = seq if self.first_seq is None else self.first_seq
+                self.last_seq = seq
                 self.received += 1
 
 
@@ -137,13 +164,21 @@ async def soak(args: argparse.Namespace) -> int:
                 processes.append(subprocess.Popen(
                     [sys.executable, __file__, "--farm", info["zmq"], *specs[start:start + SENSORS_PER_FARM]],
                     cwd=REPO, stdout=subprocess.DEVNULL, stderr=log))
-            clients = [Client(info["http"].replace("http://", "ws://"), "json" if k % 2 else "msgpack")
+            rss_start = rss_bytes(hub.pid)  # the raw baseline: the hub listening, before any sensor or client
+            compression = None if args.no_deflate else "deflate"
+            clients = [Client(info["http"].replace("http://", "ws://"), "json" if k % 2 else "msgpack", compression)
                        for k in range(args.clients)]
             tasks = [asyncio.create_task(c.run()) for c in clients]
             async with httpx.AsyncClient(base_url=info["http"], timeout=10) as http:
                 print(f"hub {info['http']} zmq {info['zmq']}; {args.sensors} sensors in "
-                      f"{len(processes) - 1} node farms; {args.clients} clients; warm-up {args.warmup_s:.0f} s")
-                await asyncio.sleep(args.warmup_s)
+                      f"{len(processes) - 1} node farms; {args.clients} clients "
+                      f"({'refusing' if args.no_deflate else 'offering'} permessage-deflate); "
+                      f"warm-up {args.warmup_s:.0f} s", flush=True)
+                warmup_rss = [rss_start]
+                warmup_end = time.monotonic() + args.warmup_s
+                while time.monotonic() < warmup_end:
+                    await asyncio.sleep(min(10.0, max(0.0, warmup_end - time.monotonic())))
+                    warmup_rss.append(rss_bytes(hub.pid))
                 status0 = (await http.get("/api/status")).json()
                 farms = [p.pid for p in processes[1:]]
                 t0, rss0 = time.monotonic(), rss_bytes(hub.pid)
@@ -197,10 +232,14 @@ async def soak(args: argparse.Namespace) -> int:
     connected = sum(s["connected"] for s in sensors)
     print(f"\nsoak {elapsed_s / 60:.1f} min, {args.sensors} sensors ({connected} connected at the end), "
           f"{args.clients} WebSocket clients")
-    print(f"memory (hub RSS): {rss0 / 2**20:.1f} MiB -> {rss1 / 2**20:.1f} MiB, growth {100 * (rss1 / rss0 - 1):+.1f}% "
-          f"(max {max(rss_samples) / 2**20:.1f} MiB)")
+    print(f"memory (hub RSS) from the baseline after the {args.warmup_s:.0f} s warm-up: {rss0 / 2**20:.1f} MiB -> "
+          f"{rss1 / 2**20:.1f} MiB, growth {100 * (rss1 / rss0 - 1):+.1f}% (target < 10%; max {max(rss_samples) / 2**20:.1f} MiB)")
+    print(f"memory raw, from the hub listening with no sensor or client: {rss_start / 2**20:.1f} MiB -> "
+          f"{rss1 / 2**20:.1f} MiB, {100 * (rss1 / rss_start - 1):+.1f}% (the warm-up: sensors, clients, "
+          f"calibration history and the allocator's first arenas)")
     step = max(1, len(rss_samples) // 8)
-    print("hub RSS every ~%.0f s (MiB):" % (10 * step), " ".join(f"{r / 2**20:.0f}" for r in rss_samples[::step]))
+    print("hub RSS during the warm-up (MiB):", " ".join(f"{r / 2**20:.0f}" for r in warmup_rss))
+    print("hub RSS every ~%.0f s after it (MiB):" % (10 * step), " ".join(f"{r / 2**20:.0f}" for r in rss_samples[::step]))
     print(f"ticks: {ticks} of {expected:.0f} expected at {status1['output_rate_hz']:g} Hz; hub overruns (missed) "
           f"{overruns} = {100 * overruns / max(expected, 1):.3f}%; tick errors {status1['tick_errors']}")
     print(f"clients: {sum(seen)} messages, ticks never seen by a client {unseen} = "
@@ -212,6 +251,12 @@ async def soak(args: argparse.Namespace) -> int:
     farm_cpu = 100 * sum(cpu1[p] - cpu0[p] for p in cpu0 if p != hub.pid) / elapsed_s
     print(f"CPU: hub {hub_cpu:.0f}% of a core, node farms {farm_cpu:.0f}% (machine: {os.cpu_count()} cores, "
           f"load {os.getloadavg()[0]:.1f})")
+    split0, split1 = status0.get("cpu_s"), status1.get("cpu_s")
+    if split0 and split1:
+        parts = {key: 100 * (split1[key] - split0[key]) / elapsed_s for key in split1}
+        print(f"  hub: engine tick {parts['engine_tick']:.0f}%, ingest {parts['ingest']:.0f}%, serialise + fan-out "
+              f"{parts['fanout']:.0f}%, the rest (WebSocket sends, event loop, HTTP) "
+              f"{hub_cpu - sum(parts.values()):.0f}%")
     print(f"engine: tick cost p50 {status1['tick_cost_ms_p50']:.1f} ms, max {status1['tick_cost_ms_max']:.1f} ms; "
           f"late frames {status1['engine'].get('late_frames')}; persons {status1['persons']}; rejects "
           f"{status1.get('rejects_total', status1['rejects'])}")
@@ -224,7 +269,10 @@ def main() -> int:
         return 0
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="measured duration (default 10)")
-    parser.add_argument("--warmup-s", type=float, default=30.0, help="seconds before measuring (default 30)")
+    parser.add_argument("--warmup-s", type=float, default=60.0,
+                        help="seconds before measuring, the memory baseline taken at its end (default 60)")
+    parser.add_argument("--no-deflate", action="store_true",
+                        help="clients refuse permessage-deflate (browsers offer it)")
     parser.add_argument("--sensors", type=int, default=32)
     parser.add_argument("--clients", type=int, default=50)
     return asyncio.run(soak(parser.parse_args()))
