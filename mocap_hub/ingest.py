@@ -262,7 +262,9 @@ class Ingest:
         is ready now (the tick loop among them), so a flood never stalls the ticks. The descriptor is
         edge-triggered, so a drain always ends on zmq.Again or with that callback scheduled.
         """
-        self._drain_again = None
+        if self._drain_again is not None:  # called by the reader or the housekeeping while one was scheduled:
+            self._drain_again.cancel()  # one drain at a time, or they would multiply and starve the ticks
+            self._drain_again = None
         raw = self._raw
         if raw is None:
             return

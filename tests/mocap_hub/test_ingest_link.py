@@ -84,3 +84,41 @@ async def test_a_backlogged_hub_keeps_the_connection_of_a_flooding_node() -> Non
         node.close(linger=0)
         ingest.close()
         ctx.destroy(linger=0)
+
+
+async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A drain that runs out of budget schedules the rest behind the ready callbacks; the reader callback or the
+    # housekeeping may start another meanwhile. There must stay one chain: drains that multiplied (a new one
+    # every 20 ms of a flood) starved the tick loop and moved the fused output by centimetres.
+    monkeypatch.setattr("mocap_hub.ingest.MAX_DRAIN_BATCH", 10)
+    ctx = zmq.asyncio.Context()
+    ingest = Ingest(FusionEngine())
+    node = ctx.socket(zmq.DEALER)
+    try:
+        endpoint = ingest.bind(ctx, "tcp://127.0.0.1:0")
+        node.setsockopt(zmq.IDENTITY, b"k1")
+        node.setsockopt(zmq.LINGER, 0)
+        node.connect(endpoint)
+        for seq in range(200):
+            await node.send_multipart(protocol.encode(protocol.Heartbeat("k1", seq)))
+        assert ingest._socket is not None and ingest._raw is not None
+        async with asyncio.timeout(5):  # the first messages are in the hub's pipe
+            while not ingest._raw.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+                await ingest._socket.poll(100)
+        for _ in range(3):  # three starts, as the reader and the housekeeping would make them
+            ingest._drain()
+        assert ingest.messages == 30
+        counts = []
+        while ingest.messages < 200:
+            before = ingest.messages
+            await asyncio.sleep(0)  # one pass of the loop: each scheduled drain runs once
+            counts.append(ingest.messages - before)
+            if len(counts) > 1000:
+                break
+        assert ingest.messages == 200 and max(counts) <= 10, counts
+    finally:
+        if ingest._drain_again is not None:
+            ingest._drain_again.cancel()
+        node.close(linger=0)
+        ingest.close()
+        ctx.destroy(linger=0)
