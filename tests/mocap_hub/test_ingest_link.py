@@ -103,7 +103,7 @@ async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) ->
             await node.send_multipart(protocol.encode(protocol.Heartbeat("k1", seq)))
         assert ingest._socket is not None and ingest._raw is not None
         async with asyncio.timeout(5):  # the first messages are in the hub's pipe
-            while not ingest._raw.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            while not int(ingest._raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
                 await ingest._socket.poll(100)
         for _ in range(3):  # three starts, as the reader and the housekeeping would make them
             ingest._drain()
