@@ -93,6 +93,7 @@ class FlipRepair:
         self.cos_limit = float(np.cos(np.radians(facing_limit_deg)))
         self._mirrored: dict[Hashable, bool] = {}
         self.flips = 0
+        self.kept_person_states = 0
 
     def forget(self, predicate: object = None) -> None:
         """Forget all states (predicate None) or those whose key the callable predicate accepts."""
@@ -111,13 +112,21 @@ class FlipRepair:
         joints_world_m: npt.ArrayLike,
         fused_world_m: npt.ArrayLike,
         consensus_forward: npt.ArrayLike | None = None,
+        person: npt.ArrayLike | None = None,
     ) -> BoolArray:
         """Which of N sensor bodies are mirrored this tick (and remember it).
 
         joints_world_m: (N, 20, 3) each body's skeleton as reported, in the world frame; fused_world_m: (N, 20, 3)
         the fused skeleton of the person each body belongs to (NaN where there is none yet);
         consensus_forward: (N, 3) the person's forward direction from the other views (NaN where unknown), used
-        where there is no fused skeleton. Returns (N,) bool.
+        where there is no fused skeleton; person: (N,) which person each body belongs to (default: bodies with
+        the same fused skeleton). Returns (N,) bool.
+
+        A person's views all changing state at once, when some were mirrored and some not, means the fused
+        skeleton they are judged against swapped its labels, not that every tracker changed its mind in the same
+        tick: the views keep their states (counted in `kept_person_states`). Only a person whose views were all
+        in one state may turn over as a whole: every tracker reporting a front is how a person walking away
+        from all sensors looks, which is what MotionPrior corrects.
         """
         joints = np.asarray(joints_world_m, dtype=np.float64)
         fused = np.asarray(fused_world_m, dtype=np.float64)
@@ -136,6 +145,8 @@ class FlipRepair:
         have_fit = np.isfinite(gain)
 
         decided = np.where(have_fit, by_fit, before)
+        if n > 1:
+            decided = self._keep_mixed_states(keys, fused, person, before, decided, have_fit, gain)
         if consensus_forward is not None:
             hint = np.asarray(consensus_forward, dtype=np.float64)
             forward = forward_direction(joints)
@@ -146,6 +157,39 @@ class FlipRepair:
         self.flips += int(np.count_nonzero(decided != before))
         self._mirrored.update(zip(keys, decided.tolist(), strict=True))
         return decided
+
+    def _keep_mixed_states(
+        self,
+        keys: Sequence[Hashable],
+        fused: FloatArray,
+        person: npt.ArrayLike | None,
+        before: BoolArray,
+        decided: BoolArray,
+        have_fit: BoolArray,
+        gain: FloatArray,
+    ) -> BoolArray:
+        """decided, with the persons whose views (two or more, some mirrored before and some not) all changed
+        state put back: known views keep their state, new views are judged against the fused skeleton with its
+        labels swapped back (the swapped labels' gain is -gain)."""
+        if person is None:
+            # Views of one person are judged against copies of one fused skeleton: its root tells them apart.
+            _, group = np.unique(np.nan_to_num(fused[:, _SPINE], nan=np.inf), axis=0, return_inverse=True)
+        else:
+            group = np.asarray(person, dtype=np.intp)
+        group = group.reshape(-1)
+        get = self._mirrored.get
+        known = have_fit & np.fromiter((get(k) is not None for k in keys), dtype=bool, count=len(keys))
+        n_groups = int(group.max()) + 1 if len(group) else 0
+        count = np.bincount(group[known], minlength=n_groups)
+        changed = np.bincount(group[known & (decided != before)], minlength=n_groups)
+        were_mirrored = np.bincount(group[known & before], minlength=n_groups)
+        turned = (count >= 2) & (changed == count) & (were_mirrored > 0) & (were_mirrored < count)
+        if not turned.any():
+            return decided
+        self.kept_person_states += int(np.count_nonzero(turned))
+        mine = turned[group] & have_fit
+        again = np.where(known, before, -gain > self.hysteresis_m)
+        return np.where(mine, again, decided)
 
 
 def facing_angles_deg(forward: npt.ArrayLike, root_m: npt.ArrayLike, sensor_position_m: npt.ArrayLike) -> FloatArray:

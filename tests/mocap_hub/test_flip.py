@@ -56,3 +56,30 @@ def test_without_a_fused_skeleton_the_consensus_facing_decides() -> None:
     assert decided.tolist() == [False, False, True]
     with pytest.raises(ValueError, match="joints_world_m"):
         repair.decide([0], views, no_fused)
+
+
+def test_a_person_whose_views_disagree_does_not_turn_over_with_its_fused_skeleton(rng: np.random.Generator) -> None:
+    """Two sensors see the front and one the back (its tracker reports a mirrored front): the back view is
+    swapped. When the fused skeleton they are judged against comes with its labels swapped (as MotionPrior does
+    to a person it believes walks backwards), every view would change state at once: they keep their states.
+    A second person whose views were all unmirrored (every tracker reported a front) may turn over whole."""
+    fused = standing_skeleton(yaw_deg=10.0)
+    front = [fused + rng.normal(0, 0.02, (20, 3)) for _ in range(2)]
+    back = (fused + rng.normal(0, 0.02, (20, 3)))[UNIFORM.mirror]
+    repair = FlipRepair()
+    keys = [("a", 0), ("b", 0), ("c", 0)]
+    views = np.stack([*front, back])
+    assert repair.decide(keys, views, np.stack([fused] * 3)).tolist() == [False, False, True]
+    swapped = fused[UNIFORM.mirror]
+    assert repair.decide(keys, views, np.stack([swapped] * 3)).tolist() == [False, False, True]
+    assert repair.kept_person_states == 1
+    # A view that joins this tick is judged against the fused skeleton with its labels put back.
+    joined = repair.decide([*keys, ("d", 0)], np.stack([*views, front[0]]), np.stack([swapped] * 4))
+    assert joined.tolist() == [False, False, True, False]
+
+    other = standing_skeleton(yaw_deg=10.0) + np.array([2.0, 0.0, 0.0])  # a second person, all views of the front
+    other_keys = [("a", 1), ("b", 1)]
+    other_views = np.stack([other + rng.normal(0, 0.02, (20, 3)) for _ in range(2)])
+    assert repair.decide(other_keys, other_views, np.stack([other] * 2)).tolist() == [False, False]
+    turned = repair.decide(other_keys, other_views, np.stack([other[UNIFORM.mirror]] * 2), person=[0, 0])
+    assert turned.tolist() == [True, True] and repair.kept_person_states == 2
