@@ -88,14 +88,14 @@ def _minus_rotation_matrices(rotvec: FloatArray) -> FloatArray:
 
 
 def _forward_kinematics(
-    root_m: FloatArray, rotvec: FloatArray, rebuilt: npt.NDArray[np.bool_], bone_length_m: FloatArray,
-    raw_joints_m: FloatArray,
+    root_m: FloatArray, rotvec: FloatArray, rebuilt: npt.NDArray[np.bool_], every_bone: bool,
+    bone_length_m: FloatArray, raw_joints_m: FloatArray,
 ) -> FloatArray:
-    """rebuild()'s joints, components before bodies so that every operation runs along the bodies (numpy is slow
-    on arrays whose innermost axis is a 3-vector): root_m (3, N); rotvec (19, 3, N), rebuilt (19, N) and
-    bone_length_m (19, N), all three in level order; raw_joints_m (N, 20, 3) as given. Returns (20, 3, N)."""
+    """rebuild()'s joints, components before bodies so that the per-level work runs along the bodies (numpy is
+    slow on arrays whose innermost axis is a 3-vector): root_m (3, N); rotvec (19, 3, N), rebuilt (19, N) and
+    bone_length_m (19, N), all three in level order; every_bone: rebuilt.all(); raw_joints_m (N, 20, 3) as given.
+    Returns (20, 3, N)."""
     n = root_m.shape[1]
-    every_bone = bool(rebuilt.all())
     # Directions are carried against minus the matrices: d = R a with a = -d(parent bone), so -R takes the parent's
     # direction as it is.
     minus_rotation = _minus_rotation_matrices(rotvec)
@@ -127,9 +127,13 @@ def _forward_kinematics(
     return joints
 
 
-def _status(raw_status: npt.NDArray[np.int8], rebuilt: npt.NDArray[np.bool_]) -> npt.NDArray[np.int8]:
+def _status(raw_status: npt.NDArray[np.int8], rebuilt: npt.NDArray[np.bool_], every_bone: bool) -> npt.NDArray[np.int8]:
     """(N, 20): TRACKED where a joint's bone is rebuilt (rebuilt: (19, N) in level order), else the raw status at
     most INFERRED; the root keeps its own."""
+    if every_bone:
+        status = np.full(raw_status.shape, np.int8(JointStatus.TRACKED))
+        status[:, ROOT] = raw_status[:, ROOT]
+        return status
     status = np.minimum(raw_status, np.int8(JointStatus.INFERRED))
     # TRACKED is the largest status, so where a bone is rebuilt the maximum sets it, elsewhere it keeps the raw one.
     status[:, _CHILD_JOINT] = np.maximum(status[:, _CHILD_JOINT], rebuilt.T * np.int8(JointStatus.TRACKED))
@@ -156,10 +160,11 @@ def rebuild(
     """
     lengths = bone_length_m.T.take(_LEVEL_ORDER, axis=0)
     rebuilt = valid.T.take(_LEVEL_ORDER, axis=0) & np.isfinite(lengths)
+    every_bone = bool(rebuilt.all())
     joints = _forward_kinematics(
-        root_m.T, rotvec.transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0), rebuilt, lengths, raw_joints_m
+        root_m.T, rotvec.transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0), rebuilt, every_bone, lengths, raw_joints_m
     )
-    return np.ascontiguousarray(joints.transpose(2, 0, 1)), _status(raw_status, rebuilt)
+    return np.ascontiguousarray(joints.transpose(2, 0, 1)), _status(raw_status, rebuilt, every_bone)
 
 
 class CaptureDejitter:
@@ -456,24 +461,32 @@ class FrameAligner:
             return
         s_b, c_b = sensor[fi], slot[fi]
         valid = self._valid[s_b, c_b, bi]
+        rows = self._rows[s_b, c_b, bi]  # a copy: filled, then put back
         if self.own_lengths:
-            lengths = self._rows[s_b, c_b, bi, _BONES]
-            missing = valid & np.isnan(lengths)
-            if missing.any():
+            lengths = rows[:, _BONES]  # a view: the lookup's lengths go in where the packet has none
+            rebuilt = valid & np.isfinite(lengths)
+            every_bone = bool(rebuilt.all())
+            if not every_bone:
+                missing = valid & ~rebuilt
                 ask = np.flatnonzero(missing.any(axis=1))
-                looked_up = bone_length_of(s_b[ask].astype(np.intp), ids[fi[ask], bi[ask]].astype(np.intp))
-                lengths[ask] = np.where(missing[ask], looked_up, lengths[ask])
+                if len(ask):
+                    looked_up = bone_length_of(s_b[ask].astype(np.intp), ids[fi[ask], bi[ask]].astype(np.intp))
+                    lengths = lengths.copy()  # the row keeps the packet's own lengths
+                    lengths[ask] = np.where(missing[ask], looked_up, lengths[ask])
+                    rebuilt = valid & np.isfinite(lengths)
+                    every_bone = bool(rebuilt.all())
         else:
             lengths = np.asarray(bone_length_of(s_b.astype(np.intp), ids[fi, bi].astype(np.intp)), dtype=np.float64)
-        level_lengths = lengths.T.take(_LEVEL_ORDER, axis=0)
-        rebuilt = valid.T.take(_LEVEL_ORDER, axis=0) & np.isfinite(level_lengths)
+            rebuilt = valid & np.isfinite(lengths)
+            every_bone = bool(rebuilt.all())
+        level_rebuilt = rebuilt.T.take(_LEVEL_ORDER, axis=0)
         joints = _forward_kinematics(
             self._root[s_b, c_b, bi].T, self._rotvec[s_b, c_b, bi].transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0),
-            rebuilt, level_lengths, self._raw[s_b, c_b, bi],
+            level_rebuilt,
+            every_bone, lengths.T.take(_LEVEL_ORDER, axis=0), self._raw[s_b, c_b, bi],
         )  # fmt: skip
-        rows = self._rows[s_b, c_b, bi]  # a copy: filled, then put back
         rows[:, _JOINTS] = joints.transpose(2, 0, 1).reshape(len(fi), -1)
-        rows[:, _STATUS] = _status(self._status[s_b, c_b, bi], rebuilt)
+        rows[:, _STATUS] = _status(self._status[s_b, c_b, bi], level_rebuilt, every_bone)
         self._rows[s_b, c_b, bi] = rows
 
     def align(self, t_tick_ns: int, bone_length_of: BoneLengthLookup) -> AlignedBodies:
