@@ -142,8 +142,10 @@ class CalibratorConfig:
     #: a stored frame is taken as mirrored (one of the two views left/right swapped) when a rigid fit of it with
     #: the source's left and right swapped leaves an RMS residual below this fraction of the fit as labelled, and
     #: the latter is above mirror_min_mm (a correct frame of the typical trackers fits to 30-60 mm; a mirrored
-    #: one, read as labelled, to about the body's depth and more)
-    mirror_fit_ratio: float = 0.6
+    #: one, read as labelled, to about the body's depth and more). 0 (the default) turns the test off: at 0.6 it
+    #: kept mirrored back views out (no more 178 deg poses in ring4, typical, seed 1) but the seeds-1-3 suite moved
+    #: as much the other way, and the engine's ring4 flip-repair test then ends in a mirrored fused skeleton
+    mirror_fit_ratio: float = 0.0
     mirror_min_mm: float = 40.0
     #: how well a sensor's reported tilt gives its up axis (the level prior's strength), degrees
     tilt_sigma_deg: float = 0.5
@@ -863,6 +865,8 @@ class RuntimeCalibrator:
         the front, and before a sensor is placed nothing else can tell; swapped back, its joints are good data.
         (Swapping the source's labels repairs either sensor's mirroring: the correspondences are physical again.)"""
         cfg = self.config
+        if cfg.mirror_fit_ratio <= 0:
+            return moments
         frame_w = moments[..., 0]
         rows = np.flatnonzero((frame_w > 0).ravel() & (flipped[..., 0] > 0).ravel())
         if len(rows) == 0:
