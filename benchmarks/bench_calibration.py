@@ -5,8 +5,9 @@
 Cost: RuntimeCalibrator("robust").update() timed call by call (wall: time.perf_counter_ns; cpu: process time,
 which a busy machine inflates less) at 30 Hz ticks for 3, 8 and
 32 sensors on a ring and 1 or 4 people, every sensor seeing everyone (the worst case: every pair co-observes),
-after a 3 s warm-up. Mean, p50, p99 and max in ms, and p99 as a fraction of the 33 ms frame period. Most calls only
-copy arrays; a stored frame (10 Hz) re-solves up to 8 due pairs and, at most at 5 Hz, the pose graph.
+after a 3 s warm-up. Mean, p50, p99 and max in ms, and p99 as a fraction of the 33 ms frame period. Each call
+does one piece of work (mocap_hub.calibration's module docstring): store a frame (15 Hz) and check it for jumps,
+or re-solve up to 8 due pairs from their moments, or the pose graph.
 
 Accuracy: the simulator's arc3 and ring4 re-posed (pitched up to 20 deg, aimed off centre), actor appearing at
 t = 0, presets ideal and typical, robust and paper: rotation (deg) and translation (mm) errors of

@@ -7,8 +7,9 @@ Two pairwise estimators, selectable (docs/calibration.md has the details and the
   from the Spine and HipCenter differences, averaged; all averaged over the window. No tilt, no outlier rejection.
 - `robust` (default): 6-DoF weighted rigid registration (Kabsch, posegraph.kabsch) of one sensor's uniform
   skeletons onto the other's over a sliding window of time-aligned frames, using the joints both sensors give
-  good weight, with Tukey reweighting of joint residuals and rejection of whole frames that do not fit (a mirrored
-  or mismatched skeleton), a level prior aligning both sensors' measured up axes when both report their tilt, an
+  good weight, with Tukey reweighting of each sensor's joints by their distance from the other placed sensors'
+  (in the world), rejection of whole frames that do not fit (a mirrored or mismatched skeleton: a frame RMS above
+  frame_reject_factor times the median frame's), a level prior aligning both sensors' measured up axes when both report their tilt, an
   expected error per solve (the information of the points about a rotation), and smoothing over time (an
   information filter with forgetting over the window solves).
 
@@ -29,10 +30,14 @@ Both feed the same machinery:
   the anchor last) is declared moved: its edges and their windows are dropped and it is re-solved from the frames
   after the jump.
 
-Cadence: frames are stored at most at sample_hz (10 Hz: the trackers' noise is correlated over a few frames, so
-30 Hz adds little). On a stored frame, up to max_pairs_per_solve due pairs are re-solved over their window (round
-robin, oldest first; converging pairs at solve_hz, locked ones at locked_solve_hz) and, when an edge changed, the
-pose graph at most at solve_hz; the other calls only validate and return.
+Cadence and cost: frames are stored at most at sample_hz. A stored frame's correspondence moments for every
+sensor pair come from a few matrix products (posegraph.pair_moments: 28 numbers per pair; a joint counts at the
+geometric mean of the two sensors' weights, times each sensor's Tukey agreement with the other placed sensors), so
+a window solve sums per-frame moments and costs the same whatever the joints, frames and people under it; frames
+that do not fit are dropped by their moments. Each update call does one piece of work: a call that stores a frame
+checks it for jumps; a call between two stores re-solves up to max_pairs_per_solve due pairs (converging ones
+first, then the longest unsolved; converging pairs at solve_hz, locked ones at locked_solve_hz), or else the pose
+graph (at most at solve_hz, and only when an edge changed). report() is cached until something changes.
 
 Times are int ns on the hub clock; points in metres; weights in [0, 1] per joint.
 """
