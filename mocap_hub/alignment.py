@@ -89,17 +89,19 @@ def _minus_rotation_matrices(rotvec: FloatArray) -> FloatArray:
 
 def _forward_kinematics(
     root_m: FloatArray, rotvec: FloatArray, rebuilt: npt.NDArray[np.bool_], every_bone: bool,
-    bone_length_m: FloatArray, raw_joints_m: FloatArray,
+    bone_length_m: FloatArray, raw_joints_m: FloatArray | None,
 ) -> FloatArray:
     """rebuild()'s joints, components before bodies so that the per-level work runs along the bodies (numpy is
     slow on arrays whose innermost axis is a 3-vector): root_m (3, N); rotvec (19, 3, N), rebuilt (19, N) and
-    bone_length_m (19, N), all three in level order; every_bone: rebuilt.all(); raw_joints_m (N, 20, 3) as given.
-    Returns (20, 3, N)."""
+    bone_length_m (19, N), all three in level order; every_bone: rebuilt.all(); raw_joints_m (N, 20, 3) as given,
+    needed only when not every_bone. Returns (20, 3, N)."""
     n = root_m.shape[1]
     # Directions are carried against minus the matrices: d = R a with a = -d(parent bone), so -R takes the parent's
     # direction as it is.
     minus_rotation = _minus_rotation_matrices(rotvec)
     if not every_bone:
+        if raw_joints_m is None:
+            raise ValueError("_forward_kinematics: raw joints are needed where a bone is not rebuilt")
         raw = raw_joints_m.transpose(1, 2, 0)
         from_rebuilt = (_HAS_PARENT_BONE[:, None] & rebuilt[_PARENT_POSITION])[:, None]
         # Minus the reference direction where the parent bone is not rebuilt: from the raw joints.
@@ -482,11 +484,15 @@ class FrameAligner:
         level_rebuilt = rebuilt.T.take(_LEVEL_ORDER, axis=0)
         joints = _forward_kinematics(
             self._root[s_b, c_b, bi].T, self._rotvec[s_b, c_b, bi].transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0),
-            level_rebuilt,
-            every_bone, lengths.T.take(_LEVEL_ORDER, axis=0), self._raw[s_b, c_b, bi],
+            level_rebuilt, every_bone, lengths.T.take(_LEVEL_ORDER, axis=0),
+            None if every_bone else self._raw[s_b, c_b, bi],
         )  # fmt: skip
         rows[:, _JOINTS] = joints.transpose(2, 0, 1).reshape(len(fi), -1)
-        rows[:, _STATUS] = _status(self._status[s_b, c_b, bi], level_rebuilt, every_bone)
+        if every_bone:
+            rows[:, _STATUS] = JointStatus.TRACKED
+            rows[:, _STATUS.start + ROOT] = self._status[s_b, c_b, bi, ROOT]
+        else:
+            rows[:, _STATUS] = _status(self._status[s_b, c_b, bi], level_rebuilt, False)
         self._rows[s_b, c_b, bi] = rows
 
     def align(self, t_tick_ns: int, bone_length_of: BoneLengthLookup) -> AlignedBodies:
@@ -500,11 +506,13 @@ class FrameAligner:
         deadline = self.deadline_ns
         # The bracketing frames: the latest at or before the tick and the earliest after it; each serves only
         # within the deadline (when the nearest one on a side is beyond it, all on that side are).
-        before = np.argmax(np.where(dt <= 0, dt, _EMPTY), axis=1)
-        after = np.argmin(np.where(dt > 0, dt, -_EMPTY), axis=1)
-        dt_before, dt_after = dt[rows, before], dt[rows, after]
-        has_before = (dt_before <= 0) & (dt_before >= -deadline)
-        has_after = (dt_after > 0) & (dt_after <= deadline)
+        at_or_before = dt <= 0
+        dt_before = np.where(at_or_before, dt, _EMPTY)
+        dt_after = np.where(at_or_before, -_EMPTY, dt)
+        before = np.argmax(dt_before, axis=1)
+        after = np.argmin(dt_after, axis=1)
+        has_before = dt_before[rows, before] >= -deadline
+        has_after = dt_after[rows, after] <= deadline
         both = np.concatenate([has_before, has_after])
         frames = np.concatenate([before, after])
         sensors = np.concatenate([rows, rows])
@@ -523,17 +531,18 @@ class FrameAligner:
             # (A body found in another slot of the later frame would break this: its id is in no other slot there.)
             s_idx, b_idx = np.nonzero(id_before >= 0)
             pair = id_after[s_idx, b_idx] >= 0
-            c_first = before[s_idx]
-            c_second = np.where(pair, after[s_idx], c_first)
-            first = self._rows[s_idx, c_first, b_idx]
-            second = self._rows[s_idx, c_second, b_idx]
+            seq = self._seq[:n_sensors]
+            # Per sensor, the earlier frame's slot, seq and hub time (rows 0-2), the later frame's (3-5); per body.
+            frame_of = np.stack([before, seq[rows, before], t_b, after, seq[rows, after], t_a])[:, s_idx]
+            earlier = frame_of[:3]
+            later = np.where(pair, frame_of[3:], earlier)  # a held body: its earlier frame on both sides
+            first = self._rows[s_idx, earlier[0], b_idx]
+            second = self._rows[s_idx, later[0], b_idx]
             ids = id_before[s_idx, b_idx]
             w = np.where(pair, w_lerp[s_idx], 0.0)
             weight_after = w
-            seq_b = self._seq[s_idx, c_first]
-            seq_a = np.where(pair, self._seq[s_idx, c_second], -1)
-            t_first = t_b[s_idx]
-            t_second = np.where(pair, t_a[s_idx], t_first)
+            seq_b, t_first, t_second = earlier[1], earlier[2], later[2]
+            seq_a = np.where(pair, later[1], -1)
         else:
             # Bodies are matched across the two frames by body id (a body may sit in another slot in each frame):
             # every body of the earlier frame (interpolated, or held), then the later frame's new ones (held).
