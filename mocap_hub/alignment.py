@@ -16,6 +16,7 @@ shared.packets.rebuild_bodies does per frame) and interpolation run once for eve
 from __future__ import annotations
 
 import itertools
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -264,7 +265,7 @@ class CaptureDejitter:
         self._innovation_mean_ns += self._DRIFT_GAIN * (innovation - self._innovation_mean_ns)
         moved = False
         if self._jitter_var_ns2 is not None:
-            spread = np.sqrt(self._jitter_var_ns2 * self._DRIFT_GAIN / (2.0 - self._DRIFT_GAIN))
+            spread = math.sqrt(self._jitter_var_ns2 * self._DRIFT_GAIN / (2.0 - self._DRIFT_GAIN))
             moved = abs(self._innovation_mean_ns) > self._DRIFT_SIGMAS * spread + 1.0
         if abs(innovation) > self._RESTART_FRACTION * self.period_ns or moved:
             self.restarts += 1
