@@ -1,8 +1,9 @@
 """The node agent: one asyncio process per sensor, from its source through the pipeline to the hub.
 
-Tasks, owned by one TaskGroup: the sensor loop (read a frame, run the pipeline, queue it; never waits on the
-network), the hub link (transport.HubLink), the command loop (pause, resume, set tilt, set rate from the hub) and
-a periodic status line. A stop Event, set by SIGTERM/SIGINT (or by the source running out), ends them; the clean
+Tasks, owned by one TaskGroup: the sensor loop (read a frame, run the pipeline, hand it to the link; never waits
+on the network; a base.PacedSource pushes its frames from timer callbacks instead of being iterated), the hub
+link (transport.HubLink), the command loop (pause, resume, set tilt, set rate from the hub) and a periodic status
+line. A stop Event, set by SIGTERM/SIGINT (or by the source running out), ends them; the clean
 stop that follows (closing the source, sending BYE) is bounded by `asyncio.timeout(shutdown_timeout_s)`.
 """
 
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import signal
 import time
@@ -22,7 +24,7 @@ import zmq.asyncio
 import mocap_node
 from mocap_node.config import SMOOTHING_MODES, NodeConfig
 from mocap_node.pipeline import SensorPipeline, Smoothing
-from mocap_node.sources.base import SkeletonSource
+from mocap_node.sources.base import PacedSource, SensorFrame, SkeletonSource
 from mocap_node.transport import HubLink, LinkCounters
 from shared import protocol
 from shared.errors import ConfigError
@@ -195,21 +197,30 @@ class NodeAgent:
 
     # --- the sensor loop -------------------------------------------------------------------------------------
     async def _sensor_loop(self, stop: asyncio.Event, link: HubLink) -> None:
+        on_frame = functools.partial(self._on_frame, link)
         try:
-            async for frame in self.source:
-                self.counters.frames_read += 1
-                if self.paused or not self.rate.admit(frame.t_capture_ns):
-                    continue
-                try:
-                    message = self.pipeline.process(frame)
-                except ValueError as exc:  # a malformed frame from a driver: drop it, keep the sensor running
-                    self.counters.frames_dropped += 1
-                    log.warning("dropped frame at %d: %s", frame.t_capture_ns, exc)
-                    continue
-                link.send_frame(message)
+            if isinstance(self.source, PacedSource):  # one timer callback per frame, no task switch
+                await self.source.deliver(on_frame)
+            else:
+                async for frame in self.source:
+                    on_frame(frame)
             log.info("source %s ended", self.config.source)
         finally:
             stop.set()
+
+    def _on_frame(self, link: HubLink, frame: SensorFrame) -> None:
+        """One frame from the source: count it, thin it, run the pipeline and hand it to the link (which sends it
+        at once or queues it; it never waits on the network)."""
+        self.counters.frames_read += 1
+        if self.paused or not self.rate.admit(frame.t_capture_ns):
+            return
+        try:
+            message = self.pipeline.process(frame)
+        except ValueError as exc:  # a malformed frame from a driver: drop it, keep the sensor running
+            self.counters.frames_dropped += 1
+            log.warning("dropped frame at %d: %s", frame.t_capture_ns, exc)
+            return
+        link.send_frame(message)
 
     async def _status_loop(self, link: HubLink) -> None:
         while True:

@@ -3,8 +3,10 @@
 Layout (docs: the team contracts' ZeroMQ section). The hub binds a ROUTER; the node connects a DEALER whose
 identity is its sensor id. Every message is [type, body] from shared.protocol.encode.
 
-- Data path: `send_frame` never blocks. Frames wait in a bounded queue where the newest wins: when it is full the
-  oldest frame is dropped and counted. A frame the socket refuses (no connection, high-water mark reached) is
+- Data path: `send_frame` never blocks. While the hub is connected and nothing is queued, the frame goes to the
+  socket at once (a non-blocking send from the sensor loop: no task to wake per frame); otherwise it waits in a
+  bounded queue where the newest wins: when it is full the oldest frame is dropped and counted, and the queue is
+  flushed when the hub answers again. A frame the socket refuses (no connection, high-water mark reached) is
   dropped and counted too; the sensor loop never stalls on the network.
 - Control path: HELLO on every new connection and then every `hello_interval_s` until the hub answers with
   anything (CONFIG is its ack); HEARTBEAT every `heartbeat_interval_s` while connected; CLOCK_PING answered at
@@ -14,18 +16,25 @@ identity is its sensor id. Every message is [type, body] from shared.protocol.en
   HELLO resumes every second until the hub answers.
 - ZMQ_IMMEDIATE so nothing queues for a hub that is not there; linger 0 everywhere except a short, bounded
   linger for the final BYE; optional CURVE encryption with the hub's public key and the node's certificate.
+
+The DEALER is a plain (synchronous) zmq.Socket driven from the event loop: every send is non-blocking, and the
+receive side is a reader on the socket's ZMQ_FD that drains whatever has arrived. This costs one loop wake-up per
+burst of hub messages and nothing per frame sent, where zmq.asyncio would make a Future per send and per receive.
+ZMQ_FD is edge-like (any operation on the socket may consume its signal), so after each send the link checks
+ZMQ_EVENTS itself and drains on the next loop pass if a message is waiting.
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import zmq
 import zmq.asyncio
@@ -51,6 +60,7 @@ ZMTP_HEARTBEAT_TIMEOUT_MS = 3000
 _REJECT_WARN_INTERVAL_NS = 10_000_000_000
 # CONFIG keys about the link itself, handled here and not passed on: the hub's ack of HELLO and its request for one.
 _LINK_SETTINGS = frozenset({"hello_ack", "resend_hello"})
+_monitor_ids = itertools.count()  # each link's monitor endpoint is its own, even if a closed link's lingers
 _HANDSHAKE_FAILED = (
     zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
     | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
@@ -114,8 +124,8 @@ class HubLink:
         self._node_clock_ns = node_clock_ns
         self._now_ns = now_ns
         self._queue: deque[protocol.Frame] = deque(maxlen=config.send_queue)
-        self._wake_sender = asyncio.Event()
         self._wake_control = asyncio.Event()
+        self._drain_soon: Callable[[], None] | None = None  # set while the receive side runs
         self._up = asyncio.Event()  # set while connected
         self._down = asyncio.Event()  # set while disconnected
         self._down.set()
@@ -130,14 +140,20 @@ class HubLink:
         except ProtocolError as exc:
             raise ConfigError(f"this node cannot introduce itself: {exc}") from None
         self.socket = self._make_socket(context)
-        self._monitor = self.socket.get_monitor_socket(
-            zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED | _HANDSHAKE_FAILED
+        self._fd = cast(int, self.socket.get(zmq.FD))
+        # Connection events are rare: their PAIR socket is an ordinary zmq.asyncio one.
+        monitor_endpoint = f"inproc://monitor.hub-link-{next(_monitor_ids)}"
+        self.socket.monitor(
+            monitor_endpoint, zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED | _HANDSHAKE_FAILED
         )
+        self._monitor = context.socket(zmq.PAIR)
+        self._monitor.connect(monitor_endpoint)
         self._last_handshake_warn_ns: int | None = None
         self.socket.connect(config.hub)
 
-    def _make_socket(self, context: zmq.asyncio.Context) -> zmq.asyncio.Socket:
-        sock = context.socket(zmq.DEALER)
+    def _make_socket(self, context: zmq.asyncio.Context) -> zmq.Socket[bytes]:
+        # socket_class: a plain socket, still owned by the context (Context.destroy closes it)
+        sock = cast("zmq.Socket[bytes]", context.socket(zmq.DEALER, socket_class=zmq.Socket))  # type: ignore[arg-type]
         sock.setsockopt(zmq.IDENTITY, self._hello.sensor_id.encode("utf-8"))
         sock.setsockopt(zmq.IMMEDIATE, 1)
         sock.setsockopt(zmq.LINGER, 0)
@@ -186,7 +202,7 @@ class HubLink:
         if connected:
             self.counters.connects += 1
             log.info("hub %s connected (%s)", self.config.hub, why)
-            self._wake_sender.set()
+            self._flush_queue()
         else:
             log.warning(
                 "hub %s disconnected (%s); sending HELLO every %.1f s",
@@ -200,44 +216,46 @@ class HubLink:
 
     # --- data path ------------------------------------------------------------------------------------------
     def send_frame(self, frame: protocol.Frame) -> None:
-        """Queue a frame for the hub; never blocks. A full queue drops its oldest frame (counted)."""
+        """Send a frame to the hub, or queue it while the hub is away; never blocks. A full queue drops its
+        oldest frame (counted)."""
+        if self._connected and not self._queue:
+            self._send_frame(frame)
+            return
         if len(self._queue) == self._queue.maxlen:
             self.counters.frames_dropped += 1
         self._queue.append(frame)
-        self._wake_sender.set()
 
-    async def _send_loop(self) -> None:
-        while True:
-            await self._wake_sender.wait()
-            self._wake_sender.clear()
-            while self._connected and self._queue:
-                frame = self._queue.popleft()
-                try:
-                    sent = await self._send(frame)
-                except ProtocolError as exc:  # a frame the protocol refuses: drop it, keep streaming
-                    self._warn_rate_limited("refused to encode frame %d: %s", frame.seq, exc)
-                    sent = False
-                if sent:
-                    self.counters.frames_sent += 1
-                else:
-                    self.counters.frames_dropped += 1
+    def _flush_queue(self) -> None:
+        while self._connected and self._queue:
+            self._send_frame(self._queue.popleft())
 
-    async def _send(self, message: protocol.Message) -> bool:
-        """Send without blocking; False when the socket refuses (no connection or high-water mark reached).
+    def _send_frame(self, frame: protocol.Frame) -> None:
+        try:
+            sent = self._send(frame)
+        except ProtocolError as exc:  # a frame the protocol refuses: drop it, keep streaming
+            self._warn_rate_limited("refused to encode frame %d: %s", frame.seq, exc)
+            sent = False
+        if sent:
+            self.counters.frames_sent += 1
+        else:
+            self.counters.frames_dropped += 1
 
-        With NOBLOCK the awaited send resolves at once, either sent or refused; awaiting it (rather than a
-        synchronous shadow socket) keeps zmq.asyncio's view of the socket's events consistent.
-        """
+    def _send(self, message: protocol.Message) -> bool:
+        """Send without blocking; False when the socket refuses (no connection or high-water mark reached)."""
         if self._closed:
             return False
         try:
-            await self.socket.send_multipart(protocol.encode(message), flags=zmq.NOBLOCK, copy=True)
+            self.socket.send_multipart(protocol.encode(message), flags=zmq.NOBLOCK, copy=True)
         except zmq.Again:
             return False
+        finally:
+            # The send may have taken the FD's signal of a message that arrived meanwhile: look for it.
+            if self._drain_soon is not None and self._events() & zmq.POLLIN:
+                self._drain_soon()
         return True
 
-    async def _send_control(self, message: protocol.Message) -> bool:
-        sent = await self._send(message)
+    def _send_control(self, message: protocol.Message) -> bool:
+        sent = self._send(message)
         if sent and isinstance(message, protocol.Hello):
             self.counters.hellos_sent += 1
         return sent
@@ -266,10 +284,10 @@ class HubLink:
                 next_hello_ns = now
             if self._hello_due or (not self._connected and now >= next_hello_ns):
                 self._hello_due = False
-                await self._send_control(self._hello)
+                self._send_control(self._hello)
                 next_hello_ns = now + int(cfg.hello_interval_s * 1e9)
             if self._connected and now >= next_heartbeat_ns:
-                await self._send_control(self._heartbeat())
+                self._send_control(self._heartbeat())
                 next_heartbeat_ns = now + int(cfg.heartbeat_interval_s * 1e9)
             deadlines = [next_heartbeat_ns if self._connected else next_hello_ns]
             if self._connected and self._last_heard_ns is not None:
@@ -319,8 +337,47 @@ class HubLink:
         self._warn_rate_limited("rejected a message from the hub (%d so far): %s", count, exc)
 
     async def _receive_loop(self) -> None:
-        while True:
-            frames = await self.socket.recv_multipart()
+        """Own the socket's reader: drain arrived messages whenever ZMQ_FD signals, until cancelled."""
+        loop = asyncio.get_running_loop()
+        fd = self._fd
+        failed: asyncio.Future[None] = loop.create_future()
+        scheduled = False
+
+        def drain() -> None:
+            nonlocal scheduled
+            scheduled = False
+            try:
+                self._drain()
+            except Exception as exc:  # a bug (bad input is rejected and counted): end the link's tasks
+                loop.remove_reader(fd)
+                if not failed.done():
+                    failed.set_exception(exc)
+
+        def drain_soon() -> None:
+            nonlocal scheduled
+            if not scheduled:
+                scheduled = True
+                loop.call_soon(drain)
+
+        loop.add_reader(fd, drain)
+        self._drain_soon = drain_soon
+        try:
+            drain()  # anything that arrived before the reader was there
+            await failed
+        finally:
+            self._drain_soon = None
+            loop.remove_reader(fd)
+
+    def _events(self) -> int:
+        return cast(int, self.socket.get(zmq.EVENTS))
+
+    def _drain(self) -> None:
+        # Reading ZMQ_EVENTS also clears ZMQ_FD's signal, so the reader is not called again for nothing.
+        while not self._closed and self._events() & zmq.POLLIN:
+            try:
+                frames = self.socket.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
             t_node_recv_ns = self._node_clock_ns()
             try:
                 message = protocol.decode(frames)
@@ -329,11 +386,11 @@ class HubLink:
                 continue
             self._last_heard_ns = self._now_ns()
             self._set_connected(True, f"hub answered with {type(message).__name__}")
-            await self._dispatch(message, t_node_recv_ns)
+            self._dispatch(message, t_node_recv_ns)
 
-    async def _dispatch(self, message: protocol.Message, t_node_recv_ns: int) -> None:
+    def _dispatch(self, message: protocol.Message, t_node_recv_ns: int) -> None:
         if isinstance(message, protocol.ClockPing):
-            await self._send_control(
+            self._send_control(
                 protocol.ClockPong(
                     sensor_id=self.sensor_id,
                     ping_id=message.ping_id,
@@ -348,7 +405,7 @@ class HubLink:
                 self._on_config(others)
             if message.settings.get("resend_hello"):
                 log.info("hub asked for HELLO again (it restarted)")
-                await self._send_control(self._hello)
+                self._send_control(self._hello)
         elif isinstance(message, protocol.Command):
             self._on_command(message)
         else:
@@ -357,10 +414,8 @@ class HubLink:
     # --- lifecycle ------------------------------------------------------------------------------------------
     async def run(self) -> None:
         """Run the link's tasks until cancelled."""
-        self._wake_sender.set()
         async with asyncio.TaskGroup() as tasks:
             tasks.create_task(self._receive_loop(), name="hub-receive")
-            tasks.create_task(self._send_loop(), name="hub-send")
             tasks.create_task(self._control_loop(), name="hub-control")
             tasks.create_task(self._monitor_loop(), name="hub-monitor")
 
@@ -371,7 +426,7 @@ class HubLink:
         """
         if self._closed:
             return False
-        bye_sent = await self._send(protocol.Bye(sensor_id=self.sensor_id, reason=reason))
+        bye_sent = self._send(protocol.Bye(sensor_id=self.sensor_id, reason=reason))
         self._closed = True
         self.socket.disable_monitor()
         self._monitor.close(linger=0)

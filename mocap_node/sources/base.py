@@ -8,7 +8,7 @@ beside the frame in `truth` and never inside what the hub fuses.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -76,3 +76,13 @@ class SkeletonSource(Protocol):
     def __aiter__(self) -> AsyncIterator[SensorFrame]: ...
 
     async def aclose(self) -> None: ...
+
+
+@runtime_checkable
+class PacedSource(SkeletonSource, Protocol):
+    """A source that can also push its frames: `await source.deliver(on_frame)` calls on_frame(frame) on the event
+    loop as each frame arrives, the frames and times its iterator would give, until aclose() or cancellation.
+    A paced source (the simulator) hands a frame over from one timer callback, without the Future and task
+    switch an iterator costs per frame; on_frame must not block, and what it raises ends deliver()."""
+
+    async def deliver(self, on_frame: Callable[[SensorFrame], None]) -> None: ...

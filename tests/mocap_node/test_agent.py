@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 
 import numpy as np
 import pytest
@@ -81,20 +81,19 @@ class ScriptedSource:
     def __aiter__(self) -> AsyncIterator[SensorFrame]:
         return self._frames()
 
+    def frame(self, i: int) -> SensorFrame:
+        status = np.full(20, JointStatus.TRACKED, dtype=np.int8)
+        joints = (
+            self._joints[:19] if self.bad_every and i % self.bad_every == self.bad_every - 1 else self._joints
+        )
+        body = BodyObservation(body_id=3, joints_m=joints, status=status[: len(joints)])
+        return SensorFrame(sensor_id="scripted-1", t_capture_ns=1_000_000_000 + i * PERIOD_NS, bodies=(body,))
+
     async def _frames(self) -> AsyncIterator[SensorFrame]:
         i = 0
-        status = np.full(20, JointStatus.TRACKED, dtype=np.int8)
         while self.n_frames is None or i < self.n_frames:
             await asyncio.sleep(PERIOD_NS * 1e-9)  # the sensor's own pace
-            joints = (
-                self._joints[:19]
-                if self.bad_every and i % self.bad_every == self.bad_every - 1
-                else self._joints
-            )
-            body = BodyObservation(body_id=3, joints_m=joints, status=status[: len(joints)])
-            yield SensorFrame(
-                sensor_id="scripted-1", t_capture_ns=1_000_000_000 + i * PERIOD_NS, bodies=(body,)
-            )
+            yield self.frame(i)
             self.streaming.set()
             i += 1
 
@@ -105,6 +104,39 @@ class ScriptedSource:
 
     async def aclose(self) -> None:
         self.closed = True
+
+
+class PacedScriptedSource(ScriptedSource):
+    """The scripted frames pushed from loop timers (a base.PacedSource, as the simulator is)."""
+
+    def __init__(self, n_frames: int | None = None) -> None:
+        super().__init__(n_frames)
+        self.pushed = 0
+
+    def __aiter__(self) -> AsyncIterator[SensorFrame]:
+        raise AssertionError("a paced source is not iterated by the agent")
+
+    async def deliver(self, on_frame: Callable[[SensorFrame], None]) -> None:
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+        timer: asyncio.TimerHandle | None = None
+
+        def tick(i: int) -> None:
+            nonlocal timer
+            if self.closed or (self.n_frames is not None and i >= self.n_frames):
+                done.set_result(None)
+                return
+            on_frame(self.frame(i))
+            self.pushed += 1
+            self.streaming.set()
+            timer = loop.call_later(PERIOD_NS * 1e-9, tick, i + 1)
+
+        timer = loop.call_later(PERIOD_NS * 1e-9, tick, 0)
+        try:
+            await done
+        finally:
+            if timer is not None:
+                timer.cancel()
 
 
 class Hub:
@@ -346,6 +378,23 @@ async def test_source_ending_stops_the_agent(context: zmq.asyncio.Context) -> No
     async with asyncio.timeout(WAIT_S):
         await agent.run(stop)  # returns by itself: the source ran out
     assert stop.is_set() and source.closed and agent.counters.frames_read == 5
+    hub.socket.close(linger=0)
+
+
+async def test_a_paced_source_pushes_frames_and_its_end_stops_the_agent(context: zmq.asyncio.Context) -> None:
+    hub = Hub(context)
+    source = PacedScriptedSource(n_frames=30)
+    agent = NodeAgent(config(hub), source, context=context)
+    run = asyncio.create_task(agent.run(asyncio.Event()))
+    await hub.accept()
+    frame = await hub.expect(protocol.Frame)
+    assert isinstance(frame, protocol.Frame) and frame.bodies[0].body_id == 3
+    bye = await hub.expect(protocol.Bye)  # the source ran out: the agent stops by itself
+    async with asyncio.timeout(WAIT_S):
+        await run
+    assert bye == protocol.Bye(sensor_id="scripted-1", reason="stop")
+    assert source.pushed == agent.counters.frames_read == 30 and source.closed
+    assert agent.counters.frames_sent + agent.counters.frames_dropped == 30
     hub.socket.close(linger=0)
 
 

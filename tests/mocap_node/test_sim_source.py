@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import asyncio
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from mocap_node.sim import Scenario, SimulatedRoom, load_rig
-from mocap_node.sources.base import SensorFrame, SkeletonSource
+from mocap_node.sources.base import PacedSource, SensorFrame, SkeletonSource
 from mocap_node.sources.simulated import SimulatedSource, parse_spec
 
 S = 1_000_000_000
@@ -21,6 +25,7 @@ class FakeClock:
     def __init__(self, now_ns: int) -> None:
         self.now_ns = now_ns
         self.slept_s: list[float] = []
+        self.timers: list[asyncio.Handle] = []
 
     def now(self) -> int:
         return self.now_ns
@@ -28,6 +33,34 @@ class FakeClock:
     async def sleep(self, seconds: float) -> None:
         self.slept_s.append(seconds)
         self.now_ns += round(seconds * 1e9)
+
+    def call_later(self, seconds: float, callback: Callable[..., object], *args: Any) -> asyncio.Handle:
+        """deliver()'s timer: the time passes at once, the callback runs on the loop's next pass."""
+        self.slept_s.append(seconds)
+        self.now_ns += round(seconds * 1e9)
+        self.timers.append(asyncio.get_running_loop().call_soon(callback, *args))
+        return self.timers[-1]
+
+
+def fake_source(spec: str, clock: FakeClock) -> SimulatedSource:
+    return SimulatedSource.from_spec(spec, now_ns=clock.now, sleep=clock.sleep, call_later=clock.call_later)
+
+
+async def _delivered(
+    source: SimulatedSource, n: int, clock: FakeClock, on_frame: Callable[[int], None] = lambda i: None
+) -> list[tuple[SensorFrame, int]]:
+    """The first n frames deliver() hands over, with the (fake) time of each; on_frame(i) runs after the i-th."""
+    out: list[tuple[SensorFrame, int]] = []
+
+    def take(frame: SensorFrame) -> None:
+        out.append((frame, clock.now()))
+        on_frame(len(out))
+        if len(out) == n:
+            asyncio.get_running_loop().create_task(source.aclose())
+
+    async with asyncio.timeout(30):
+        await source.deliver(take)
+    return out
 
 
 async def _take(source: SimulatedSource, n: int, clock: FakeClock) -> list[tuple[SensorFrame, int]]:
@@ -182,3 +215,99 @@ def test_specs_name_rig_sensor_and_options(tmp_path: Path) -> None:
     ):
         with pytest.raises(ValueError, match=message):
             SimulatedSource.from_spec(bad)
+
+
+SPEC_WALK = "arc3/2?preset=typical&seed=7&scenario=walk&motion=procedural"
+
+
+async def test_deliver_hands_over_the_iterators_frames_at_the_same_times() -> None:
+    clock = FakeClock(START)
+    iterated = await _take(fake_source(SPEC_WALK, clock), 75, clock)  # past the first batch
+    clock = FakeClock(START)
+    source = fake_source(SPEC_WALK, clock)
+    assert isinstance(source, PacedSource)
+    delivered = await _delivered(source, 75, clock)
+    assert len(delivered) == 75 and clock.slept_s and min(clock.slept_s) > 0
+    for (got, t_got), (want, t_want) in zip(delivered, iterated, strict=True):
+        assert t_got == t_want  # paced: handed over when delivered, capture + latency
+        assert got.t_capture_ns == want.t_capture_ns
+        assert [b.body_id for b in got.bodies] == [b.body_id for b in want.bodies]
+        for a, b in zip(got.bodies, want.bodies, strict=True):
+            np.testing.assert_array_equal(a.joints_m, b.joints_m)
+            np.testing.assert_array_equal(a.status, b.status)
+
+
+async def test_deliver_skips_to_the_newest_frames_after_falling_behind() -> None:
+    clock = FakeClock(START)
+
+    def suspend(i: int) -> None:
+        if i == 5:
+            clock.now_ns += 10 * S  # beyond the batch ahead: started afresh
+        if i == 40:
+            clock.now_ns += 3 * S // 2  # inside the batch ahead
+
+    source = fake_source("single?preset=ideal&motion=procedural", clock)
+    frames = [f for f, _ in await _delivered(source, 46, clock, suspend)]
+    truth = [f.truth.t_true_ns for f in frames if f.truth is not None]
+    assert len(truth) == 46
+    assert truth[5] - truth[4] > 9 * S and 1.4 * S < truth[40] - truth[39] < 1.7 * S
+    steps = np.diff([f.t_capture_ns for f in frames])
+    assert np.delete(steps, [4, 39]).max() < S // 20  # 30 Hz again after each jump
+    assert [b.body_id for b in frames[40].bodies] == [b.body_id for b in frames[39].bodies] == [0]
+
+
+async def test_deliver_with_the_real_loop_is_paced_on_the_wall_clock() -> None:
+    source = SimulatedSource.from_spec("single?preset=ideal&motion=procedural")
+    t_deliver_ns: dict[int, int] = {}  # by capture time, from the batches the source simulates
+    batched = source.room.frames_for_indices
+
+    def recording(sensor_id: str, k0: int, n: int) -> list[tuple[SensorFrame, int, bool]]:
+        frames = batched(sensor_id, k0, n)
+        t_deliver_ns.update((frame.t_capture_ns, t) for frame, t, _ in frames)
+        return frames
+
+    source.room.frames_for_indices = recording  # type: ignore[method-assign]
+    early_ms: list[float] = []
+
+    def take(frame: SensorFrame) -> None:
+        early_ms.append((t_deliver_ns[frame.t_capture_ns] - time.time_ns()) / 1e6)
+        if len(early_ms) == 6:
+            asyncio.get_running_loop().create_task(source.aclose())
+
+    async with asyncio.timeout(10):
+        await source.deliver(take)
+    assert len(early_ms) == 6
+    assert max(early_ms) < 2.0  # never early, beyond the loop clock's resolution
+
+
+async def test_an_error_in_on_frame_ends_deliver_and_cancelling_stops_the_timers() -> None:
+    clock = FakeClock(START)
+    source = fake_source("pair30/k2?motion=procedural", clock)
+
+    def fail(frame: SensorFrame) -> None:
+        raise RuntimeError("the consumer broke")
+
+    with pytest.raises(RuntimeError, match="consumer broke"):
+        async with asyncio.timeout(10):
+            await source.deliver(fail)
+
+    clock = FakeClock(START)
+    source = fake_source("pair30/k2?motion=procedural", clock)
+    got: list[SensorFrame] = []
+    first = asyncio.Event()
+
+    def take(frame: SensorFrame) -> None:
+        got.append(frame)
+        first.set()
+
+    task = asyncio.create_task(source.deliver(take))
+    async with asyncio.timeout(10):
+        await first.wait()
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert clock.timers and clock.timers[-1].cancelled()  # the timer of the next frame went with the task
+    seen = len(got)
+    for _ in range(5):  # the fake timers fire on the loop's next pass: none is left to fire
+        await asyncio.sleep(0)
+    assert len(got) == seen

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import select
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import cast
 
 import pytest
 import zmq
@@ -186,6 +188,46 @@ async def test_newest_frames_win_while_the_hub_is_away(context: zmq.asyncio.Cont
             while beat.frames_sent < 4:
                 _, beat = await hub.expect(protocol.Heartbeat)  # type: ignore[assignment]
         assert (beat.frames_sent, beat.frames_dropped) == (4, 6)
+    hub.close()
+
+
+async def test_while_connected_a_frame_goes_to_the_socket_at_once(context: zmq.asyncio.Context) -> None:
+    hub = Hub(context)
+    counters = LinkCounters()
+    link = HubLink(fast_config(hub.endpoint), HELLO, context=context, counters=counters)
+    async with running(link):
+        identity, _ = await hub.expect(protocol.Hello)
+        await hub.send(identity, protocol.Config(settings={}))
+        await connected(link)
+        link.send_frame(frame(1))  # from the caller's own step: no task to wake, nothing queued
+        assert (counters.frames_sent, link.queued) == (1, 0)
+        _, sent = await hub.expect(protocol.Frame)
+        assert isinstance(sent, protocol.Frame) and sent.seq == 1
+    hub.close()
+
+
+async def test_a_ping_whose_signal_a_send_took_is_still_answered(context: zmq.asyncio.Context) -> None:
+    """ZMQ_FD is edge-like: a send that runs just after a message arrived takes the FD's signal of it, and the
+    loop's reader would not hear of the message until some later signal. The link looks after every send."""
+    hub = Hub(context)
+    # Nothing else may signal the FD meanwhile: no heartbeat due, and a high-water mark so high that the I/O
+    # thread's acknowledgements of sent messages (every sndhwm / 2) do not come within the test.
+    quiet = fast_config(hub.endpoint, heartbeat_interval_s=60.0, hub_timeout_s=120.0, sndhwm=1000)
+    link = HubLink(quiet, HELLO, context=context)
+    async with running(link):
+        identity, _ = await hub.expect(protocol.Hello)
+        await hub.send(identity, protocol.Config(settings={}))
+        await connected(link)
+        await hub.expect(protocol.Heartbeat)  # the first heartbeat; the next is a minute away
+        fd = cast(int, link.socket.get(zmq.FD))
+        for ping_id in range(5):
+            await hub.send(identity, protocol.ClockPing(ping_id=ping_id, t_hub_send_ns=1))
+            # Hold the loop until the ping has reached the node's socket, then send before the reader runs.
+            readable, _, _ = select.select([fd], [], [], WAIT_S)
+            assert readable
+            link.send_frame(frame(ping_id))
+            _, pong = await hub.expect(protocol.ClockPong)
+            assert isinstance(pong, protocol.ClockPong) and pong.ping_id == ping_id
     hub.close()
 
 
