@@ -65,11 +65,11 @@ _PATH = np.zeros((N_UNIFORM_JOINTS, N_BONES))
 for _k in range(N_BONES):
     _PATH[_CHILD_JOINT[_k], _k] = 1.0
     _PATH[_CHILD_JOINT[_k]] += _PATH[_PARENT_JOINT[_k]]  # parents come first in level order
-# Rodrigues' matrix entries (row-major, 9) from the rotation vector r: the cross-product matrix [r]x is _SKEW @ r,
-# the outer product r r^T has entries r[i] * r[j].
-_SKEW = np.zeros((9, 3))
-for _entry, _component, _sign in ((1, 2, -1.0), (2, 1, 1.0), (3, 2, 1.0), (5, 0, -1.0), (6, 1, -1.0), (7, 0, 1.0)):
-    _SKEW[_entry, _component] = _sign
+# Rodrigues' matrix entries (row-major, 9) from the rotation vector r: the cross-product matrix [r]x has entry e =
+# sign[e] * r[component[e]] (0 on the diagonal), the outer product r r^T has entries r[i] * r[j]. (Not a matrix
+# product: numpy's matmul broadcast over bones is far slower than a gather here.)
+_SKEW_COMPONENT = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
+_SKEW_SIGN = np.array([0.0, -1.0, 1.0, 1.0, 0.0, -1.0, -1.0, 1.0, 0.0])[:, None]
 _OUTER_I = np.repeat(np.arange(3), 3)
 _OUTER_J = np.tile(np.arange(3), 3)
 _EYE9 = np.eye(3).reshape(9, 1)
@@ -82,7 +82,7 @@ def _minus_rotation_matrices(rotvec: FloatArray) -> FloatArray:
     theta = np.sqrt(np.einsum("kin,kin->kn", rotvec, rotvec))
     safe = np.maximum(theta, 1e-150)  # theta = 0: the skew and outer terms vanish with r, any finite factor does
     cos = np.cos(theta)
-    minus = (_SKEW @ rotvec) * (-np.sin(safe) / safe)[:, None]
+    minus = rotvec.take(_SKEW_COMPONENT, axis=1) * (_SKEW_SIGN * (-np.sin(safe) / safe)[:, None])
     minus += rotvec.take(_OUTER_I, axis=1) * rotvec.take(_OUTER_J, axis=1) * ((cos - 1.0) / (safe * safe))[:, None]
     minus -= _EYE9 * cos[:, None]
     return minus.reshape(len(rotvec), 3, 3, -1)
