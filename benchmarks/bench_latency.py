@@ -141,6 +141,10 @@ class Hub:
         stat = Path(f"/proc/{self.process.pid}/stat").read_text().rsplit(")", 1)[1].split()
         return (int(stat[11]) + int(stat[12])) / CLOCK_TICKS_PER_S  # utime, stime
 
+    def runqueue_wait_s(self) -> float:
+        """Time the hub's main thread (its event loop) was runnable but waiting for a CPU (/proc/PID/schedstat)."""
+        return int(Path(f"/proc/{self.process.pid}/schedstat").read_text().split()[1]) / 1e9
+
     def stop(self) -> None:
         self.process.terminate()
         try:
@@ -179,12 +183,12 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
     try:
         async with httpx.AsyncClient(base_url=hub.http, timeout=10) as http:
             await asyncio.sleep(warmup)
-            cpu_before, wall_before = hub.cpu_s(), time.monotonic()
+            cpu_before, wall_before, wait_before = hub.cpu_s(), time.monotonic(), hub.runqueue_wait_s()
             status_before = (await http.get("/api/status")).json()
             recording.set()
             await asyncio.sleep(seconds)
             recording.clear()
-            cpu_after, wall_after = hub.cpu_s(), time.monotonic()
+            cpu_after, wall_after, wait_after = hub.cpu_s(), time.monotonic(), hub.runqueue_wait_s()
             status = (await http.get("/api/status")).json()
             done.set()
             stop.set()
@@ -215,6 +219,7 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
         "tick_overruns": status["tick_overruns"] - status_before["tick_overruns"],
         "ticks": status["ticks"] - status_before["ticks"],
         "load_average": os.getloadavg()[0],
+        "runqueue_wait_percent": 100.0 * (wait_after - wait_before) / (wall_after - wall_before),
     }
     if measure_cpu:
         wall_s = wall_after - wall_before
@@ -284,7 +289,8 @@ def _row_text(row: dict[str, float]) -> str:
             f"frames sent {int(row['frames_sent'])} received {int(row['frames_received'])} gaps {int(row['drops'])}; "
             f"hub tick p50 {row['tick_cost_ms_p50']:.2f} ms (of which serialise + fan-out "
             f"{row['fanout_cost_ms_p50']:.2f}); ticks {int(row['ticks'])}, "
-            f"overruns {int(row['tick_overruns'])}; load {row['load_average']:.1f}")
+            f"overruns {int(row['tick_overruns'])}; load {row['load_average']:.1f}, hub waited for a CPU "
+            f"{row['runqueue_wait_percent']:.0f}% of the time")
     if "cpu_percent" in row:
         text += f"; hub CPU {row['cpu_percent']:.1f} %"
     if "cpu_engine_tick_percent" in row:

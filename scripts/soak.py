@@ -87,6 +87,12 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
 
 
+def runqueue_wait_s(pid: int) -> float:
+    """Time the process's main thread (the hub's event loop) spent runnable but waiting for a CPU, since it
+    started (/proc/PID/schedstat): on a shared machine, the part of any lateness that is not the hub's own doing."""
+    return int(Path(f"/proc/{pid}/schedstat").read_text().split()[1]) / 1e9
+
+
 def rss_bytes(pid: int) -> int:
     return int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * PAGE_BYTES
 
@@ -183,6 +189,7 @@ async def soak(args: argparse.Namespace) -> int:
                 farms = [p.pid for p in processes[1:]]
                 t0, rss0 = time.monotonic(), rss_bytes(hub.pid)
                 cpu0 = {pid: cpu_s(pid) for pid in [hub.pid, *farms]}
+                wait0 = runqueue_wait_s(hub.pid)
                 for client in clients:
                     client.measuring = True
                 rss_samples = [rss0]
@@ -197,6 +204,7 @@ async def soak(args: argparse.Namespace) -> int:
                 for client in clients:
                     client.measuring = False
                 cpu1 = {pid: cpu_s(pid) for pid in cpu0}
+                wait1 = runqueue_wait_s(hub.pid)
                 status1 = (await http.get("/api/status")).json()
                 sensors = (await http.get("/api/sensors")).json()
             for task in tasks:
@@ -251,6 +259,8 @@ async def soak(args: argparse.Namespace) -> int:
     farm_cpu = 100 * sum(cpu1[p] - cpu0[p] for p in cpu0 if p != hub.pid) / elapsed_s
     print(f"CPU: hub {hub_cpu:.0f}% of a core, node farms {farm_cpu:.0f}% (machine: {os.cpu_count()} cores, "
           f"load {os.getloadavg()[0]:.1f})")
+    print(f"  the hub's event loop waited for a CPU {100 * (wait1 - wait0) / elapsed_s:.0f}% of the time "
+          f"(runnable, not running: the machine's other work; a quiet machine shows ~0%)")
     split0, split1 = status0.get("cpu_s"), status1.get("cpu_s")
     if split0 and split1:
         parts = {key: 100 * (split1[key] - split0[key]) / elapsed_s for key in split1}
