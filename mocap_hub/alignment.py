@@ -534,7 +534,8 @@ class FrameAligner:
             pair = id_after[s_idx, b_idx] >= 0
             seq = self._seq[:n_sensors]
             # Per sensor, the earlier frame's slot, seq and hub time (rows 0-2), the later frame's (3-5); per body.
-            frame_of = np.stack([before, seq[rows, before], t_b, after, seq[rows, after], t_a])[:, s_idx]
+            frame_of = np.concatenate([before, seq[rows, before], t_b, after, seq[rows, after], t_a])
+            frame_of = frame_of.reshape(6, n_sensors)[:, s_idx]
             earlier = frame_of[:3]
             later = np.where(pair, frame_of[3:], earlier)  # a held body: its earlier frame on both sides
             first = self._rows[s_idx, earlier[0], b_idx]
