@@ -386,6 +386,7 @@ class RuntimeCalibrator:
         self._graph_dirty = True
         self._solve_pending = False
         self._last_call_ns: int | None = None
+        self._stale_checked_ns = np.iinfo(np.int64).min // 2
         self._graph_solved_ns = np.iinfo(np.int64).min // 2
         #: how many times a sensor was found moved (a residual jump) and re-solved
         self.moves_detected = 0
@@ -601,7 +602,9 @@ class RuntimeCalibrator:
             self._store(t, rows, joints, weights)
             self._stored += 1
             self._check_jumps(t, rows)
-            self._check_stale(t)
+            if t - self._stale_checked_ns >= _NS_PER_S // 2:
+                self._check_stale(t)
+                self._stale_checked_ns = t
             self._solve_pending = True
         else:
             starved = graph_due and t - self._graph_solved_ns >= 2 * graph_period_ns
@@ -694,18 +697,22 @@ class RuntimeCalibrator:
         co_observed = present.astype(np.float64) @ present.T.astype(np.float64)  # (S, S) joints seen by both
         self._ring_m[slot, edge] = moments[target, source]
         self._ring_joints[slot, edge] = joint_bits
-        # the left/right-swapped moments, for the pairs whose solves look for mirrored frames (not yet locked) and
-        # for the jump check of the locked ones (a flipped skeleton is not a moved sensor)
-        persons_n = points.shape[1] // N_UNIFORM_JOINTS
-        mirror = (np.arange(persons_n)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
-        flipped = pair_moments(points, target_w, points[:, mirror], source_w[:, mirror])
-        self._ring_flip[slot, edge] = flipped[target, source]
+        # the left/right-swapped moments, for the solves that look for mirrored frames (when that test is on)
+        if cfg.mirror_fit_ratio > 0:
+            self._ring_flip[slot, edge] = self._flipped_moments(points, target_w, source_w)[target, source]
         seen = co_observed[target, source] >= cfg.min_joints
         self._e.new_data[edge[seen]] += 1
         self._s.last_seen_ns[rows[target[seen]]] = t
         self._s.last_seen_ns[rows[source[seen]]] = t
         # kept for the jump check of this frame
-        self._frame = (target, source, edge, seen, moments)
+        self._frame = (target, source, edge, seen, moments, points, target_w, source_w)
+
+    @staticmethod
+    def _flipped_moments(points: FloatArray, target_w: FloatArray, source_w: FloatArray) -> FloatArray:
+        """(S, S, K) pair_moments with every source skeleton's left and right swapped."""
+        persons = points.shape[1] // N_UNIFORM_JOINTS
+        mirror = (np.arange(persons)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
+        return pair_moments(points, target_w, points[:, mirror], source_w[:, mirror])
 
     def _joint_agreement(self, rows: npt.NDArray[np.intp], points: FloatArray, weight: FloatArray) -> FloatArray:
         """(S, N) Tukey biweights of each sensor's joints by their distance, in the world, from the other placed
@@ -753,22 +760,23 @@ class RuntimeCalibrator:
         cfg = self.config
         if self._frame is None:
             return
-        target, source, edge, seen, moments = self._frame
+        target, source, edge, seen, moments, points, target_w, source_w = self._frame
         check = self._e.locked[edge] & seen
         if not check.any():
             return
         target, source, edge = target[check], source[check], edge[check]
         rotation, translation = self._e.rotation[edge], self._e.translation[edge]
         frame = moments[target, source]
-        rms_mm = 1000.0 * np.sqrt(residual_ss_from_moments(frame, rotation, translation) / frame[:, 0])
-        # a flipped skeleton is not a moved sensor: the source's left/right-swapped joints may fit instead
-        flipped = self._ring_flip[self._new_slot, edge]
-        flipped_mm = 1000.0 * np.sqrt(
-            residual_ss_from_moments(flipped, rotation, translation) / np.maximum(flipped[:, 0], 1e-12)
-        )
-        frame_mm = np.minimum(rms_mm, np.where(flipped[:, 0] > 0, flipped_mm, np.inf))
+        frame_mm = 1000.0 * np.sqrt(residual_ss_from_moments(frame, rotation, translation) / frame[:, 0])
         edge_mm = self._e.residual_mm[edge]
-        bad = frame_mm > np.maximum(cfg.jump_factor * edge_mm, edge_mm + cfg.jump_margin_mm)
+        limit_mm = np.maximum(cfg.jump_factor * edge_mm, edge_mm + cfg.jump_margin_mm)
+        bad = frame_mm > limit_mm
+        if bad.any():
+            # a flipped skeleton is not a moved sensor: the source's left/right-swapped joints may fit instead
+            flipped = self._flipped_moments(points, target_w, source_w)[target[bad], source[bad]]
+            flipped_mm = 1000.0 * np.sqrt(residual_ss_from_moments(flipped, rotation[bad], translation[bad])
+                                          / np.maximum(flipped[:, 0], 1e-12))
+            bad[bad] = np.where(flipped[:, 0] > 0, flipped_mm, np.inf) > limit_mm[bad]
         self._e.first_bad_ns[edge[bad & (self._e.bad[edge] == 0)]] = t
         self._e.bad[edge] = np.where(bad, self._e.bad[edge] + 1, 0)
         broken = edge[self._e.bad[edge] >= cfg.jump_frames]
@@ -936,7 +944,11 @@ class RuntimeCalibrator:
         n_frames = has_frame.shape[1]
         count = has_frame.sum(-1)
         use = has_frame
-        for _ in range(cfg.irls_iterations - (1 if has.all() else 0)):
+        # a warm start needs fewer rounds; a locked estimate, one (its residuals already pick the frames)
+        rounds = cfg.irls_iterations - (1 if has.all() else 0)
+        if self._e.locked[edge[ok]].all():
+            rounds = 1
+        for _ in range(rounds):
             frame_ms = residual_ss_from_moments(moments, r_est[:, None], t_est[:, None]) / np.maximum(frame_w, 1e-12)
             # the median frame's mean square (frames without data sort last)
             ordered = np.sort(np.where(has_frame, frame_ms, np.inf), axis=-1)
@@ -1094,6 +1106,10 @@ class RuntimeCalibrator:
         self._e.history_translation[rec, slot] = t_new[record]
         self._e.history_n[rec] += 1
         self._e.history_t_ns[rec] = t
+        staying = self._e.locked[edge] & ~restart
+        if staying.all():  # locked and not restarted: the lock test has nothing to decide
+            self._version += 1
+            return
         full = self._e.history_n[edge] >= cfg.spread_solves
         # (E, K): how far each recent solve is from the estimate; unfilled rows do not count (full is False)
         spread = np.swapaxes(self._e.history_rotation[edge], -1, -2) @ r_blend[:, None]
