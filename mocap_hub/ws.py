@@ -43,11 +43,20 @@ def nan_to_none(values: npt.ArrayLike, decimals: int) -> list[Any]:
     if array.ndim == 0:
         return None if np.isnan(array) else float(array)  # type: ignore[return-value]
     nan = np.isnan(array)
-    if nan.any():
+    n_nan = int(np.count_nonzero(nan))
+    if n_nan == 0:
+        return array.tolist()
+    if n_nan * 8 > array.size:  # many (an uncalibrated sensor's pose, a view without bodies): box them all
         values_or_none = array.astype(object)
         values_or_none[nan] = None
         return values_or_none.tolist()
-    return array.tolist()
+    nested: list[Any] = array.tolist()  # few (a person's unknown joints): patch them in the lists
+    for index in np.argwhere(nan).tolist():
+        row = nested
+        for i in index[:-1]:
+            row = row[i]
+        row[index[-1]] = None
+    return nested
 
 
 def _state_name(state: object) -> str:
@@ -93,8 +102,22 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
                                         for v in views]), 6) if views else [])
     angles = nan_to_none(np.array([(v.alpha_deg, v.beta_deg, v.calibration.residual_mm) for v in views],
                                   dtype=np.float64).reshape(len(views), 3), 2)
+    skeletons: list[list[dict[str, Any]]] = [[] for _ in views]
+    if with_skeletons and views:
+        # All sensors' skeletons converted in one pass, then dealt back to their sensors.
+        joints = [np.asarray(v.joints_world_m, dtype=np.float64).reshape(-1, n_joints, 3) for v in views]
+        all_joints = nan_to_none(np.concatenate(joints), 5)
+        all_persons = np.concatenate([np.asarray(v.person_of_body, dtype=np.int64).reshape(-1)
+                                      for v in views]).tolist()
+        start = 0
+        for k, view_joints in enumerate(joints):
+            end = start + len(view_joints)
+            skeletons[k] = [{"person": p, "joints_m": j}
+                            for j, p in zip(all_joints[start:end], all_persons[start:end], strict=True)]
+            start = end
     sensors = []
-    for view, world_from_sensor, (alpha_deg, beta_deg, residual_mm) in zip(views, transforms, angles, strict=True):
+    for view, world_from_sensor, (alpha_deg, beta_deg, residual_mm), view_skeletons in zip(
+            views, transforms, angles, skeletons, strict=True):
         calibration = view.calibration
         entry: dict[str, Any] = {
             "id": view.sensor_id,
@@ -112,11 +135,7 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
             "world_from_sensor": world_from_sensor,
         }
         if with_skeletons:
-            entry["skeletons"] = [
-                {"person": int(p), "joints_m": j}
-                for j, p in zip(nan_to_none(view.joints_world_m, 5), np.asarray(view.person_of_body).tolist(),
-                                strict=True)
-            ]
+            entry["skeletons"] = view_skeletons
         sensors.append(entry)
     return {
         "type": "skeleton",

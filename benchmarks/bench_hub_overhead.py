@@ -1,0 +1,141 @@
+"""The hub's own CPU per message and per tick, outside the fusion engine, in one process without sockets.
+
+    .venv/bin/python benchmarks/bench_hub_overhead.py [--ticks 300] [--repeat 5]
+
+bench_latency measures the whole hub through its sockets on a machine that others share; this measures the
+hub's own code paths alone, in CPU time (time.process_time), best of --repeat passes, so the figures hold on a
+busy machine: per FRAME, Ingest.handle (decode, checks, per-sensor bookkeeping) with the engine's push_frame
+timed apart; per tick, the skeleton message (tick_message) and its JSON and msgpack encodings, and the hand-off
+to 1, 10 and 100 clients' latest-wins slots. Not included: the socket and event-loop work (receiving, the
+WebSocket sends), which bench_latency's hub CPU covers. The frames are bench_latency's standing body, one per
+sensor per tick; the engine (real, fed on an injected clock) is only the source of realistic ticks here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+from mocap_hub.engine import FusionEngine  # noqa: E402
+from mocap_hub.ingest import Ingest  # noqa: E402
+from mocap_hub.ws import SkeletonBroadcaster, encode, tick_message  # noqa: E402
+from shared import protocol  # noqa: E402
+from shared.packets import pack_body  # noqa: E402
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_latency import STANDING_M  # noqa: E402
+
+PERIOD_NS = 33_333_333
+
+
+def best_s(step: Callable[[], object], repeat: int) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        start = time.process_time()
+        step()
+        best = min(best, time.process_time() - start)
+    return best
+
+
+def scenario(n_sensors: int, n_ticks: int, repeat: int) -> None:
+    clock = [0]
+    engine = FusionEngine(now_ns=lambda: clock[0])
+    ingest = Ingest(engine, now_ns=lambda: clock[0])
+    identities = [f"s{i:02d}".encode() for i in range(n_sensors)]
+    for identity in identities:
+        kind, body = protocol.encode(protocol.Hello(f"node-{identity.decode()}", identity.decode(), "simulated",
+                                                    "uniform", "bench", 30.0))
+        ingest.handle(identity, kind, body, 0)
+    packet = pack_body(0, STANDING_M, np.full(20, 2, dtype=np.int8))
+
+    def frames_of(first_seq: int, ticks: int = n_ticks) -> list[tuple[bytes, bytes, bytes, int]]:
+        messages = []
+        for k in range(ticks):
+            for i, identity in enumerate(identities):
+                t_ns = (first_seq + k) * PERIOD_NS + i * PERIOD_NS // n_sensors
+                kind, body = protocol.encode(protocol.Frame(identity.decode(), first_seq + k, t_ns, (packet,)))
+                messages.append((identity, kind, body, t_ns))
+        return messages
+
+    # Warm the engine up (persons, calibration), then time fresh frames: every pass gets frames it has not seen,
+    # so none is refused as reordered.
+    warm_ticks = max(n_ticks, 150)
+    for identity, kind, body, t_ns in frames_of(1, warm_ticks):
+        clock[0] = t_ns
+        ingest.handle(identity, kind, body, t_ns)
+        if identity == identities[-1]:
+            engine.tick(t_ns)
+    tick = engine.tick(clock[0])  # now, before the timed frames below move the engine's buffers on
+    passes = [frames_of(1 + warm_ticks + n_ticks * p) for p in range(repeat)]
+    n_messages = len(passes[0])
+
+    def handle_pass() -> None:
+        for identity, kind, body, t_ns in passes.pop():
+            ingest.handle(identity, kind, body, t_ns)
+
+    handle_us = best_s(handle_pass, repeat) / n_messages * 1e6
+    fresh = frames_of(1 + warm_ticks + n_ticks * repeat)
+    decode_us = best_s(lambda: [protocol.decode([k, b]) for _, k, b, _ in fresh], repeat) / n_messages * 1e6
+    decoded = [m for _, kind, body, _ in fresh if isinstance(m := protocol.decode([kind, body]), protocol.Frame)]
+    t_push = [clock[0] + PERIOD_NS * (warm_ticks + (repeat + 3) * n_ticks)]
+
+    def push_pass() -> None:
+        for frame in decoded:
+            t_push[0] += 1000
+            engine.push_frame(frame, t_push[0])
+
+    push_us = best_s(push_pass, repeat) / n_messages * 1e6
+
+    message = tick_message(tick, 1)
+    with_skeletons = tick_message(tick, 1, with_skeletons=True)
+    per_tick_us = {
+        "tick_message": best_s(lambda: [tick_message(tick, s) for s in range(100)], repeat) / 100 * 1e6,
+        "  with sensor skeletons": best_s(lambda: [tick_message(tick, s, True) for s in range(100)], repeat) / 100 * 1e6,
+        "encode json": best_s(lambda: [encode(message, "json") for _ in range(100)], repeat) / 100 * 1e6,
+        "encode msgpack": best_s(lambda: [encode(message, "msgpack") for _ in range(100)], repeat) / 100 * 1e6,
+        "  json with skeletons": best_s(lambda: [encode(with_skeletons, "json") for _ in range(100)], repeat) / 100 * 1e6,
+    }
+    for clients in (1, 10, 100):
+        broadcaster = SkeletonBroadcaster()
+        for _ in range(clients):
+            broadcaster.add("json", False)
+
+        def publish_100(broadcaster: SkeletonBroadcaster = broadcaster) -> None:
+            for seq in range(100):
+                broadcaster.publish(tick, seq)
+
+        per_tick_us[f"publish to {clients} clients (json)"] = best_s(publish_100, repeat) / 100 * 1e6
+    json_bytes = len(encode(message, "json"))
+    print(f"{n_sensors} sensors, {len(tick.persons)} person(s), skeleton message {json_bytes} B as JSON")
+    print(f"  per FRAME: Ingest.handle {handle_us:6.1f} us, of which decode {decode_us:5.1f} us and the engine's "
+          f"push_frame {push_us:5.1f} us; the hub's own part {handle_us - push_us:5.1f} us")
+    for name, us in per_tick_us.items():
+        print(f"  per tick: {name:<28} {us:7.1f} us")
+    rate_hz = 30.0
+    own_percent = (n_sensors * rate_hz * (handle_us - push_us) + rate_hz * per_tick_us["publish to 1 clients (json)"]
+                   ) / 1e4
+    print(f"  at {n_sensors} x {rate_hz:g} Hz, one JSON client: {own_percent:.1f} % of a core in these paths "
+          f"(plus receiving and the event loop, see bench_latency)")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--ticks", type=int, default=150, help="ticks of frames per timed pass (default 150)")
+    parser.add_argument("--repeat", type=int, default=5, help="timed passes, best kept (default 5)")
+    args = parser.parse_args()
+    for n_sensors in (3, 32):
+        scenario(n_sensors, args.ticks, args.repeat)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
