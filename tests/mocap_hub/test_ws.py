@@ -205,3 +205,20 @@ async def test_clients_are_counted_and_removed(tmp_path: Path) -> None:
             assert len(broadcaster.clients) == 1
         # the server notices the close through its reader task; wait for a tick to pass after it
         await hub.until(lambda: len(broadcaster.clients) == 0)
+
+
+@pytest.mark.parametrize("nan_share", [0.0, 0.05, 0.5, 1.0])
+def test_nan_to_none_rounds_and_puts_none_exactly_where_nan(nan_share: float) -> None:
+    from mocap_hub.ws import nan_to_none
+
+    rng = np.random.default_rng(31)
+    for shape in [(19,), (4, 4), (3, 20, 3), (0, 20, 3)]:
+        values = rng.normal(size=shape)
+        values[rng.random(shape) < nan_share] = np.nan
+        got = nan_to_none(values, 3)
+        assert json.loads(json.dumps(got)) == got  # plain lists, floats and None
+        flat = np.array(got, dtype=object).reshape(-1) if values.size else np.zeros(0, dtype=object)
+        want = np.round(values, 3).reshape(-1)
+        assert [v is None for v in flat] == np.isnan(want).tolist()
+        assert [v for v in flat if v is not None] == want[~np.isnan(want)].tolist()
+    assert nan_to_none(np.float64(np.nan), 2) is None and nan_to_none(1.23456, 2) == 1.23
