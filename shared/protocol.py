@@ -1037,6 +1037,9 @@ def _checked(what: str, check: Callable[[], _T]) -> _T:
         raise ProtocolError(f"{what}: invalid field ({type(exc).__name__}: {exc})", reason="field") from exc
 
 
+_MESSAGE_TYPES = {t.value: t for t in MessageType}
+
+
 def message_type(frames: Sequence[WireBytes]) -> MessageType:
     """The type of a multipart message without decoding its body (for routing); ProtocolError when unknown."""
     if isinstance(frames, bytes | bytearray | memoryview | str) or len(frames) != 2:
@@ -1047,10 +1050,10 @@ def message_type(frames: Sequence[WireBytes]) -> MessageType:
         _reject("malformed", f"frame 0 is not bytes but {type(frames[0]).__name__}")
     if len(type_bytes) > _MAX_TYPE_BYTES:
         _reject("type", f"message type of {len(type_bytes)} bytes is not a known type")
-    try:
-        return MessageType(type_bytes)
-    except ValueError:
+    kind = _MESSAGE_TYPES.get(type_bytes)  # a dict lookup: MessageType(...) costs a microsecond a message
+    if kind is None:
         _reject("type", f"unknown message type {type_bytes!r}")
+    return kind
 
 
 def decode(frames: Sequence[WireBytes], *, max_size: int = MAX_MESSAGE_BYTES) -> Message:
@@ -1085,9 +1088,10 @@ def decode(frames: Sequence[WireBytes], *, max_size: int = MAX_MESSAGE_BYTES) ->
         _reject("malformed", f"{kind.name}: body must be a msgpack map, got {type(wire).__name__}")
     version = wire.get("v")
     if not (
-        isinstance(version, list)
+        type(version) is list
         and len(version) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) for v in version)
+        and type(version[0]) is int  # msgpack gives exactly int: not bool, not a subclass
+        and type(version[1]) is int
     ):
         _reject("version", f"{kind.name}: missing or malformed protocol version 'v': {version!r}")
     if version[0] != PROTOCOL_VERSION[0] or version[1] < 0:
