@@ -155,6 +155,11 @@ class Hub:
         self.log.close()
 
 
+def _own_runqueue_wait_s() -> float:
+    """Time this process's main thread (the clients' event loop) was runnable but waiting for a CPU."""
+    return int(Path("/proc/self/schedstat").read_text().split()[1]) / 1e9
+
+
 async def _client(url: str, latencies_ns: list[int], recording: asyncio.Event, done: asyncio.Event,
                   compression: str | None = "deflate") -> None:
     async with websockets.connect(url, max_size=None, compression=compression) as ws:
@@ -184,11 +189,13 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
         async with httpx.AsyncClient(base_url=hub.http, timeout=10) as http:
             await asyncio.sleep(warmup)
             cpu_before, wall_before, wait_before = hub.cpu_s(), time.monotonic(), hub.runqueue_wait_s()
+            clients_wait_before = _own_runqueue_wait_s()
             status_before = (await http.get("/api/status")).json()
             recording.set()
             await asyncio.sleep(seconds)
             recording.clear()
             cpu_after, wall_after, wait_after = hub.cpu_s(), time.monotonic(), hub.runqueue_wait_s()
+            clients_wait_after = _own_runqueue_wait_s()
             status = (await http.get("/api/status")).json()
             done.set()
             stop.set()
@@ -220,6 +227,7 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
         "ticks": status["ticks"] - status_before["ticks"],
         "load_average": os.getloadavg()[0],
         "runqueue_wait_percent": 100.0 * (wait_after - wait_before) / (wall_after - wall_before),
+        "clients_runqueue_wait_percent": 100.0 * (clients_wait_after - clients_wait_before) / (wall_after - wall_before),
     }
     if measure_cpu:
         wall_s = wall_after - wall_before
@@ -289,8 +297,8 @@ def _row_text(row: dict[str, float]) -> str:
             f"frames sent {int(row['frames_sent'])} received {int(row['frames_received'])} gaps {int(row['drops'])}; "
             f"hub tick p50 {row['tick_cost_ms_p50']:.2f} ms (of which serialise + fan-out "
             f"{row['fanout_cost_ms_p50']:.2f}); ticks {int(row['ticks'])}, "
-            f"overruns {int(row['tick_overruns'])}; load {row['load_average']:.1f}, hub waited for a CPU "
-            f"{row['runqueue_wait_percent']:.0f}% of the time")
+            f"overruns {int(row['tick_overruns'])}; load {row['load_average']:.1f}, waited for a CPU: hub "
+            f"{row['runqueue_wait_percent']:.0f}%, clients {row['clients_runqueue_wait_percent']:.0f}% of the time")
     if "cpu_percent" in row:
         text += f"; hub CPU {row['cpu_percent']:.1f} %"
     if "cpu_engine_tick_percent" in row:
