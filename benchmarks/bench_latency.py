@@ -237,6 +237,14 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
             for key in ("engine_tick", "fanout", "ingest"):
                 result[f"cpu_{key}_percent"] = 100.0 * (split_after[key] - split_before[key]) / wall_s
             result["cpu_outside_engine_percent"] = result["cpu_percent"] - result["cpu_engine_tick_percent"]
+            # A starved hub does less (fewer ticks): the same accounts per tick and per message, at the full rate.
+            ticks = max(1, status["ticks"] - status_before["ticks"])
+            messages = max(1, status["messages"] - status_before["messages"])
+            full_ticks, full_messages = 30.0 * wall_s, n_sensors * rate_hz * wall_s
+            result["cpu_full_rate_percent"] = 100.0 * (
+                (split_after["engine_tick"] - split_before["engine_tick"]
+                 + split_after["fanout"] - split_before["fanout"]) * full_ticks / ticks
+                + (split_after["ingest"] - split_before["ingest"]) * full_messages / messages) / wall_s
     return result
 
 
@@ -281,6 +289,13 @@ async def main_async(args: argparse.Namespace) -> int:
               f"{row32['cpu_outside_engine_percent']:.1f} % (ingest: receive, decode, bookkeeping and the engine's "
               f"push_frame {row32['cpu_ingest_percent']:.1f} %; serialise + fan-out "
               f"{row32['cpu_fanout_percent']:.1f} %; the rest: event loop, WebSocket sends, HTTP)")
+        print(f"    engine tick + ingest + fan-out scaled to every tick and frame (a starved hub skips ticks): "
+              f"{row32['cpu_full_rate_percent']:.1f} %")
+    starved = [r for r in [*rows, loss] if r["runqueue_wait_percent"] > 10]
+    if starved:
+        print(f"  NOTE: the hub was starved in {len(starved)} of {len(rows) + 1} runs (waited for a CPU up to "
+              f"{max(r['runqueue_wait_percent'] for r in starved):.0f}% of the time): their latency and CPU say more "
+              f"about this machine than about the hub; rerun on a quiet one")
     lost = loss["frames_sent"] - loss["frames_received"]
     print(f"  32 x 60 Hz: sent {int(loss['frames_sent'])}, hub received {int(loss['frames_received'])}, "
           f"sequence gaps {int(loss['drops'])}, lost {int(lost)} (target 0) {'ok' if lost == 0 else 'MISSED'}; "
