@@ -81,17 +81,16 @@ SOURCE_SHARE = 0.05
 #: at the earlier 8 cm scale cost it another 60 % of its weight, which left the fused result to the sensors it
 #: already agreed with (arc3 and ring4 seeds 1-3: ring4's seeds 2 and 3 reached the full turn with 0.3 m).
 AGREEMENT_SCALE_M = 0.3
-#: Gauss-Newton steps of `project_bone_lengths` the engine runs on the merged skeleton before imposing bone
-#: lengths: the second leaves length errors of a few millimetres (from centimetres), which the walk then closes.
-BONE_PROJECTION_ROUNDS = 2
+#: Jacobi rounds of `project_bone_lengths` the engine runs on the merged skeleton before imposing bone lengths.
+BONE_PROJECTION_ROUNDS = 12
 #: (19, 20) the bone vectors as a linear map of the joints (+1 at each bone's child, -1 at its parent) ...
 _BONE_FROM_JOINT = np.zeros((N_BONES, N_UNIFORM_JOINTS))
 _BONE_FROM_JOINT[np.arange(N_BONES), BONE_CHILD] = 1.0
 _BONE_FROM_JOINT[np.arange(N_BONES), BONE_PARENT] = -1.0
-_JOINT_FROM_BONE = np.ascontiguousarray(_BONE_FROM_JOINT.T)
-#: ... (19, 19) the joints two bones share, signed (2 on the diagonal, +-1 for bones that meet) ...
-_BONES_SHARING = _BONE_FROM_JOINT @ _BONE_FROM_JOINT.T
-_EYE_BONES = np.eye(N_BONES)
+#: ... (20, 19) each bone's correction shared by its two joints, averaged over each joint's bones ...
+_INCIDENCE = np.ascontiguousarray(_BONE_FROM_JOINT.T)
+_DEGREE = np.abs(_INCIDENCE).sum(axis=1)
+_JOINT_FROM_FIX = _INCIDENCE / _DEGREE[:, None]
 #: ... and (20, 19) which bones lie on the path from the root to each joint (a walk out from the root in one
 #: product: joint = root + the sum of the bone vectors on its path).
 _PATH = np.zeros((N_UNIFORM_JOINTS, N_BONES))
@@ -353,19 +352,19 @@ def agreement_update(
 def _bone_vectors(joints: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(..., 19, 3) bone vectors (child minus parent) and (..., 19) their lengths, of finite joints (..., 20, 3)."""
     d = _BONE_FROM_JOINT @ joints
-    return d, np.sqrt(np.einsum("...bk,...bk->...b", d, d))
+    return d, np.sqrt((d * d) @ _ONES3)
 
 
 def project_bone_lengths(
     joints_m: npt.ArrayLike, bone_length_m: npt.ArrayLike, rounds: int = BONE_PROJECTION_ROUNDS
 ) -> FloatArray:
-    """Skeletons moved to the nearest skeletons with the given bone lengths, by Gauss-Newton steps.
+    """Skeletons brought near their bone lengths by moving both ends of every bone: Jacobi rounds of the
+    position-based length constraint, each bone's length error shared half and half by its two joints and each
+    joint's corrections averaged over its bones. The correction spreads over the skeleton where a walk out from
+    the root would pile it onto the extremities. The lengths come close, not exact (a few rounds).
 
-    Each step is the smallest joint displacement (least squares over all joints) that sets every bone's length
-    to first order: with u_b the bone's unit direction and e_b its length error, displacements along the bones
-    delta = C^T lambda, where C delta = e (C: u_b at the bone's child, -u_b at its parent) gives the 19 x 19
-    system (C C^T) lambda = e. The correction spreads over both ends of every bone and along whole limbs, where a
-    walk out from the root would pile it onto the extremities. Two steps leave millimetres (from centimetres).
+    Each round is three small matrix products (bone vectors, lengths, corrections back onto the joints); a
+    skeleton with every joint and length known skips the masks.
 
     joints_m: (..., 20, 3) metres, NaN where unknown (bones with an unknown end do not act, unknown joints stay
     NaN); bone_length_m: (..., 19) or (19,), NaN or 0 where unknown. Returns (..., 20, 3).
@@ -380,20 +379,15 @@ def project_bone_lengths(
         joint_known = np.all(known, axis=-1)
         acting = joint_known[..., BONE_CHILD] & joint_known[..., BONE_PARENT] & np.isfinite(lengths) & (lengths > 0)
         lengths = np.where(acting, lengths, 0.0)
+    half = 0.5 * lengths
     for _ in range(rounds):
         d, norm = _bone_vectors(out)
-        live = acting & (norm > 1e-9)
-        if everything and live.all():
-            u = d / norm[..., None]
-            error = lengths - norm
-            system = _BONES_SHARING * (u @ np.swapaxes(u, -1, -2))
+        if everything and norm.min() > 1e-9:
+            fix = (half / norm - 0.5)[..., None] * d  # (..., 19, 3): half of each bone's length error, each end
         else:
-            # Bones that do not act move nothing: zero directions, and an identity row so the system stays solvable.
-            u = np.where(live[..., None], d, 0.0) / np.where(live, norm, 1.0)[..., None]
-            error = np.where(live, lengths - norm, 0.0)
-            system = _BONES_SHARING * (u @ np.swapaxes(u, -1, -2)) + _EYE_BONES * ~live[..., None, :]
-        step = np.linalg.solve(system, error[..., None])  # (..., 19, 1)
-        out = out + _JOINT_FROM_BONE @ (step * u)
+            live = acting & (norm > 1e-9)
+            fix = np.where(live[..., None], (half / np.where(live, norm, 1.0) - 0.5)[..., None] * d, 0.0)
+        out = out + _JOINT_FROM_FIX @ fix
     return out if everything else np.where(known, out, joints)
 
 
@@ -404,9 +398,9 @@ def impose_bone_lengths(
     uniform skeleton of section 4.4: the merge averages joints, which shortens bones; this restores them).
 
     The walk alone piles every bone's length error onto the joints beyond it (a hand moves by the errors of
-    five bones: arc3 face-on, fused 50 mm against 37 mm); `rounds` Gauss-Newton steps of
-    `merge.project_bone_lengths` first move the skeleton to the nearest one with the right lengths, so the exact
-    walk that follows moves it by millimetres.
+    five bones: arc3 face-on, fused 50 mm against 37 mm); `rounds` of `merge.project_bone_lengths` first, which
+    move both ends of each bone, bring the lengths nearly right where the merge put the joints, so the exact
+    walk that follows moves little.
 
     joints_m: (..., 20, 3), NaN where unknown (a bone with an unknown end keeps its joint as is);
     bone_length_m: (..., 19) or (19,). Returns (..., 20, 3).
