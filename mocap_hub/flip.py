@@ -37,6 +37,21 @@ _HIP_L, _HIP_R = UNIFORM.index("HipLeft"), UNIFORM.index("HipRight")
 HYSTERESIS_M = 0.03
 #: Without a fused skeleton, a view is mirrored when its forward direction is this far from the consensus.
 FACING_LIMIT_DEG = 90.0
+#: A tracker seeing a back is noisier than one seeing a front (SENSORS.md: sigma 50 mm mirrored, 20 mm face-on).
+#: Each view's jitter is measured on label-free points (the central joints and the midpoints of the left/right
+#: pairs) relative to the fused skeleton, exponentially averaged at JITTER_RATE, trusted after JITTER_SETTLE_TICKS.
+JITTER_RATE = 0.1
+JITTER_SETTLE_TICKS = 10
+#: Per tick, a person's evidence of having its labels the wrong way round is the log of the cleanest unmirrored
+#: view's jitter over the cleanest mirrored view's, leaking by EVIDENCE_LEAK; past TURN_EVIDENCE the person's
+#: views turn over together (seed 1 two_people: a person with right labels sits at -10 to -20, one with wrong
+#: labels at +4 to +12).
+EVIDENCE_LEAK = 0.97
+TURN_EVIDENCE = 6.0
+_CENTRAL = np.flatnonzero(UNIFORM.mirror == np.arange(UNIFORM.n_joints))
+_PAIR_LEFT = np.array([j for j in _LATERAL if j < UNIFORM.mirror[j]], dtype=np.intp)
+_PAIR_RIGHT = UNIFORM.mirror[_PAIR_LEFT]
+_N_LABEL_FREE = len(_CENTRAL) + len(_PAIR_LEFT)
 
 
 def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatArray:
@@ -47,6 +62,13 @@ def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatA
     a = np.asarray(joints_m, dtype=np.float64)[..., _LATERAL, :]
     b = np.asarray(reference_m, dtype=np.float64)[..., _LATERAL, :]
     return _mean_known_distance(a - b)
+
+
+def _label_free(joints_m: FloatArray) -> FloatArray:
+    """(N, 12, 3) points of skeletons (N, 20, 3) that a left/right swap leaves alone: the central joints and the
+    midpoints of the left/right pairs."""
+    mid = 0.5 * (np.take(joints_m, _PAIR_LEFT, axis=1) + np.take(joints_m, _PAIR_RIGHT, axis=1))
+    return np.concatenate([np.take(joints_m, _CENTRAL, axis=1), mid], axis=1)
 
 
 def _mean_known_distance(offset: FloatArray) -> FloatArray:
@@ -94,14 +116,26 @@ class FlipRepair:
         self._mirrored: dict[Hashable, bool] = {}
         self.flips = 0
         self.kept_person_states = 0
+        self.turned_persons = 0
+        # Per view key, a slot in the jitter arrays: last label-free residual (12, 3), averaged jitter (m),
+        # ticks averaged, evidence of its person's labels being the wrong way round.
+        self._slot: dict[Hashable, int] = {}
+        self._next_slot = 0
+        self._residual = np.full((0, _N_LABEL_FREE, 3), np.nan)
+        self._jitter = np.zeros(0)
+        self._jitter_ticks = np.zeros(0, dtype=np.intp)
+        self._evidence = np.zeros(0)
 
     def forget(self, predicate: object = None) -> None:
         """Forget all states (predicate None) or those whose key the callable predicate accepts."""
         if predicate is None:
             self._mirrored.clear()
+            self._slot.clear()
         elif callable(predicate):
             for key in [k for k in self._mirrored if predicate(k)]:
                 del self._mirrored[key]
+            for key in [k for k in self._slot if predicate(k)]:
+                del self._slot[key]
 
     def previous(self, keys: Sequence[Hashable]) -> BoolArray:
         return np.fromiter(map(self._mirrored.get, keys, repeat(False)), dtype=bool, count=len(keys))
@@ -146,7 +180,9 @@ class FlipRepair:
 
         decided = np.where(have_fit, by_fit, before)
         if n > 1:
-            decided = self._keep_mixed_states(keys, fused, person, before, decided, have_fit, gain)
+            group = self._groups(fused, person)
+            decided = self._keep_mixed_states(keys, group, before, decided, have_fit, gain)
+            decided = self._turn_by_jitter(keys, group, joints, fused, decided, have_fit)
         if consensus_forward is not None:
             hint = np.asarray(consensus_forward, dtype=np.float64)
             forward = forward_direction(joints)
@@ -158,11 +194,113 @@ class FlipRepair:
         self._mirrored.update(zip(keys, decided.tolist(), strict=True))
         return decided
 
+    @staticmethod
+    def _groups(fused: FloatArray, person: npt.ArrayLike | None) -> npt.NDArray[np.intp]:
+        """(N,) 0-based group per view: its person, by default the views judged against the same fused skeleton
+        (copies of one skeleton: its root tells them apart)."""
+        if person is not None:
+            return np.asarray(person, dtype=np.intp).reshape(-1)  # person indices (the groups may have gaps)
+        # (views without a fused skeleton, NaN here, share a group: they have no fit, so no state to judge)
+        _, group = np.unique(fused[:, _SPINE, 0] + 1e3 * fused[:, _SPINE, 2], return_inverse=True)
+        return np.asarray(group, dtype=np.intp).reshape(-1)
+
+    def _turn_by_jitter(
+        self,
+        keys: Sequence[Hashable],
+        group: npt.NDArray[np.intp],
+        joints: FloatArray,
+        fused: FloatArray,
+        decided: BoolArray,
+        have_fit: BoolArray,
+    ) -> BoolArray:
+        """decided, with every person turned over whose evidence of wrong labels passed TURN_EVIDENCE.
+
+        Fit to the fused skeleton cannot tell a person whose labels are right from one whose labels and every
+        view's state are all the wrong way round (a person born from a mirrored view keeps it): each labelling
+        agrees with itself. What tells them apart is that the views taken for views of the front must be the
+        clean ones: if the cleanest view is one taken as mirrored, and clearly cleaner than every view taken as
+        unmirrored, the labels are the wrong way round."""
+        slots = self._slots_of(keys)
+        label_free = _label_free(joints - fused)  # (N, 12, 3), NaN where either is unknown
+        step = label_free - self._residual[slots]
+        moved = np.sqrt((step * step) @ _ONES3)  # (N, 12)
+        self._residual[slots] = label_free
+        # A low quantile over the points: occluded (inferred) joints jitter far more, and a view of the front
+        # loses some of them behind the other person.
+        known = np.isfinite(moved)
+        count = known.sum(axis=1)
+        ordered = np.sort(np.where(known, moved, np.inf), axis=1)
+        sample = ordered[np.arange(len(keys)), np.maximum(count - 1, 0) // 4]
+        fresh = (count >= 4) & have_fit
+        ticks = self._jitter_ticks[slots]
+        jitter = self._jitter[slots]
+        jitter = np.where(fresh, np.where(ticks > 0, jitter + JITTER_RATE * (sample - jitter), sample), jitter)
+        ticks = ticks + fresh
+        self._jitter[slots] = jitter
+        self._jitter_ticks[slots] = ticks
+
+        settled = (ticks >= JITTER_SETTLE_TICKS) & have_fit
+        n_groups = int(group.max()) + 1
+        member = group[None, :] == np.arange(n_groups)[:, None]  # (G, N)
+        usable = np.where(member & settled, jitter, np.inf)
+        clean_kept = np.where(decided, np.inf, usable).min(axis=1)
+        clean_mirrored = np.where(decided, usable, np.inf).min(axis=1)
+        both = np.isfinite(clean_kept) & np.isfinite(clean_mirrored) & (clean_mirrored > 0)
+        tick_evidence = np.zeros(n_groups)
+        tick_evidence[both] = np.log(clean_kept[both] / clean_mirrored[both])
+        evidence = EVIDENCE_LEAK * self._evidence[slots] + tick_evidence[group]
+        views = np.maximum(np.bincount(group, minlength=n_groups), 1)
+        person_evidence = np.bincount(group, weights=evidence, minlength=n_groups) / views
+        turn = person_evidence > TURN_EVIDENCE
+        if turn.any():
+            self.turned_persons += int(np.count_nonzero(turn))
+            mine = turn[group]
+            evidence = np.where(mine, 0.0, evidence)
+            decided = np.where(mine & have_fit, ~decided, decided)
+        self._evidence[slots] = evidence
+        return decided
+
+    def _slots_of(self, keys: Sequence[Hashable]) -> npt.NDArray[np.intp]:
+        """(N,) each key's slot in the jitter arrays, new keys given fresh slots (the arrays grow by doubling)."""
+        slot = self._slot
+        if self._next_slot > 2 * len(slot) + 64:
+            self._compact_slots()
+        missing = [k for k in keys if k not in slot]
+        if missing:
+            # Slots are handed out in order and not reused (a key forgotten leaves a hole): a few hundred bytes each.
+            start = self._next_slot
+            free = start + len(missing)
+            self._next_slot = free
+            if free > len(self._jitter):
+                size = max(16, 2 * free)
+                grow = size - len(self._jitter)
+                self._residual = np.concatenate([self._residual, np.full((grow, _N_LABEL_FREE, 3), np.nan)])
+                self._jitter = np.concatenate([self._jitter, np.zeros(grow)])
+                self._jitter_ticks = np.concatenate([self._jitter_ticks, np.zeros(grow, dtype=np.intp)])
+                self._evidence = np.concatenate([self._evidence, np.zeros(grow)])
+            for k, key in enumerate(missing, start=start):
+                slot[key] = k
+                self._residual[k] = np.nan
+                self._jitter[k] = 0.0
+                self._jitter_ticks[k] = 0
+                self._evidence[k] = 0.0
+        return np.fromiter(map(slot.__getitem__, keys), dtype=np.intp, count=len(keys))
+
+    def _compact_slots(self) -> None:
+        """Renumber the live keys' slots from 0 (forgotten keys leave holes)."""
+        keys = list(self._slot)
+        old = np.fromiter(self._slot.values(), dtype=np.intp, count=len(keys))
+        self._residual = self._residual[old]
+        self._jitter = self._jitter[old]
+        self._jitter_ticks = self._jitter_ticks[old]
+        self._evidence = self._evidence[old]
+        self._slot = dict(zip(keys, range(len(keys)), strict=True))
+        self._next_slot = len(keys)
+
     def _keep_mixed_states(
         self,
         keys: Sequence[Hashable],
-        fused: FloatArray,
-        person: npt.ArrayLike | None,
+        group: npt.NDArray[np.intp],
         before: BoolArray,
         decided: BoolArray,
         have_fit: BoolArray,
@@ -171,17 +309,13 @@ class FlipRepair:
         """decided, with the persons whose views (two or more, some mirrored before and some not) all changed
         state put back: known views keep their state, new views are judged against the fused skeleton with its
         labels swapped back (the swapped labels' gain is -gain)."""
-        if person is None:
-            # Views of one person are judged against copies of one fused skeleton: its root tells them apart.
-            _, group = np.unique(np.nan_to_num(fused[:, _SPINE], nan=np.inf), axis=0, return_inverse=True)
-        else:
-            group = np.asarray(person, dtype=np.intp)
-        group = group.reshape(-1)
-        get = self._mirrored.get
-        known = have_fit & np.fromiter((get(k) is not None for k in keys), dtype=bool, count=len(keys))
+        change = decided != before
+        if not change.any():
+            return decided
+        known = have_fit & np.fromiter(map(self._mirrored.__contains__, keys), dtype=bool, count=len(keys))
         n_groups = int(group.max()) + 1 if len(group) else 0
         count = np.bincount(group[known], minlength=n_groups)
-        changed = np.bincount(group[known & (decided != before)], minlength=n_groups)
+        changed = np.bincount(group[known & change], minlength=n_groups)
         were_mirrored = np.bincount(group[known & before], minlength=n_groups)
         turned = (count >= 2) & (changed == count) & (were_mirrored > 0) & (were_mirrored < count)
         if not turned.any():

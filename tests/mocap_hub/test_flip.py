@@ -83,3 +83,42 @@ def test_a_person_whose_views_disagree_does_not_turn_over_with_its_fused_skeleto
     assert repair.decide(other_keys, other_views, np.stack([other] * 2)).tolist() == [False, False]
     turned = repair.decide(other_keys, other_views, np.stack([other[UNIFORM.mirror]] * 2), person=[0, 0])
     assert turned.tolist() == [True, True] and repair.kept_person_states == 2
+
+
+def _front_and_back_views(rng: np.random.Generator, truth: np.ndarray) -> np.ndarray:
+    """(2, 20, 3) a tracker seeing the front (sigma 20 mm) and one seeing the back, which reports a front:
+    noisier (sigma 50 mm, SENSORS.md) and with left and right swapped."""
+    front = truth + rng.normal(0, 0.02, (20, 3))
+    back = (truth + rng.normal(0, 0.05, (20, 3)))[UNIFORM.mirror]
+    return np.stack([front, back])
+
+
+def test_a_person_with_every_label_the_wrong_way_round_is_turned_over_by_the_cleaner_view(
+    rng: np.random.Generator,
+) -> None:
+    """Judged against a fused skeleton whose labels are swapped, the view of the front fits swapped and the view
+    of the back fits as it is: a consistent, wrong state that no fit can undo. The view taken as mirrored being
+    the clean one gives it away: within a second the person is turned over, and then stays."""
+    truth = standing_skeleton(yaw_deg=10.0)
+    repair = FlipRepair()
+    keys = [("front", 0), ("back", 0)]
+    states = []
+    for _ in range(30):
+        views = _front_and_back_views(rng, truth)
+        states.append(repair.decide(keys, views, np.stack([truth[UNIFORM.mirror]] * 2)).tolist())
+    assert states[0] == [True, False]  # the wrong way round, by fit
+    assert states[-1] == [False, True] and repair.turned_persons == 1
+    for _ in range(60):  # the fused skeleton now built from the turned views: right labels, no further turn
+        views = _front_and_back_views(rng, truth)
+        assert repair.decide(keys, views, np.stack([truth] * 2)).tolist() == [False, True]
+    assert repair.turned_persons == 1
+
+
+def test_a_person_with_the_right_labels_is_never_turned_over(rng: np.random.Generator) -> None:
+    truth = standing_skeleton(yaw_deg=-20.0)
+    repair = FlipRepair()
+    keys = [("front", 0), ("back", 0)]
+    for _ in range(90):
+        decided = repair.decide(keys, _front_and_back_views(rng, truth), np.stack([truth] * 2), person=[3, 3])
+        assert decided.tolist() == [False, True]
+    assert repair.turned_persons == 0
