@@ -6,13 +6,17 @@ The agent runs in this process (source, pipeline, encoding, ZeroMQ I/O thread: e
 streaming to a hub stand-in in a child process that acks HELLO, pings the clock twice a second and measures each
 FRAME's size. CPU is os.times() user + system over a `--seconds` window after `--warmup`, so interpreter start-up
 and imports are not counted. Targets (issue 4): at most 5 % of a core and 400 bytes for a one-body frame.
-A second figure times the pipeline and encoding alone per frame.
+Then, per thread (Linux /proc): CPU split into user and system, and wake-ups (voluntary context switches) per
+frame, so a change can be told apart as less work or fewer wake-ups. A second figure times the pipeline and
+encoding alone per frame (hot, in a loop: on a loaded host the same work costs about twice that at 30 Hz).
+The machine is shared: compare runs made at the same time, not across hours.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import statistics
@@ -32,7 +36,7 @@ import zmq  # noqa: E402
 from mocap_node.agent import NodeAgent  # noqa: E402
 from mocap_node.config import NodeConfig  # noqa: E402
 from mocap_node.pipeline import SensorPipeline  # noqa: E402
-from mocap_node.sources.base import BodyObservation, SensorFrame, SkeletonSource  # noqa: E402
+from mocap_node.sources.base import BodyObservation, PacedSource, SensorFrame, SkeletonSource  # noqa: E402
 from shared import protocol  # noqa: E402
 from shared.topology import KINECT_V1, JointStatus  # noqa: E402
 
@@ -163,18 +167,24 @@ async def measure_agent(spec: str, port: int, warmup_s: float, seconds: float) -
 
 
 async def measure_source_alone(spec: str, warmup_s: float, seconds: float) -> float:
-    """CPU percent of the source on its own (iterated, frames discarded): what the node pays before its pipeline."""
+    """CPU percent of the source on its own (frames discarded), consumed as the agent consumes it (pushed from
+    timers for a PacedSource, else iterated): what the node pays before its pipeline."""
     source, _ = open_bench_source(spec)
-    frames = aiter(source)
-    loop = asyncio.get_running_loop()
-    t_warm = loop.time() + warmup_s
-    while loop.time() < t_warm:
-        await anext(frames)
+
+    async def iterate() -> None:
+        async for _ in source:
+            pass
+
+    consume = source.deliver(lambda frame: None) if isinstance(source, PacedSource) else iterate()
+    task = asyncio.create_task(consume)
+    await asyncio.sleep(warmup_s)
     cpu0, wall0 = os.times(), time.monotonic()
-    while time.monotonic() - wall0 < seconds:
-        await anext(frames)
+    await asyncio.sleep(seconds)
     cpu1, wall1 = os.times(), time.monotonic()
     await source.aclose()
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
     return 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / (wall1 - wall0)
 
 
