@@ -385,7 +385,7 @@ class MotionPrior:
     def __init__(self, window_s: float = MOTION_WINDOW_S, min_displacement_m: float = WALKING_DISPLACEMENT_M) -> None:
         self.window_ns = int(window_s * 1e9)
         self.min_displacement_m = float(min_displacement_m)
-        self._history: dict[Hashable, list[tuple[int, FloatArray]]] = {}
+        self._history: dict[Hashable, list[tuple[int, list[float]]]] = {}
         self.corrections = 0
 
     def walking_direction(self, keys: Sequence[Hashable], t_ns: int, root_m: npt.ArrayLike) -> FloatArray:
@@ -397,19 +397,21 @@ class MotionPrior:
         if roots.shape != (len(keys), 3):
             raise ValueError(f"MotionPrior: root_m must be ({len(keys)}, 3), got {roots.shape}")
         oldest = np.full((len(keys), 3), np.nan)
+        finite = np.all(np.isfinite(roots), axis=1).tolist()
+        rows = roots.tolist()  # Python floats: cheaper than a numpy row per person and tick
         for p, key in enumerate(keys):  # per person (a handful), not per joint
             history = self._history.setdefault(key, [])
-            if np.all(np.isfinite(roots[p])):
-                history.append((t_ns, roots[p].copy()))
+            if finite[p]:
+                history.append((t_ns, rows[p]))
             while history and t_ns - history[0][0] > self.window_ns:
                 history.pop(0)
             if history and t_ns - history[0][0] >= self.window_ns // 2:
                 oldest[p] = history[0][1]
         step = roots - oldest
         step[:, 1] = 0.0
-        distance = np.linalg.norm(step, axis=-1, keepdims=True)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(distance >= self.min_displacement_m, step / distance, np.nan)
+        distance = np.hypot(step[:, 0], step[:, 2])[:, None]
+        walking = distance >= self.min_displacement_m  # False for NaN
+        return np.divide(step, distance, out=np.full(step.shape, np.nan), where=walking)
 
     def backwards(self, forward: npt.ArrayLike, walking: npt.ArrayLike) -> BoolArray:
         """(P,) which persons face against their walking direction. forward, walking: (P, 3) unit, NaN unknown."""
