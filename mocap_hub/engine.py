@@ -488,7 +488,8 @@ class FusionEngine:
         if n:
             world = _apply(world_from_sensor[s_of], local)
             world = np.where(calibrated[s_of][:, None, None], world, np.nan)
-        size = np.nansum(aligned.bone_length_m, axis=1) if n else np.zeros(0)
+        bones = aligned.bone_length_m
+        size = np.where(np.isnan(bones), 0.0, bones).sum(axis=1)
         # Only the reference starts persons: a sensor with a wrong pose would start ghosts.
         may_create = np.zeros(n_sensors, dtype=bool)
         if ref_index >= 0:
@@ -504,9 +505,8 @@ class FusionEngine:
 
         # Each person's skeleton predicted at this tick from the last fused one (constant velocity of the root).
         if n_persons:
-            velocity = np.stack([p.velocity_mps for p in persons])
-            dt_s = np.array([min(max((t - p.last_seen_ns) * 1e-9, 0.0), 0.5) for p in persons])
-            predicted = np.stack([p.fused_joints_m for p in persons]) + (velocity * dt_s[:, None])[:, None, :]
+            step = [p.velocity_mps * min(max((t - p.last_seen_ns) * 1e-9, 0.0), 0.5) for p in persons]
+            predicted = np.array([p.fused_joints_m for p in persons]) + np.array(step)[:, None, :]
         else:
             predicted = np.zeros((0, N_UNIFORM_JOINTS, 3))
         if n_persons and cfg.flip_repair:
@@ -526,7 +526,7 @@ class FusionEngine:
             if len(idx):
                 target = predicted[person_index[idx]]
                 hint = self._facing_hint(world[idx], person_index[idx], s_of[idx], n_persons, n_sensors,
-                                         np.isfinite(target).any(axis=(1, 2)), ref_index)  # fmt: skip
+                                         np.any(np.isfinite(target), axis=(1, 2)), ref_index)  # fmt: skip
                 keys = list(zip((sensor_ids[i] for i in s_of[idx].tolist()), aligned.body_id[idx].tolist(),
                                 strict=True))  # fmt: skip
                 mirrored[idx] = self._flip.decide(keys, world[idx], target, consensus_forward=hint)
@@ -545,15 +545,16 @@ class FusionEngine:
         # one skeleton seen by all, rather than each view's own noisy shoulder and hip triangles (a side view's
         # hidden shoulder is a guess, and a mirrored view always claims to face its sensor).
         if n_persons and n:
-            positions = world_from_sensor[:, :3, 3]
+            # Upper (alpha) and lower (beta) body in one pass: rows 0..P-1 and P..2P-1.
             root = predicted[:, ROOT]
-            fused_alpha = facing_angles_deg(forward_direction(predicted, "upper"), root, positions)
-            fused_beta = facing_angles_deg(forward_direction(predicted, "lower"), root, positions)
+            forward = np.concatenate([forward_direction(predicted, "upper"), forward_direction(predicted, "lower")])
+            facing = facing_angles_deg(forward, np.concatenate([root, root]), world_from_sensor[:, :3, 3])
             rows = np.flatnonzero((person_index >= 0) & calibrated[s_of])
-            a_f = fused_alpha[person_index[rows], s_of[rows]]
-            b_f = fused_beta[person_index[rows], s_of[rows]]
-            alpha[rows] = np.where(np.isfinite(a_f), a_f, alpha[rows])
-            beta[rows] = np.where(np.isfinite(b_f), b_f, beta[rows])
+            p_rows, s_rows = person_index[rows], s_of[rows]
+            a_f = facing[p_rows, s_rows]
+            b_f = facing[p_rows + n_persons, s_rows]
+            alpha[rows] = np.where(np.isnan(a_f), alpha[rows], a_f)
+            beta[rows] = np.where(np.isnan(b_f), beta[rows], b_f)
         rank_upper, rank_lower = ranks(alpha, beta)
         # Scatter the views into (P, S) grids; one body per sensor and person (the assignment guarantees it).
         has = person_index >= 0
@@ -577,7 +578,7 @@ class FusionEngine:
             self._place = locality_order(world_from_sensor) if n_sensors else np.zeros(0, dtype=np.intp)
             self._place_tick = self._ticks
         if n_persons and n_sensors:
-            primary = int(np.argmin([p.person_id for p in persons]))
+            primary = min(range(n_persons), key=lambda k: persons[k].person_id)
             usable = observed[primary] & np.array([s in _USABLE_REFERENCE for s in states])
             if ref_index >= 0:
                 usable[ref_index] = True
@@ -616,15 +617,15 @@ class FusionEngine:
                 grid_local_p[p_of, s_has] = local[has]
                 results = merge_table(grid_world, grid_status, grid_ru, grid_rl, available, lead, grid_local_p)
             else:
-                agreement = self._agreement_grid(persons, n_sensors)
-                results = merge_weighted(grid_world, grid_status, grid_alpha, grid_beta, available, health, agreement)
+                results = merge_weighted(grid_world, grid_status, grid_alpha, grid_beta, available, health,
+                                         self._agreement_grid(persons, n_sensors))  # fmt: skip
             fused = results.joints_m
             fused_status = results.status
             # A joint no sensor has this tick (out of every view, or its only views not calibrated yet) is held
             # where the person's prediction puts it, status UNKNOWN and confidence 0, so the output stays whole.
             fused = np.where(np.isfinite(fused), fused, predicted)
             if cfg.rebuild_fused:
-                fused = impose_bone_lengths(fused, np.stack([p.bone_length_m for p in persons]))
+                fused = impose_bone_lengths(fused, np.array([p.bone_length_m for p in persons]))
             residual = self._update_agreement(persons, grid_world, fused, available)
             if self._ticks % _WATCH_EVERY_TICKS == 0:
                 self._watch_poses(t, sensor_ids, calibrated, ref_index, s_of, person_index, residual)
@@ -897,8 +898,7 @@ class FusionEngine:
         known = np.isfinite(distance) & available[..., None]
         count = known.sum(axis=-1)
         capped = np.where(known, np.minimum(distance, 0.3), 0.0).sum(axis=-1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            residual = np.where(count > 0, capped / count, np.nan)
+        residual = np.where(count > 0, capped / np.maximum(count, 1), np.nan)
         updated = agreement_update(self._agreement_grid(persons, grid_world.shape[1]), residual)
         self._agreement = {p.person_id: updated[k] for k, p in enumerate(persons)}
         return residual
