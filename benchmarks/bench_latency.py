@@ -119,7 +119,7 @@ async def _senders(endpoint: str, n_sensors: int, rate_hz: float, prefix: str, s
     for task in tasks:
         task.cancel()
     await asyncio.gather(*tasks, return_exceptions=True)
-    ctx.destroy(linger=5000)  # deliver every frame already queued, so sent and received compare
+    ctx.destroy(linger=15_000)  # deliver every frame already queued (a busy hub reads slowly), so sent and received compare
 
 
 # --- the hub ---------------------------------------------------------------------------------------------------------
@@ -199,7 +199,7 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
             status = (await http.get("/api/status")).json()
             done.set()
             stop.set()
-            await asyncio.to_thread(senders.join, 15)
+            await asyncio.to_thread(senders.join, 25)
             received_before = -1
             for _ in range(50):  # until the hub has taken in every frame queued for it
                 totals = {s["id"]: s for s in (await http.get("/api/sensors")).json() if s["id"].startswith(prefix)}
