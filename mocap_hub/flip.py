@@ -51,7 +51,9 @@ TURN_EVIDENCE = 6.0
 _CENTRAL = np.flatnonzero(UNIFORM.mirror == np.arange(UNIFORM.n_joints))
 _PAIR_LEFT = np.array([j for j in _LATERAL if j < UNIFORM.mirror[j]], dtype=np.intp)
 _PAIR_RIGHT = UNIFORM.mirror[_PAIR_LEFT]
-_N_LABEL_FREE = len(_CENTRAL) + len(_PAIR_LEFT)
+_LABEL_FREE_A = np.concatenate([_CENTRAL, _PAIR_LEFT])
+_LABEL_FREE_B = np.concatenate([_CENTRAL, _PAIR_RIGHT])
+_N_LABEL_FREE = len(_LABEL_FREE_A)
 
 
 def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatArray:
@@ -67,14 +69,16 @@ def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatA
 def _label_free(joints_m: FloatArray) -> FloatArray:
     """(N, 12, 3) points of skeletons (N, 20, 3) that a left/right swap leaves alone: the central joints and the
     midpoints of the left/right pairs."""
-    mid = 0.5 * (np.take(joints_m, _PAIR_LEFT, axis=1) + np.take(joints_m, _PAIR_RIGHT, axis=1))
-    return np.concatenate([np.take(joints_m, _CENTRAL, axis=1), mid], axis=1)
+    # (a central joint is its own partner: half of twice it is itself, exactly)
+    return 0.5 * (np.take(joints_m, _LABEL_FREE_A, axis=1) + np.take(joints_m, _LABEL_FREE_B, axis=1))
 
 
 def _mean_known_distance(offset: FloatArray) -> FloatArray:
     """(...,) the mean length of the finite vectors among offset (..., L, 3); NaN where none is."""
     distance = np.sqrt((offset * offset) @ _ONES3)  # a product with ones: the cheapest sum over 3-vectors
     known = np.isfinite(distance)
+    if known.all():
+        return np.asarray(distance.mean(axis=-1))
     count = known.sum(axis=-1)
     total = np.where(known, distance, 0.0).sum(axis=-1)
     return np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0)
