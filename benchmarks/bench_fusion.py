@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_fusion.py [--ticks 300] [--sensors 3,8,32,128] [--people 1,4]
 
-Set-up: S sensors on a 3 m ring looking at the centre, calibrated by hand (mocap_hub.engine.set_calibration: the
+Set-up: S sensors on a ring (3 m, wider past 23 sensors to keep 0.8 m between them) looking at the centre, calibrated by hand (mocap_hub.engine.set_calibration: the
 calibrator still runs its per-tick update, whose cost is its own), P actors standing 0.8 m apart near the centre
 and slowly turning, every sensor seeing every actor (the worst case). Frames are packed once (shared.packets) and
 replayed with fresh sequence numbers and times, 30 Hz, hub-clock synced, then `tick()` at 30 Hz after a 1 s warm-up.
@@ -60,7 +60,9 @@ def _ring(n: int, radius_m: float = 3.0) -> np.ndarray:
 
 def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     engine = FusionEngine(EngineConfig(render_delay_s=0.0))
-    poses = _ring(n_sensors)
+    # At least 0.8 m between neighbours: the engine resets a calibration that puts two sensors within 0.6 m
+    # (mocap_hub.engine._COLLISION_M), so a crowded ring would measure mostly reset sensors.
+    poses = _ring(n_sensors, radius_m=max(3.0, 0.8 * n_sensors / (2 * np.pi)))
     ids = [f"s{i:03d}" for i in range(n_sensors)]
     for sensor_id, pose in zip(ids, poses, strict=True):
         engine.add_sensor(protocol.Hello(f"node-{sensor_id}", sensor_id, "simulated", "kinect_v2", "bench"))

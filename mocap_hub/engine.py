@@ -529,7 +529,8 @@ class FusionEngine:
                                          np.any(np.isfinite(target), axis=(1, 2)), ref_index)  # fmt: skip
                 keys = list(zip((sensor_ids[i] for i in s_of[idx].tolist()), aligned.body_id[idx].tolist(),
                                 strict=True))  # fmt: skip
-                mirrored[idx] = self._flip.decide(keys, world[idx], target, consensus_forward=hint)
+                mirrored[idx] = self._flip.decide(keys, world[idx], target, consensus_forward=hint,
+                                                  person=person_index[idx])  # fmt: skip
             if mirrored.any():
                 local = np.where(mirrored[:, None, None], local[:, UNIFORM.mirror], local)
                 world = np.where(mirrored[:, None, None], world[:, UNIFORM.mirror], world)
