@@ -107,14 +107,16 @@ async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) ->
                 await ingest._socket.poll(100)
         for _ in range(3):  # three starts, as the reader and the housekeeping would make them
             ingest._drain()
-        assert ingest.messages == 30
+        assert 1 <= ingest.messages <= 30
         counts = []
-        while ingest.messages < 200:
-            before = ingest.messages
-            await asyncio.sleep(0)  # one pass of the loop: each scheduled drain runs once
-            counts.append(ingest.messages - before)
-            if len(counts) > 1000:
-                break
+        async with asyncio.timeout(10):
+            while ingest.messages < 200:
+                before = ingest.messages
+                await asyncio.sleep(0)  # one pass of the loop: each scheduled drain runs once
+                counts.append(ingest.messages - before)
+                if ingest._drain_again is None:  # the pipe ran dry (ZeroMQ refills it as it reads the TCP stream)
+                    await ingest._socket.poll(100)  # what the reader callback waits for
+                    ingest._drain()
         assert ingest.messages == 200 and max(counts) <= 10, counts
     finally:
         if ingest._drain_again is not None:
