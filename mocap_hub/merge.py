@@ -380,6 +380,10 @@ def project_bone_lengths(
         acting = joint_known[..., BONE_CHILD] & joint_known[..., BONE_PARENT] & np.isfinite(lengths) & (lengths > 0)
         lengths = np.where(acting, lengths, 0.0)
     half = 0.5 * lengths
+    if everything and rounds > 0:
+        fast = _project_known(out, half, rounds)
+        if fast is not None:
+            return fast
     for _ in range(rounds):
         d, norm = _bone_vectors(out)
         if everything and norm.min() > 1e-9:
@@ -389,6 +393,22 @@ def project_bone_lengths(
             fix = np.where(live[..., None], (half / np.where(live, norm, 1.0) - 0.5)[..., None] * d, 0.0)
         out = out + _JOINT_FROM_FIX @ fix
     return out if everything else np.where(known, out, joints)
+
+
+def _project_known(joints: FloatArray, half: FloatArray, rounds: int) -> FloatArray | None:
+    """project_bone_lengths' rounds for skeletons with every joint and length known: seven numpy calls a round
+    (the engine runs this every tick, and each call costs about a microsecond), no test of the bone lengths
+    inside the loop; None when a bone came near zero length in some round (the caller then runs the rounds
+    that leave such a bone out)."""
+    out = joints
+    norms: list[FloatArray] = []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(rounds):
+            d = _BONE_FROM_JOINT @ out
+            norm = np.sqrt(np.vecdot(d, d))
+            norms.append(norm)
+            out = out + _JOINT_FROM_FIX @ ((half / norm - 0.5)[..., None] * d)
+    return out if np.min(norms) > 1e-9 else None
 
 
 def impose_bone_lengths(
