@@ -3,8 +3,8 @@
 Tasks, owned by one TaskGroup: the sensor loop (read a frame, run the pipeline, hand it to the link; never waits
 on the network; a base.PacedSource pushes its frames from timer callbacks instead of being iterated), the hub
 link (transport.HubLink), the command loop (pause, resume, set tilt, set rate from the hub) and a periodic status
-line. A stop Event, set by SIGTERM/SIGINT (or by the source running out), ends them; the clean
-stop that follows (closing the source, sending BYE) is bounded by `asyncio.timeout(shutdown_timeout_s)`.
+line. A stop Event, set by SIGTERM/SIGINT (or by the source running out), ends them; the clean stop that follows
+(closing the source, sending BYE) is bounded by `asyncio.timeout(shutdown_timeout_s)`.
 """
 
 from __future__ import annotations

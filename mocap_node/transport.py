@@ -246,13 +246,13 @@ class HubLink:
             return False
         try:
             self.socket.send_multipart(protocol.encode(message), flags=zmq.NOBLOCK, copy=True)
+            sent = True
         except zmq.Again:
-            return False
-        finally:
-            # The send may have taken the FD's signal of a message that arrived meanwhile: look for it.
-            if self._drain_soon is not None and self._events() & zmq.POLLIN:
-                self._drain_soon()
-        return True
+            sent = False
+        # The send may have taken the FD's signal of a message that arrived meanwhile: look for one.
+        if self._drain_soon is not None and self._events() & zmq.POLLIN:
+            self._drain_soon()
+        return sent
 
     def _send_control(self, message: protocol.Message) -> bool:
         sent = self._send(message)
