@@ -93,9 +93,12 @@ _POSED = (CalibrationState.LOCKED, CalibrationState.CONVERGING)
 #: ticks with bodies watched before the first reference is chosen
 _REFERENCE_SETTLE_TICKS = 15
 #: an uncalibrated sensor's view feeds the calibration only when its jitter is within this ratio of the
-#: reference's and its own |alpha| below the limit (see _calibration_weights)
+#: reference's and its own |alpha| below the limit (see _calibration_weights). The limit is side-on: a mirrored
+#: back view claims to face its sensor (|alpha| well below 90), so side views up to 90 deg add no mirrored data,
+#: and they are what calibrates a sensor the actor turns away from first (70 deg held arc3's k1 back to 9-10 s
+#: under the ideal preset)
 _UNCALIBRATED_JITTER_RATIO = 1.7
-_UNCALIBRATED_MAX_ALPHA_DEG = 70.0
+_UNCALIBRATED_MAX_ALPHA_DEG = 90.0
 _UNCALIBRATED_UNTRACKED_MARGIN = 0.1
 #: ... and, when it claims to face its sensor (|alpha| below this), an untracked share within the margin of the
 #: reference's: a view of the back claims to face its sensor and infers more joints than a view of the front
@@ -711,7 +714,8 @@ class FusionEngine:
                 return (c.sensor_id == anchor, c.state == CalibrationState.LOCKED, -np.nan_to_num(c.residual_mm, nan=1e9))
 
             loser = a if rank(a) < rank(b) else b
-            if self._blocked_until.get(loser.sensor_id, -1) > t:
+            # a pose set by hand is the user's word (32 sensors on a 3 m ring stand 0.59 m apart)
+            if self._blocked_until.get(loser.sensor_id, -1) > t or loser.method == "manual":
                 continue
             log.info("calibration of %s put it on top of another sensor (a mirrored view); reset", loser.sensor_id)
             self._calibrator.reset(loser.sensor_id)
@@ -915,22 +919,30 @@ class FusionEngine:
         residual: FloatArray,
     ) -> None:
         """A posed sensor whose views keep disagreeing with the fused persons (mean joint distance over
-        WATCH_RESIDUAL_M) or keep matching no person (a share under WATCH_MATCHED) for about a second has a
-        wrong pose (typically from views of the back): reset it and keep it out of the calibration a while."""
+        WATCH_RESIDUAL_M) or keep matching no person that another sensor sees too (a share under WATCH_MATCHED)
+        for about a second has a wrong pose (typically from views of the back, or it moved): reset it, and when
+        its views disagreed, keep it out of the calibration a while."""
         n_sensors = len(sensor_ids)
         bodies = np.bincount(s_of, minlength=n_sensors)
-        matched = np.bincount(s_of[person_index >= 0], minlength=n_sensors)
+        # A view counts as matched when its person is seen by another sensor too, once any person is: a moved
+        # reference's view no longer lands on the person the others place and starts a person of its own, which
+        # only it sees (and which agrees with it perfectly).
+        valid = person_index >= 0
+        observers = np.bincount(person_index[valid], minlength=1)
+        shared = observers >= 2
+        view_ok = valid & (shared[np.maximum(person_index, 0)] | ~shared.any())
+        matched = np.bincount(s_of[view_ok], minlength=n_sensors)
         with np.errstate(invalid="ignore", divide="ignore"):
             share = np.where(bodies > 0, matched / np.maximum(bodies, 1), np.nan)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             distance = np.nanmin(residual, axis=0) if residual.size else np.full(n_sensors, np.nan)
-        anchor = self._calibrator.world_anchor
         if self._watch_state.shape[0] != n_sensors:
             self._watch_state = np.zeros((n_sensors, 3))  # ticks watched, distance average, matched share average
         state = self._watch_state
-        anchor_mask = np.array([sid == anchor for sid in sensor_ids], dtype=bool)
-        watched = calibrated & (bodies > 0) & ~anchor_mask
+        # The anchor too once it is not the reference: a moved anchor's views stop matching the persons the
+        # other sensors place, and nothing else would ever re-estimate it (the calibrator re-anchors on a reset).
+        watched = calibrated & (bodies > 0)
         if ref_index >= 0:
             watched[ref_index] = False
         d = np.where(np.isfinite(distance), distance, 0.3)
@@ -945,8 +957,12 @@ class FusionEngine:
             log.info("calibration of %s disagrees with the fused persons (%.2f m, %.0f%% matched); reset",
                      sensor_ids[s], state[s, 1], 100 * state[s, 2])  # fmt: skip
             self._calibrator.reset(sensor_ids[s])
+            self._tracker.forget_sensor(sensor_ids[s])  # its bodies may have started a person of their own
             self._report_cache = None
-            self._blocked_until[sensor_ids[s]] = t + _COLLISION_BLOCK_NS
+            if state[s, 1] > _WATCH_RESIDUAL_M:
+                # views that disagree (typically of the back) stay out a while; views that merely match no one
+                # (a sensor moved) are what re-calibrates it
+                self._blocked_until[sensor_ids[s]] = t + _COLLISION_BLOCK_NS
             self.rejected_calibrations += 1
             state[s] = 0.0
 
