@@ -38,7 +38,14 @@ import numpy.typing as npt
 from mocap_hub.alignment import AlignedBodies, CaptureDejitter, FrameAligner
 from mocap_hub.calibration import CalibrationState, RuntimeCalibrator, SensorCalibration, level_from_tilt
 from mocap_hub.clock import ClockModel
-from mocap_hub.flip import FlipRepair, MotionPrior, consensus_forward, facing_angles_deg, forward_direction
+from mocap_hub.flip import (
+    FlipRepair,
+    MotionPrior,
+    consensus_forward,
+    facing_angles_deg,
+    forward_direction,
+    forward_directions_upper_lower,
+)
 from mocap_hub.merge import (
     MergeResult,
     agreement_update,
@@ -277,7 +284,13 @@ class FusionEngine:
         self.rejected_calibrations = 0
         self._quality: dict[tuple[str, int], tuple[FloatArray, float, float, int]] = {}
         self._smoothers: dict[int, OneEuroFilter] = {}
-        self._agreement: dict[int, FloatArray] = {}  # person id -> (S,) over sensor slots
+        # each person's (S,) agreement over sensor slots: the person ids and their rows, one (P, S) array, so the
+        # grid is the array itself while the persons stay the same
+        self._agreement: tuple[tuple[int, ...], FloatArray] = ((), np.ones((0, 0)))
+        # what the tick reads from the calibration report, worked out when the report is refreshed: the report,
+        # the sensor ids, (S,) posed (state not UNCALIBRATED), health by state and residual, usable as reference
+        self._report_derived: tuple[object, list[str], npt.NDArray[np.bool_], FloatArray, npt.NDArray[np.bool_]] | None
+        self._report_derived = None
         self._default_bones = default_bone_lengths()
         self._stage_ns = np.zeros((_STAGE_HISTORY, len(STAGES)), dtype=np.int64)
         self._ticks = 0
@@ -354,7 +367,7 @@ class FusionEngine:
         self._flip.forget(lambda key: key[0] == sensor_id)
         self._place_tick = -1
         # Per-slot state: the aligner moved its last sensor into the freed slot.
-        self._agreement.clear()
+        self._agreement = ((), np.ones((0, 0)))
         self._watch_state = np.zeros((0, 3))
         self._report_cache = None
 
@@ -462,7 +475,19 @@ class FusionEngine:
             self._report_tick = self._ticks
         report = self._report_cache
         world_from_sensor = self._calibrator.world_from_sensor(sensor_ids) if n_sensors else np.zeros((0, 4, 4))
-        states = [report[s].state if s in report else CalibrationState.UNCALIBRATED for s in sensor_ids]
+        derived = self._report_derived
+        if derived is None or derived[0] is not report or derived[1] != sensor_ids:
+            # Only a refreshed report (or a sensor added or removed) changes these: not worked out every tick.
+            states = [report[s].state if s in report else CalibrationState.UNCALIBRATED for s in sensor_ids]
+            derived = (
+                report,
+                sensor_ids,
+                np.array([s != CalibrationState.UNCALIBRATED for s in states], dtype=bool),
+                self._sensor_health(states, report, sensor_ids),
+                np.array([s in _USABLE_REFERENCE for s in states], dtype=bool),
+            )
+            self._report_derived = derived
+        _, _, posed, state_health, usable_reference = derived
         reference = self._selector.reference
         if reference not in self._sensors:
             reference = None
@@ -470,13 +495,13 @@ class FusionEngine:
             reference = self._choose_first_reference(sensor_ids, aligned)
         ref_index = sensor_ids.index(reference) if reference is not None else -1
         calibrated = np.all(np.isfinite(world_from_sensor.reshape(n_sensors, 16)), axis=1)
-        calibrated &= np.array([s != CalibrationState.UNCALIBRATED for s in states], dtype=bool)
+        calibrated &= posed
         if ref_index >= 0 and not calibrated[ref_index]:
             # Before the calibrator has anchored the world, the world is the reference's (levelled) frame.
             tilt = self._sensors[sensor_ids[ref_index]].hello.tilt_deg
             world_from_sensor[ref_index] = level_from_tilt(tilt)
             calibrated[ref_index] = True
-        health = self._sensor_health(states, report, sensor_ids) * calibrated
+        health = state_health * calibrated
         if ref_index >= 0:
             health[ref_index] = max(health[ref_index], 1.0)
         t1 = clock()
@@ -487,10 +512,11 @@ class FusionEngine:
         s_of = aligned.sensor_index
         local = aligned.joints_m
         status = aligned.status
-        world = np.full_like(local, np.nan)
         if n:
             world = _apply(world_from_sensor[s_of], local)
             world = np.where(calibrated[s_of][:, None, None], world, np.nan)
+        else:
+            world = np.full_like(local, np.nan)
         bones = aligned.bone_length_m
         size = np.where(np.isnan(bones), 0.0, bones).sum(axis=1)
         # Only the reference starts persons: a sensor with a wrong pose would start ghosts.
@@ -518,8 +544,9 @@ class FusionEngine:
             # prediction walking backwards is mirrored, so it is swapped before the views are judged against it.
             person_keys = [p.person_id for p in persons]
             walking = self._motion.walking_direction(person_keys, t, predicted[:, ROOT])
-            backwards = self._motion.backwards(forward_direction(predicted), walking)
-            predicted = np.where(backwards[:, None, None], predicted[:, UNIFORM.mirror], predicted)
+            if not np.isnan(walking).all():  # nobody walking (the usual case): nobody walks backwards
+                backwards = self._motion.backwards(forward_direction(predicted), walking)
+                predicted = np.where(backwards[:, None, None], predicted[:, UNIFORM.mirror], predicted)
             self._motion.forget(person_keys)
 
         # 3. Flip repair (in the world frame, against each person's predicted skeleton).
@@ -551,7 +578,7 @@ class FusionEngine:
         if n_persons and n:
             # Upper (alpha) and lower (beta) body in one pass: rows 0..P-1 and P..2P-1.
             root = predicted[:, ROOT]
-            forward = np.concatenate([forward_direction(predicted, "upper"), forward_direction(predicted, "lower")])
+            forward = forward_directions_upper_lower(predicted)
             facing = facing_angles_deg(forward, np.concatenate([root, root]), world_from_sensor[:, :3, 3])
             rows = np.flatnonzero((person_index >= 0) & calibrated[s_of])
             p_rows, s_rows = person_index[rows], s_of[rows]
@@ -561,19 +588,27 @@ class FusionEngine:
             beta[rows] = np.where(np.isnan(b_f), beta[rows], b_f)
         rank_upper, rank_lower = ranks(alpha, beta)
         # Scatter the views into (P, S) grids; one body per sensor and person (the assignment guarantees it).
+        # One flat index into the (P, S) cells; every body matched (the usual case) needs no selection at all.
         has = person_index >= 0
-        p_of = person_index[has]
-        s_has = s_of[has]
-        grid_alpha = np.full((n_persons, n_sensors), np.nan)
-        grid_beta = np.full((n_persons, n_sensors), np.nan)
-        grid_alpha[p_of, s_has] = alpha[has]
-        grid_beta[p_of, s_has] = beta[has]
-        grid_ru = np.full((n_persons, n_sensors), 4, dtype=np.int8)
-        grid_rl = np.full((n_persons, n_sensors), 4, dtype=np.int8)
-        grid_ru[p_of, s_has] = rank_upper[has]
-        grid_rl[p_of, s_has] = rank_lower[has]
-        observed = np.zeros((n_persons, n_sensors), dtype=bool)
-        observed[p_of, s_has] = True
+        matched_all = bool(has.all())
+        pick: slice | npt.NDArray[np.bool_] = slice(None) if matched_all else has
+        p_of = person_index[pick]
+        s_has = s_of[pick]
+        cell = p_of * n_sensors + s_has
+        n_cells = n_persons * n_sensors
+        grid_angles = np.full((2, n_cells), np.nan)
+        grid_angles[0, cell] = alpha[pick]
+        grid_angles[1, cell] = beta[pick]
+        grid_alpha = grid_angles[0].reshape(n_persons, n_sensors)
+        grid_beta = grid_angles[1].reshape(n_persons, n_sensors)
+        grid_ranks = np.full((2, n_cells), 4, dtype=np.int8)
+        grid_ranks[0, cell] = rank_upper[pick]
+        grid_ranks[1, cell] = rank_lower[pick]
+        grid_ru = grid_ranks[0].reshape(n_persons, n_sensors)
+        grid_rl = grid_ranks[1].reshape(n_persons, n_sensors)
+        observed_flat = np.zeros(n_cells, dtype=bool)
+        observed_flat[cell] = True
+        observed = observed_flat.reshape(n_persons, n_sensors)
         eligible = observed & (health[None, :] > 0)
         lead = lead_sensors(grid_ru, grid_rl, grid_alpha, eligible)
         if self._place_tick < 0 or self._ticks - self._place_tick >= int(cfg.output_rate_hz) or len(
@@ -583,7 +618,7 @@ class FusionEngine:
             self._place_tick = self._ticks
         if n_persons and n_sensors:
             primary = min(range(n_persons), key=lambda k: persons[k].person_id)
-            usable = observed[primary] & np.array([s in _USABLE_REFERENCE for s in states])
+            usable = observed[primary] & usable_reference
             if ref_index >= 0:
                 usable[ref_index] = True
             self._selector.update(sensor_ids, grid_alpha[primary], usable, int(lead[primary]), self._place)
@@ -593,14 +628,19 @@ class FusionEngine:
 
         # 5. Calibration: the matched, repaired skeletons in each sensor's frame, weighted by status and facing.
         if n_persons and reference is not None:
+            local_has = local[pick]
             weight = self._calibration_weights(
-                t, sensor_ids, calibrated, ref_index, has, s_has, p_of, local[has], status[has], alpha[has],
-                beta[has], aligned.body_id[has],
+                t, sensor_ids, calibrated, ref_index, has, s_has, p_of, local_has, status[pick], alpha[pick],
+                beta[pick], aligned.body_id[pick],
             )  # fmt: skip
-            grid_local = np.full((n_sensors, n_persons, N_UNIFORM_JOINTS, 3), np.nan)
-            grid_local[s_has, p_of] = local[has]
-            grid_weight = np.zeros((n_sensors, n_persons, N_UNIFORM_JOINTS))
-            grid_weight[s_has, p_of] = weight
+            # (S, P) cells, sensor-major for the calibrator.
+            cell_sp = s_has * n_persons + p_of
+            local_cells = np.full((n_cells, N_UNIFORM_JOINTS, 3), np.nan)
+            local_cells[cell_sp] = local_has
+            weight_cells = np.zeros((n_cells, N_UNIFORM_JOINTS))
+            weight_cells[cell_sp] = weight
+            grid_local = local_cells.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS, 3)
+            grid_weight = weight_cells.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS)
             self._calibrator.update(t, sensor_ids, grid_local, grid_weight, reference)
             if self._ticks % _REPORT_EVERY_TICKS == 0:
                 self._reject_colliding_poses(t)
@@ -610,15 +650,18 @@ class FusionEngine:
         # 6. Merge, over (P, S, 20) at once.
         results: MergeResult | None = None
         if n_persons:
-            grid_world = np.full((n_persons, n_sensors, N_UNIFORM_JOINTS, 3), np.nan)
-            grid_world[p_of, s_has] = world[has]
-            grid_status = np.zeros((n_persons, n_sensors, N_UNIFORM_JOINTS), dtype=np.int8)
-            grid_status[p_of, s_has] = status[has]
+            world_cells = np.full((n_cells, N_UNIFORM_JOINTS, 3), np.nan)
+            world_cells[cell] = world[pick]
+            grid_world = world_cells.reshape(n_persons, n_sensors, N_UNIFORM_JOINTS, 3)
+            status_cells = np.zeros((n_cells, N_UNIFORM_JOINTS), dtype=np.int8)
+            status_cells[cell] = status[pick]
+            grid_status = status_cells.reshape(n_persons, n_sensors, N_UNIFORM_JOINTS)
             lead_place = np.where(lead >= 0, self._place[np.maximum(lead, 0)], -1) if n_sensors else lead
             available = observed & (health[None, :] > 0) & locality_mask(self._place, lead_place, cfg.locality_k)
             if cfg.merge_mode == "table":
-                grid_local_p = np.full((n_persons, n_sensors, N_UNIFORM_JOINTS, 3), np.nan)
-                grid_local_p[p_of, s_has] = local[has]
+                local_p_cells = np.full((n_cells, N_UNIFORM_JOINTS, 3), np.nan)
+                local_p_cells[cell] = local[pick]
+                grid_local_p = local_p_cells.reshape(n_persons, n_sensors, N_UNIFORM_JOINTS, 3)
                 results = merge_table(grid_world, grid_status, grid_ru, grid_rl, available, lead, grid_local_p)
             else:
                 results = merge_weighted(grid_world, grid_status, grid_alpha, grid_beta, available, health,
@@ -882,11 +925,16 @@ class FusionEngine:
 
     def _agreement_grid(self, persons: Sequence[Person], n_sensors: int) -> FloatArray:
         """(P, S) each sensor's recent agreement with each person's fused result (1 when new)."""
-        rows = []
-        for p in persons:
-            row = self._agreement.get(p.person_id)
-            rows.append(row if row is not None and len(row) == n_sensors else np.ones(n_sensors))
-        return np.array(rows).reshape(len(persons), n_sensors)
+        ids = tuple(p.person_id for p in persons)
+        known_ids, grid = self._agreement
+        if ids == known_ids and grid.shape == (len(ids), n_sensors):
+            return grid
+        row_of = {pid: k for k, pid in enumerate(known_ids)} if grid.shape[1:] == (n_sensors,) else {}
+        out = np.ones((len(ids), n_sensors))
+        for k, pid in enumerate(ids):
+            if pid in row_of:
+                out[k] = grid[row_of[pid]]
+        return out
 
     def _update_agreement(
         self,
@@ -905,7 +953,7 @@ class FusionEngine:
         capped = np.where(known, np.minimum(distance, 0.3), 0.0).sum(axis=-1)
         residual = np.where(count > 0, capped / np.maximum(count, 1), np.nan)
         updated = agreement_update(self._agreement_grid(persons, grid_world.shape[1]), residual)
-        self._agreement = {p.person_id: updated[k] for k, p in enumerate(persons)}
+        self._agreement = (tuple(p.person_id for p in persons), updated)
         return residual
 
     def _watch_poses(

@@ -13,6 +13,7 @@ consensus of the other views is mirrored. Everything is vectorised over the sens
 
 from __future__ import annotations
 
+import math
 from collections.abc import Hashable, Sequence
 from itertools import repeat
 
@@ -31,6 +32,8 @@ _BOTH_LABELLINGS = np.stack([_LATERAL, UNIFORM.mirror[_LATERAL]])
 _SPINE = UNIFORM.index("Spine")
 _SHOULDER_L, _SHOULDER_R = UNIFORM.index("ShoulderLeft"), UNIFORM.index("ShoulderRight")
 _HIP_L, _HIP_R = UNIFORM.index("HipLeft"), UNIFORM.index("HipRight")
+_RIGHT_UPPER_LOWER = np.array([_SHOULDER_R, _HIP_R])
+_LEFT_UPPER_LOWER = np.array([_SHOULDER_L, _HIP_L])
 
 #: The swapped labelling must fit the fused skeleton this much better (mean lateral joint distance) to change a
 #: body's mirror state; a shoulder width is ~0.36 m, so a real flip changes the fit by far more.
@@ -243,6 +246,13 @@ class FlipRepair:
         self._jitter[slots] = jitter
         self._jitter_ticks[slots] = ticks
 
+        if not decided.any():
+            # No view taken as mirrored: no evidence this tick, the old evidence only leaks away; with none left
+            # (the usual case) no person can turn.
+            evidence = EVIDENCE_LEAK * self._evidence[slots]
+            if not evidence.any():
+                self._evidence[slots] = evidence
+                return decided
         settled = (ticks >= JITTER_SETTLE_TICKS) & have_fit
         n_groups = int(group.max()) + 1
         member = group[None, :] == np.arange(n_groups)[:, None]  # (G, N)
@@ -330,6 +340,18 @@ class FlipRepair:
         return np.where(mine, again, decided)
 
 
+def forward_directions_upper_lower(joints_m: FloatArray) -> FloatArray:
+    """(2P, 3) forward_direction(joints_m, "upper") then forward_direction(joints_m, "lower") of skeletons
+    (P, 20, 3), in one pass (the same arithmetic)."""
+    right = np.take(joints_m, _RIGHT_UPPER_LOWER, axis=1) - np.take(joints_m, _LEFT_UPPER_LOWER, axis=1)  # (P, 2, 3)
+    right = np.swapaxes(right, 0, 1).reshape(-1, 3)
+    forward = np.zeros(right.shape)
+    forward[:, 0] = right[:, 2]
+    forward[:, 2] = -right[:, 0]
+    norm = np.hypot(right[:, 0], right[:, 2])[:, None]
+    return np.divide(forward, norm, out=np.full(forward.shape, np.nan), where=norm > 0)
+
+
 def facing_angles_deg(forward: npt.ArrayLike, root_m: npt.ArrayLike, sensor_position_m: npt.ArrayLike) -> FloatArray:
     """(P, S) each person's facing angle to each sensor, degrees in (-180, 180]: the angle about +Y from the
     direction toward the sensor to the person's forward direction (0 face-on, positive when the person has
@@ -401,16 +423,20 @@ class MotionPrior:
         if roots.shape != (len(keys), 3):
             raise ValueError(f"MotionPrior: root_m must be ({len(keys)}, 3), got {roots.shape}")
         oldest = np.full((len(keys), 3), np.nan)
-        finite = np.all(np.isfinite(roots), axis=1).tolist()
         rows = roots.tolist()  # Python floats: cheaper than a numpy row per person and tick
+        any_oldest = False
         for p, key in enumerate(keys):  # per person (a handful), not per joint
             history = self._history.setdefault(key, [])
-            if finite[p]:
-                history.append((t_ns, rows[p]))
+            row = rows[p]
+            if math.isfinite(row[0]) and math.isfinite(row[1]) and math.isfinite(row[2]):
+                history.append((t_ns, row))
             while history and t_ns - history[0][0] > self.window_ns:
                 history.pop(0)
             if history and t_ns - history[0][0] >= self.window_ns // 2:
                 oldest[p] = history[0][1]
+                any_oldest = True
+        if not any_oldest:
+            return oldest  # no root history long enough: nobody is known to walk
         step = roots - oldest
         step[:, 1] = 0.0
         distance = np.hypot(step[:, 0], step[:, 2])[:, None]

@@ -76,16 +76,23 @@ class Person:
     def add_bone_samples(self, bone_length_m: FloatArray) -> None:
         """Add (N, 19) measured bone lengths (NaN where not measured); rows with nothing measured are skipped."""
         rows = np.atleast_2d(bone_length_m)
-        measured = np.isfinite(rows).sum(axis=1)
+        measured = np.isfinite(rows).sum(axis=1).tolist()
         # The views that measured the most bones, a few per tick, so that the history spans seconds even with
-        # many sensors.
-        rows = rows[np.argsort(-measured, kind="stable")[:BONE_ROWS_PER_TICK]]
-        rows = rows[np.isfinite(rows).any(axis=1)]
-        if len(rows):
-            slots = (self._bone_next + np.arange(len(rows))) % BONE_HISTORY
-            self._bone_samples[slots] = rows
-            self._bone_next = int((self._bone_next + len(rows)) % BONE_HISTORY)
-            self._bone_count += len(rows)
+        # many sensors; views that measured nothing are skipped. (Python's sort is stable too, and on a handful
+        # of views far cheaper than numpy calls.)
+        order = sorted(range(len(measured)), key=lambda k: -measured[k])[:BONE_ROWS_PER_TICK]
+        keep = [k for k in order if measured[k] > 0]
+        n_rows = len(keep)
+        if n_rows:
+            if keep != list(range(len(measured))):
+                rows = rows[keep]
+            start = self._bone_next
+            if start + n_rows <= BONE_HISTORY:
+                self._bone_samples[start : start + n_rows] = rows
+            else:
+                self._bone_samples[(start + np.arange(n_rows)) % BONE_HISTORY] = rows
+            self._bone_next = (start + n_rows) % BONE_HISTORY
+            self._bone_count += n_rows
         self._ticks_since_refresh += 1
         if self._ticks_since_refresh >= BONE_REFRESH_TICKS or self._bone_count <= 4 * BONE_MIN_SAMPLES:
             self._ticks_since_refresh = 0
@@ -332,14 +339,16 @@ class PersonTracker:
         sensors measured this tick.
         """
         person = self.persons[index]
-        if np.all(np.isfinite(root_m)):
+        # (finiteness of 3-vectors in Python floats: cheaper than two numpy calls each)
+        root = np.asarray(root_m, dtype=np.float64)
+        if all(map(math.isfinite, root.tolist())):
             dt_s = (t_ns - person.last_seen_ns) * 1e-9
-            if 0 < dt_s < 0.5 and np.all(np.isfinite(person.root_m)):
-                v = (root_m - person.root_m) / dt_s
+            if 0 < dt_s < 0.5 and all(map(math.isfinite, person.root_m.tolist())):
+                v = (root - person.root_m) / dt_s
                 person.velocity_mps = person.velocity_mps + 0.3 * (v - person.velocity_mps)
             else:
                 person.velocity_mps = np.zeros(3)
-            person.root_m = np.asarray(root_m, dtype=np.float64).copy()
+            person.root_m = root.copy()
         person.last_seen_ns = t_ns
         person.fused_joints_m = np.asarray(joints_m, dtype=np.float64).copy()
         person.add_bone_samples(bone_length_m)
