@@ -108,6 +108,8 @@ class Status(BaseModel):
         default=None, description="the last recording that stopped on an error (disk full): its id and the error")
     sink_errors: dict[str, int]
     engine: dict[str, Any] = Field(description="the fusion engine's statistics (late frames, stage costs)")
+    cpu_s: dict[str, float] = Field(
+        default_factory=dict, description="thread CPU seconds since start: engine_tick, fanout, ingest")
 
 
 class CalibrationReset(Strict):

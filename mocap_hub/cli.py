@@ -134,7 +134,8 @@ async def _serve_async(config: HubConfig) -> None:
 
     app = create_app(config, on_started=announce)
     server = uvicorn.Server(uvicorn.Config(app, log_config=None, access_log=False, lifespan="on",
-                                           log_level=config.log_level, ws_max_size=config.max_request_bytes))
+                                           log_level=config.log_level, ws_max_size=config.max_request_bytes,
+                                           ws_per_message_deflate=config.ws_compression))
     try:
         await server.serve(sockets=[sock])
     finally:

@@ -60,6 +60,9 @@ class HubConfig:
     lost_after_s: float = 1.0
     #: largest accepted HTTP request body (and WebSocket message), bytes; larger requests get 413.
     max_request_bytes: int = 1 << 20
+    #: offer WebSocket permessage-deflate to clients that ask for it. Off by default: skeleton messages are small,
+    #: and compressing every message once per client was the largest cost of a hub serving 50 clients (the soak).
+    ws_compression: bool = False
     #: CURVE security for the nodes (docs/security.md): a folder made by `mocap-hub keys` holding hub.key_secret
     #: and authorized_nodes/*.key. Set: only nodes with an authorised key connect. None: unauthenticated (warned).
     keys_dir: str | None = None

@@ -116,7 +116,8 @@ async def running_hub(tmp_path: Any, send_buffer_bytes: int | None = None,
     sock.bind(("127.0.0.1", 0))
     sock.listen(128)
     port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_config=None, access_log=False, lifespan="on"))
+    server = uvicorn.Server(uvicorn.Config(app, log_config=None, access_log=False, lifespan="on",
+                                           ws_per_message_deflate=config.ws_compression))
     task = asyncio.create_task(server.serve(sockets=[sock]))
     try:
         # The socket already listens, so once the lifespan has started the hub, connections are served.
