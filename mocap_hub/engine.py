@@ -120,6 +120,7 @@ _WATCH_RATE = _WATCH_EVERY_TICKS / 30.0
 _WATCH_TICKS = 30 // _WATCH_EVERY_TICKS
 _WATCH_RESIDUAL_M = 0.2
 _WATCH_MATCHED = 0.4
+_ONES3 = np.ones(3)
 
 
 @dataclass(frozen=True)
@@ -254,7 +255,8 @@ def _wrap_deg(angle_deg: FloatArray) -> FloatArray:
 
 def _apply(transforms: FloatArray, points: FloatArray) -> FloatArray:
     """transforms (N, 4, 4) applied to points (N, J, 3)."""
-    return np.einsum("nij,nkj->nki", transforms[:, :3, :3], points) + transforms[:, None, :3, 3]
+    # A batched matmul: about ten times cheaper than the equivalent einsum at 128 bodies (same sums).
+    return points @ np.swapaxes(transforms[:, :3, :3], 1, 2) + transforms[:, None, :3, 3]
 
 
 class FusionEngine:
@@ -448,13 +450,16 @@ class FusionEngine:
     def _bone_lengths_of(self, sensor_index: npt.NDArray[np.intp], body_id: npt.NDArray[np.intp]) -> FloatArray:
         ids = self._aligner.sensor_ids
         person_of = self._tracker.person_id_of
-        by_id = {p.person_id: p.bone_length_m for p in self._tracker.persons}
-        default = self._default_bones
+        persons = self._tracker.persons
+        # One gather from a (1 + P, 19) table (row 0: the default lengths) rather than an array built of N rows.
+        row_of = {p.person_id: k for k, p in enumerate(persons, start=1)}
         rows = [
-            by_id.get(person_of(ids[s], b), default)
-            for s, b in zip(sensor_index.tolist(), body_id.tolist(), strict=True)
+            row_of.get(person_of(ids[s], b), 0) for s, b in zip(sensor_index.tolist(), body_id.tolist(), strict=True)
         ]
-        return np.array(rows) if rows else np.zeros((0, N_BONES))
+        if not rows:
+            return np.zeros((0, N_BONES))
+        table = np.array([self._default_bones, *(p.bone_length_m for p in persons)])
+        return table[rows]
 
     def tick(self, t_tick_hub_ns: int | None = None) -> FusedTick:
         """Fuse everything at t_tick_hub_ns (hub clock; default now_ns())."""
@@ -557,8 +562,8 @@ class FusionEngine:
                 target = predicted[person_index[idx]]
                 hint = self._facing_hint(world[idx], person_index[idx], s_of[idx], n_persons, n_sensors,
                                          np.any(np.isfinite(target), axis=(1, 2)), ref_index)  # fmt: skip
-                keys = list(zip((sensor_ids[i] for i in s_of[idx].tolist()), aligned.body_id[idx].tolist(),
-                                strict=True))  # fmt: skip
+                every_key = self._tracker.body_keys(sensor_ids, s_of, aligned.body_id)
+                keys = every_key if len(idx) == n else [every_key[i] for i in idx.tolist()]
                 mirrored[idx] = self._flip.decide(keys, world[idx], target, consensus_forward=hint,
                                                   person=person_index[idx])  # fmt: skip
             if mirrored.any():
@@ -946,7 +951,8 @@ class FusionEngine:
         """Each sensor's recent agreement with the fused result: mean joint distance (each capped at 0.3 m),
         exponentially averaged. Returns this tick's (P, S) distances (NaN where unseen)."""
         diff = grid_world - fused[:, None]
-        distance = np.sqrt(np.sum(diff * diff, axis=-1))
+        diff *= diff
+        distance = np.sqrt(diff @ _ONES3)  # a product with ones: far cheaper than a sum over the 3-vectors
         # A robust mean: each joint's distance capped at 0.3 m, so one wild joint does not sink a good sensor.
         known = np.isfinite(distance) & available[..., None]
         count = known.sum(axis=-1)

@@ -46,6 +46,8 @@ BONE_HISTORY = 240
 BONE_MIN_SAMPLES = 10
 BONE_REFRESH_TICKS = 30
 BONE_ROWS_PER_TICK = 4
+#: up to this many bodies a tick, the persons' running mean sizes are updated one body at a time in Python floats
+_SIZES_IN_PYTHON = 16
 
 
 @dataclass(eq=False)
@@ -160,6 +162,17 @@ class PersonTracker:
         self._lost: list[_Lost] = []
         self._next_id = 0
         self._pairing: dict[tuple[str, int], int] = {}  # (sensor_id, body_id) -> person_id
+        self._keys: tuple[list[str], bytes, list[tuple[str, int]]] = ([], b"", [])
+
+    def body_keys(self, sensor_ids: Sequence[str], body_sensor: IntArray, body_ids: IntArray) -> list[tuple[str, int]]:
+        """(sensor_id, body_id) of each of N bodies (body_sensor: (N,) index into sensor_ids). The same bodies
+        tick after tick reuse last tick's list (do not change it)."""
+        signature = np.asarray(body_sensor, dtype=np.intp).tobytes() + np.asarray(body_ids, dtype=np.intp).tobytes()
+        known_ids, known_signature, keys = self._keys
+        if signature != known_signature or known_ids != sensor_ids:
+            keys = list(zip([sensor_ids[s] for s in body_sensor.tolist()], body_ids.tolist(), strict=True))
+            self._keys = (list(sensor_ids), signature, keys)
+        return keys
 
     def person_id_of(self, sensor_id: str, body_id: int) -> int:
         """The person a sensor's body was last assigned to, -1 if none."""
@@ -195,7 +208,7 @@ class PersonTracker:
         assigned = np.full(n, -1, dtype=np.intp)
         if n == 0:
             return assigned
-        keys = list(zip([sensor_ids[s] for s in body_sensor.tolist()], body_ids.tolist(), strict=True))
+        keys = self.body_keys(sensor_ids, body_sensor, body_ids)
         get = self._pairing.get
         previous = np.fromiter((get(key, -1) for key in keys), dtype=np.intp, count=n)  # last tick's person ids
         everything = np.arange(n)
@@ -228,11 +241,14 @@ class PersonTracker:
             rest = np.flatnonzero(assigned < 0)
             self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, rest, assigned)
 
-        matched = np.flatnonzero(assigned >= 0)
         person_ids = [p.person_id for p in self.persons]
-        self._pairing.update(
-            zip([keys[k] for k in matched.tolist()], [person_ids[i] for i in assigned[matched].tolist()], strict=True)
-        )
+        if assigned.min() >= 0:  # every body matched (the usual case)
+            self._pairing.update(zip(keys, map(person_ids.__getitem__, assigned.tolist()), strict=True))
+        else:
+            matched = np.flatnonzero(assigned >= 0)
+            self._pairing.update(
+                zip([keys[k] for k in matched.tolist()], [person_ids[i] for i in assigned[matched].tolist()], strict=True)
+            )
         self._update_sizes(assigned, size_m)
         return assigned
 
@@ -241,10 +257,29 @@ class PersonTracker:
         first measurement sets it). Python floats: cheaper than numpy scalars one body at a time."""
         rows = np.flatnonzero((assigned >= 0) & np.isfinite(size_m) & (size_m > 0))
         persons = self.persons
+        if len(rows) > _SIZES_IN_PYTHON:
+            self._update_sizes_at_once(assigned[rows], size_m[rows])
+            return
         for k, size in zip(assigned[rows].tolist(), size_m[rows].tolist(), strict=True):
             person = persons[k]
             current = person.size_m
             person.size_m = size if math.isnan(current) else current + 0.1 * (size - current)
+
+    def _update_sizes_at_once(self, who: IntArray, sizes: FloatArray) -> None:
+        """_update_sizes' running means in closed form, for many bodies (who: (M,) person index of each body, in
+        body order; sizes: (M,) finite, positive): after m bodies the mean is 0.9^m of the old one plus each
+        body's 0.1 x 0.9^(bodies after it); a person without a mean takes its first body's size whole."""
+        persons = self.persons
+        count = np.bincount(who, minlength=len(persons))
+        order = np.argsort(who, kind="stable")
+        position = np.empty(len(who), dtype=np.intp)
+        position[order] = np.arange(len(who)) - np.repeat(np.cumsum(count) - count, count)
+        current = np.array([p.size_m for p in persons])
+        fresh = np.isnan(current)
+        share = np.where((position == 0) & fresh[who], 1.0, 0.1) * 0.9 ** (count[who] - 1 - position)
+        mean = np.where(fresh, 0.0, current * 0.9**count) + np.bincount(who, weights=share * sizes, minlength=len(persons))
+        for k in np.flatnonzero(count).tolist():
+            persons[k].size_m = float(mean[k])
 
     def _match(
         self,
