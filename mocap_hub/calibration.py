@@ -144,13 +144,15 @@ class CalibratorConfig:
     residual_floor_mm: float = 2.0
     #: a frame whose mean residual exceeds this multiple of the median frame's is dropped (mirrored, mismatched)
     frame_reject_factor: float = 2.5
-    #: a stored frame is taken as mirrored (one of the two views left/right swapped) when a rigid fit of it with
-    #: the source's left and right swapped leaves an RMS residual below this fraction of the fit as labelled, and
-    #: the latter is above mirror_min_mm (a correct frame of the typical trackers fits to 30-60 mm; a mirrored
-    #: one, read as labelled, to about the body's depth and more). 0 (the default) turns the test off: at 0.6 it
-    #: kept mirrored back views out (no more 178 deg poses in ring4, typical, seed 1) but the seeds-1-3 suite moved
-    #: as much the other way, and the engine's ring4 flip-repair test then ends in a mirrored fused skeleton
-    mirror_fit_ratio: float = 0.0
+    #: a stored frame of a pair not yet locked is taken as mirrored (one of the two views left/right swapped) when
+    #: a rigid fit of it with the source's left and right swapped leaves an RMS residual below this fraction of
+    #: the fit as labelled, and the latter is above mirror_min_mm. A mirrored view keeps the measured positions
+    #: under swapped labels (SENSORS.md), and as labelled it fits a pose turned about half round the actor, to
+    #: within the body's front/back asymmetry (feet, arms, head): measured on the typical trackers' back views,
+    #: 0.5-0.8 of the as-labelled fit, against 1.0-1.5 for correct side views. At 0.6 most mirrored frames
+    #: stayed in and the window still solved to 157-180 deg (arc3 seeds 2-3, ring4 seeds 1-3, turntable); at
+    #: 0.8 and 0.9 no seed 1-3 case did. 0 turns the test off
+    mirror_fit_ratio: float = 0.85
     mirror_min_mm: float = 40.0
     #: how well a sensor's reported tilt gives its up axis (the level prior's strength), degrees
     tilt_sigma_deg: float = 0.5
