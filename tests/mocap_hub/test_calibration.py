@@ -28,6 +28,7 @@ from mocap_hub.posegraph import (
 from mocap_node.sim import SimulatedRoom
 from mocap_node.sim.rig import rotation_from_ypr
 from shared.errors import CalibrationError
+from shared.topology import UNIFORM
 
 NS = 1_000_000_000
 TICK_NS = NS // 30
@@ -442,3 +443,28 @@ def test_only_credible_solves_restart_the_averaging() -> None:
         t += 500_000_000
         cal._accept(t, edge, solve(6.0, 0.4), np.array([5]))
     assert math.degrees(rotation_angle_rad(cal._e.rotation[0])) == pytest.approx(6.0, abs=0.01)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_sensor_seeing_only_the_back_is_not_placed_half_round_the_actor(motion: np.ndarray, seed: int) -> None:
+    """A view of the back keeps the measured positions under swapped labels (SENSORS.md) and, read as labelled,
+    fits a pose turned about half round the actor. With the typical trackers' noise (50 mm per axis mirrored,
+    20 mm face-on) a single frame's fits differ by less than a clean ratio, so the mirrored-frame test must still
+    catch most frames: b is placed within a few degrees, where without the test it lands 150-180 deg off."""
+    mirror = np.asarray(UNIFORM.mirror)
+
+    def run(config: CalibratorConfig) -> float:
+        cal = RuntimeCalibrator(config=config)
+        for s in ("a", "b"):
+            cal.add_sensor(s, tilt_of(POSES[s]))
+        noise = np.random.default_rng(seed)
+        for f in range(0, 90):
+            a = observe(motion[f], POSES["a"]) + noise.normal(0.0, 0.02, (20, 3))
+            b = observe(motion[f], POSES["b"])[mirror] + noise.normal(0.0, 0.05, (20, 3))
+            cal.update(f * TICK_NS, ["a", "b"], np.stack([a, b])[:, None], np.ones((2, 1, 20)), "a")
+        return relative_error(cal, "a", "b")[0]
+
+    with_test, without = run(CalibratorConfig()), run(CalibratorConfig(mirror_fit_ratio=0.0))
+    print(f"seed {seed}: b's rotation error {with_test:.1f} deg with the mirrored-frame test, {without:.1f} without")
+    assert without > 90.0
+    assert with_test < 5.0
