@@ -82,7 +82,10 @@ class Person:
         # The views that measured the most bones, a few per tick, so that the history spans seconds even with
         # many sensors; views that measured nothing are skipped. (Python's sort is stable too, and on a handful
         # of views far cheaper than numpy calls.)
-        order = sorted(range(len(measured)), key=lambda k: -measured[k])[:BONE_ROWS_PER_TICK]
+        if len(set(measured)) <= 1:  # every view measured as many bones (the usual case): no sort
+            order = list(range(min(len(measured), BONE_ROWS_PER_TICK)))
+        else:
+            order = sorted(range(len(measured)), key=measured.__getitem__, reverse=True)[:BONE_ROWS_PER_TICK]
         keep = [k for k in order if measured[k] > 0]
         n_rows = len(keep)
         if n_rows:
