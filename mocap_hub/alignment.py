@@ -181,9 +181,12 @@ class CaptureDejitter:
     fix the period only to s * sqrt(12 / N^3), so for the first second the nominal period is the better guess. Unlike a fixed-gain loop, whose error stays at the level its gain lets through, the error
     keeps falling as the window fills (about 2 s / sqrt(N) at the newest beat).
 
-    A stamp more than _RESTART_FRACTION of a period off the beat (a clock step) restarts the fit on it, as does a
-    run of stamps all off to one side (the beat's phase moved by less than that: the innovations' running mean is
-    then far beyond what the jitter explains). Sums are exact integers, so hours of stamps lose no precision.
+    A stamp more than _RESTART_FRACTION of a period off the beat, or before the last beat (a clock step either
+    way), restarts the fit once the next stamp is off the old beat too; a single such stamp (a host hiccup) is left
+    as stamped and kept out of the fit. A run of stamps all off to one side (the beat's phase moved by less than
+    that: the innovations' running mean, each innovation clipped at _CLIP_SIGMAS of the jitter so one outlier
+    cannot move it, is then far beyond what the jitter explains) restarts it too. Sums are exact integers, so
+    hours of stamps lose no precision.
     """
 
     PERIOD_PRIOR_PPM = 1000.0
@@ -194,6 +197,8 @@ class CaptureDejitter:
     #: Gain of the innovations' running mean, and how many of its standard deviations mean a moved phase.
     _DRIFT_GAIN = 0.1
     _DRIFT_SIGMAS = 5.0
+    #: Innovations enter the running mean clipped at this many jitter deviations.
+    _CLIP_SIGMAS = 3.0
 
     def __init__(self, rate_hz: float = 30.0, window_s: float = 20.0) -> None:
         if not rate_hz > 0:
@@ -214,6 +219,7 @@ class CaptureDejitter:
         self._last_fit_ns = 0.0  # the line at the last beat, relative to the anchor
         self._innovation_mean_ns = 0.0
         self._jitter_var_ns2: float | None = None
+        self._off_beat = False  # the previous stamp was off the beat (kept out of the fit)
 
     def _add(self, beat: int, t_rel: int) -> None:
         self._beats.append((beat, t_rel))
@@ -258,16 +264,28 @@ class CaptureDejitter:
             return self._restart(t)
         t_rel = t - self._anchor_ns
         steps = round((t_rel - self._last_fit_ns) / self.period_ns)
-        if steps <= 0:  # out of order or repeated: leave it as stamped
+        stepped_back = steps < 0  # a whole period before the last beat: the clock stepped back
+        if steps == 0:  # repeated (or jitter around the last beat): leave it as stamped
             return t
         beat = self._last_beat + steps
         innovation = t_rel - (self._last_fit_ns + steps * self.period_ns)
-        self._innovation_mean_ns += self._DRIFT_GAIN * (innovation - self._innovation_mean_ns)
+        if stepped_back or abs(innovation) > self._RESTART_FRACTION * self.period_ns:
+            if not self._off_beat:  # one stamp off the beat is a hiccup until the next one confirms a step
+                self._off_beat = True
+                return t
+            self.restarts += 1
+            return self._restart(t)
+        self._off_beat = False
         moved = False
         if self._jitter_var_ns2 is not None:
+            clip = self._CLIP_SIGMAS * math.sqrt(self._jitter_var_ns2) + 1.0
+            clipped = min(max(innovation, -clip), clip)
+            self._innovation_mean_ns += self._DRIFT_GAIN * (clipped - self._innovation_mean_ns)
             spread = math.sqrt(self._jitter_var_ns2 * self._DRIFT_GAIN / (2.0 - self._DRIFT_GAIN))
             moved = abs(self._innovation_mean_ns) > self._DRIFT_SIGMAS * spread + 1.0
-        if abs(innovation) > self._RESTART_FRACTION * self.period_ns or moved:
+        else:
+            self._innovation_mean_ns += self._DRIFT_GAIN * (innovation - self._innovation_mean_ns)
+        if moved:
             self.restarts += 1
             return self._restart(t)
         self._add(beat, t_rel)

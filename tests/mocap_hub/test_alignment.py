@@ -59,8 +59,11 @@ def test_dejitter_removes_timestamp_jitter(rng: np.random.Generator) -> None:
     assert np.abs(out[300:] - true_ns[300:]).max() < 0.6e6
     assert (out[300:] - true_ns[300:]).std() < 0.25e6
     assert dejitter.period_ns == pytest.approx(PERIOD_NS * (1 + 40e-6), abs=1000)
-    # A stamp far off the beat (a clock step) restarts the fit on it rather than dragging the beat along.
-    assert dejitter(int(true_ns[-1] + 10 * PERIOD_NS + 12e6)) == int(true_ns[-1] + 10 * PERIOD_NS + 12e6)
+    # A stamp far off the beat is left as stamped; the next one off the old beat too (a clock step) restarts the
+    # fit on it rather than dragging the beat along.
+    stepped = int(true_ns[-1] + 10 * PERIOD_NS + 12e6)
+    assert dejitter(stepped) == stepped and dejitter.restarts == 0
+    assert dejitter(stepped + PERIOD_NS) == stepped + PERIOD_NS
     assert dejitter.restarts == 1
     with pytest.raises(ValueError, match="rate_hz"):
         CaptureDejitter(0.0)
@@ -115,6 +118,33 @@ def test_dejitter_follows_a_beat_moved_by_less_than_the_restart_bound(rng: np.ra
     assert dejitter.restarts == 1
     assert np.abs(error_ms[(t_s > 15) & (t_s < 20)]).max() < 0.5
     assert np.abs(error_ms[t_s > 23]).max() < 1.0
+
+
+@pytest.mark.parametrize("late_ms", [8.0, 12.0])
+def test_one_late_stamp_neither_restarts_the_fit_nor_enters_it(rng: np.random.Generator, late_ms: float) -> None:
+    """A host hiccup stamps one frame late (beyond the one-stamp bound at 12 ms, far beyond the jitter at 8):
+    the 20 s fit carries on and the stamps after it stay as good as before it."""
+    dejitter = CaptureDejitter(30.0)
+    true_ns, stamps = _stamps(rng, 40.0, 30.0, 0.5)
+    t_s = (true_ns - true_ns[0]) / 1e9
+    hiccup = int(np.argmax(t_s > 30))
+    stamps[hiccup] += round(late_ms * 1e6)
+    error_ms = (np.array([dejitter(int(t)) for t in stamps]) - true_ns) / 1e6
+    assert dejitter.restarts == 0
+    assert np.abs(error_ms[hiccup + 1 : hiccup + 31]).max() < 0.2
+
+
+def test_a_clock_stepped_back_restarts_the_fit(rng: np.random.Generator) -> None:
+    """The host clock steps back 10 s (NTP): within two stamps the fit restarts on the new clock instead of
+    passing raw stamps until the clock is back where it was."""
+    dejitter = CaptureDejitter(30.0)
+    true_ns, stamps = _stamps(rng, 40.0, 30.0, 1.0)
+    back = np.where((true_ns - true_ns[0]) > 20e9, 10_000_000_000, 0)
+    true_ns, stamps = true_ns - back, stamps - back
+    error_ms = (np.array([dejitter(int(t)) for t in stamps]) - true_ns) / 1e6
+    stepped = int(np.argmax(back > 0))
+    assert dejitter.restarts == 1
+    assert np.abs(error_ms[stepped + 60 :]).max() < 1.0
 
 
 def test_a_body_is_interpolated_between_the_bracketing_frames() -> None:
