@@ -198,9 +198,11 @@ class SimulatedSource:
                         timer = call_later((t_deliver_ns - now) / 1e9, run, frame, batch_done)
                         return
                     on_frame(frame)
-                batch_done.set_result(None)
+                if not batch_done.done():  # cancelled: deliver() was stopped while this callback was ready
+                    batch_done.set_result(None)
             except Exception as exc:
-                batch_done.set_exception(exc)
+                if not batch_done.done():
+                    batch_done.set_exception(exc)
 
         try:
             while not self._closed:

@@ -311,3 +311,31 @@ async def test_an_error_in_on_frame_ends_deliver_and_cancelling_stops_the_timers
     for _ in range(5):  # the fake timers fire on the loop's next pass: none is left to fire
         await asyncio.sleep(0)
     assert len(got) == seen
+
+
+async def test_deliver_cancelled_while_its_last_callback_of_a_batch_is_ready_logs_no_error() -> None:
+    """The agent cancels the sensor task from another callback of the same loop pass: the frame's callback, already
+    ready, ends its batch on a cancelled future, which must not raise from the callback."""
+    loop = asyncio.get_running_loop()
+    errors: list[str] = []
+    loop.set_exception_handler(lambda _loop, context: errors.append(context["message"]))
+    try:
+        clock = FakeClock(START)
+        source = SimulatedSource.from_spec(
+            "single?preset=ideal&motion=procedural", now_ns=clock.now, sleep=clock.sleep, call_later=clock.call_later
+        )
+        source._batch_frames = 1  # every frame ends its batch
+        task: asyncio.Task[None] | None = None
+
+        def cancel_from_the_frame(frame: SensorFrame) -> None:
+            assert task is not None
+            task.cancel()
+
+        task = asyncio.create_task(source.deliver(cancel_from_the_frame))
+        with pytest.raises(asyncio.CancelledError):
+            async with asyncio.timeout(10):
+                await task
+        await asyncio.sleep(0)  # any callback still ready runs
+        assert errors == []
+    finally:
+        loop.set_exception_handler(None)
