@@ -556,16 +556,19 @@ class FusionEngine:
 
         # 3. Flip repair (in the world frame, against each person's predicted skeleton).
         mirrored = np.zeros(n, dtype=bool)
+        # The views placed in the world with a person (usually all of them: then no selection is copied).
+        idx = np.flatnonzero((person_index >= 0) & calibrated[s_of])
+        every_view = len(idx) == n
         if cfg.flip_repair and n:
-            idx = np.flatnonzero((person_index >= 0) & calibrated[s_of])
             if len(idx):
-                target = predicted[person_index[idx]]
-                hint = self._facing_hint(world[idx], person_index[idx], s_of[idx], n_persons, n_sensors,
-                                         np.any(np.isfinite(target), axis=(1, 2)), ref_index)  # fmt: skip
+                world_idx = world if every_view else world[idx]
+                person_idx = person_index if every_view else person_index[idx]
+                target = predicted[person_idx]
+                hint = self._facing_hint(world_idx, person_idx, s_of if every_view else s_of[idx], n_persons,
+                                         n_sensors, np.any(np.isfinite(target), axis=(1, 2)), ref_index)  # fmt: skip
                 every_key = self._tracker.body_keys(sensor_ids, s_of, aligned.body_id)
-                keys = every_key if len(idx) == n else [every_key[i] for i in idx.tolist()]
-                mirrored[idx] = self._flip.decide(keys, world[idx], target, consensus_forward=hint,
-                                                  person=person_index[idx])  # fmt: skip
+                keys = every_key if every_view else [every_key[i] for i in idx.tolist()]
+                mirrored[idx] = self._flip.decide(keys, world_idx, target, consensus_forward=hint, person=person_idx)
             if mirrored.any():
                 local = np.where(mirrored[:, None, None], local[:, UNIFORM.mirror], local)
                 world = np.where(mirrored[:, None, None], world[:, UNIFORM.mirror], world)
@@ -575,8 +578,11 @@ class FusionEngine:
 
         # 4. Ranking: alpha/beta of every view, ranks, the lead per person, the reference.
         # The node's angles, a view swapped back facing the other way (its body-plane normals reverse) ...
-        alpha = np.where(mirrored, _wrap_deg(aligned.alpha_deg + 180.0), aligned.alpha_deg)
-        beta = np.where(mirrored, _wrap_deg(aligned.beta_deg + 180.0), aligned.beta_deg)
+        if mirrored.any():
+            alpha = np.where(mirrored, _wrap_deg(aligned.alpha_deg + 180.0), aligned.alpha_deg)
+            beta = np.where(mirrored, _wrap_deg(aligned.beta_deg + 180.0), aligned.beta_deg)
+        else:
+            alpha, beta = aligned.alpha_deg.copy(), aligned.beta_deg.copy()
         # ... but once a person has a fused skeleton, the facing angles to every calibrated sensor come from it:
         # one skeleton seen by all, rather than each view's own noisy shoulder and hip triangles (a side view's
         # hidden shoulder is a guess, and a mirrored view always claims to face its sensor).
@@ -585,7 +591,7 @@ class FusionEngine:
             root = predicted[:, ROOT]
             forward = forward_directions_upper_lower(predicted)
             facing = facing_angles_deg(forward, np.concatenate([root, root]), world_from_sensor[:, :3, 3])
-            rows = np.flatnonzero((person_index >= 0) & calibrated[s_of])
+            rows = slice(None) if every_view else idx
             p_rows, s_rows = person_index[rows], s_of[rows]
             a_f = facing[p_rows, s_rows]
             b_f = facing[p_rows + n_persons, s_rows]

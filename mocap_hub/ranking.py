@@ -16,15 +16,25 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from shared.kinematics import rank_from_angle
+from shared.kinematics import RANK_LIMITS_DEG, rank_from_angle
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
+_RANK_LIMITS_DEG = np.array(RANK_LIMITS_DEG)
+
 
 def ranks(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.int8]]:
     """Table 1: (rank_upper, rank_lower) from alpha and beta in degrees (any matching shapes; NaN is rank 4)."""
-    return rank_from_angle(alpha_deg), rank_from_angle(beta_deg)
+    alpha = np.asarray(alpha_deg, dtype=np.float64)
+    beta = np.asarray(beta_deg, dtype=np.float64)
+    if alpha.shape != beta.shape:
+        return rank_from_angle(alpha), rank_from_angle(beta)
+    # shared.kinematics.rank_from_angle for both at once, in four numpy calls: NaN sorts above every limit, so
+    # searchsorted alone gives it rank 4.
+    rank = 1 + np.searchsorted(_RANK_LIMITS_DEG, np.abs(np.concatenate([alpha.ravel(), beta.ravel()])), side="right")
+    rank = rank.astype(np.int8)
+    return rank[: alpha.size].reshape(alpha.shape), rank[alpha.size :].reshape(beta.shape)
 
 
 def lead_sensors(
@@ -149,10 +159,15 @@ class ReferenceSelector:
         sensor's index or -1; place: (S,) locality places. Returns the change made, if any.
         """
         alpha = np.abs(np.asarray(alpha_deg, dtype=np.float64))
+        current = None
+        if self.reference is not None and self.reference in sensor_ids:
+            current = list(sensor_ids).index(self.reference)
+        if current is not None:
+            current_alpha = alpha[current]
+            if not (current_alpha > self.switch_angle_deg) and np.isfinite(current_alpha):
+                return None  # the actor still faces the reference (the usual case)
         ok = np.asarray(usable, dtype=bool) & self.candidates(sensor_ids)
         places = np.asarray(place, dtype=np.intp)
-        index = {s: i for i, s in enumerate(sensor_ids)}
-        current = index.get(self.reference) if self.reference is not None else None
         if current is None:
             # No reference yet (or it left): the best-facing candidate, else the first candidate.
             pool = np.flatnonzero(self.candidates(sensor_ids))
@@ -162,9 +177,7 @@ class ReferenceSelector:
             choice = int(seen[np.argmin(alpha[seen])]) if len(seen) else int(pool[0])
             previous, self.reference = self.reference, sensor_ids[choice]
             return ReferenceChange(previous, sensor_ids[choice], "initial")
-        current_alpha = alpha[current]
-        if not (current_alpha > self.switch_angle_deg) and np.isfinite(current_alpha):
-            return None
+        current_alpha = alpha[current]  # past the switch angle, or unknown
         better = ok & (np.isfinite(alpha)) & ((alpha < current_alpha) | ~np.isfinite(current_alpha))
         better[current] = False
         if not better.any():
