@@ -199,6 +199,11 @@ class CaptureDejitter:
     _DRIFT_SIGMAS = 5.0
     #: Innovations enter the running mean clipped at this many jitter deviations.
     _CLIP_SIGMAS = 3.0
+    #: A stream whose stamps are off the beat this often (exponential average over about 1 / _OFF_BEAT_GAIN
+    #: stamps) is not on the announced beat at all, for instance a 30 Hz sensor whose node sends two frames in
+    #: three (announced as 20 Hz): it is passed through as stamped, since fitting a wrong beat adds error.
+    _OFF_BEAT_LIMIT = 0.2
+    _OFF_BEAT_GAIN = 0.05
 
     def __init__(self, rate_hz: float = 30.0, window_s: float = 20.0) -> None:
         if not rate_hz > 0:
@@ -208,6 +213,10 @@ class CaptureDejitter:
         self.nominal_period_ns = 1e9 / rate_hz
         self.window_beats = max(self._MIN_FIT_BEATS, round(window_s * rate_hz))
         self.restarts = 0
+        #: True once the stream proved not to be on the announced beat: stamps pass through unchanged
+        self.bypassed = False
+        self._off_beat_rate = 0.0
+        self._stamps = 0
         self.reset()
 
     def reset(self) -> None:
@@ -260,6 +269,8 @@ class CaptureDejitter:
 
     def __call__(self, t_capture_ns: int) -> int:
         t = int(t_capture_ns)
+        if self.bypassed:
+            return t
         if self._anchor_ns is None:
             return self._restart(t)
         t_rel = t - self._anchor_ns
@@ -269,7 +280,13 @@ class CaptureDejitter:
             return t
         beat = self._last_beat + steps
         innovation = t_rel - (self._last_fit_ns + steps * self.period_ns)
-        if stepped_back or abs(innovation) > self._RESTART_FRACTION * self.period_ns:
+        off_beat = stepped_back or abs(innovation) > self._RESTART_FRACTION * self.period_ns
+        self._stamps += 1
+        self._off_beat_rate += self._OFF_BEAT_GAIN * (float(off_beat) - self._off_beat_rate)
+        if self._stamps * self._OFF_BEAT_GAIN >= 1.0 and self._off_beat_rate > self._OFF_BEAT_LIMIT:
+            self.bypassed = True
+            return t
+        if off_beat:
             if not self._off_beat:  # one stamp off the beat is a hiccup until the next one confirms a step
                 self._off_beat = True
                 return t

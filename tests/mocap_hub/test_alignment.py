@@ -147,6 +147,32 @@ def test_a_clock_stepped_back_restarts_the_fit(rng: np.random.Generator) -> None
     assert np.abs(error_ms[stepped + 60 :]).max() < 1.0
 
 
+def test_a_stream_off_its_announced_beat_passes_through_as_stamped(rng: np.random.Generator) -> None:
+    """A 30 Hz sensor whose node sends two frames in three announces 20 Hz: no 20 Hz beat fits its stamps, so
+    the de-jitter stands aside within a few seconds rather than adding error (it made 4.7 ms of a 2 ms jitter)."""
+    dejitter = CaptureDejitter(20.0)
+    true_ns, stamps = _stamps(rng, 30.0, 30.0, 2.0)
+    kept = np.arange(len(stamps)) % 3 != 2
+    true_ns, stamps = true_ns[kept], stamps[kept]
+    out = np.array([dejitter(int(t)) for t in stamps])
+    assert dejitter.bypassed
+    late = (true_ns - true_ns[0]) > 5e9
+    assert np.array_equal(out[late], stamps[late])
+
+
+def test_a_stream_on_its_beat_is_never_bypassed(rng: np.random.Generator) -> None:
+    """Drops and host hiccups are not a wrong beat: a 30 Hz stream with every tenth frame dropped and a 12 ms
+    hiccup every 2 s stays de-jittered."""
+    dejitter = CaptureDejitter(30.0)
+    true_ns, stamps = _stamps(rng, 30.0, 30.0, 2.0)
+    kept = np.arange(len(stamps)) % 10 != 9
+    true_ns, stamps = true_ns[kept], stamps[kept].copy()
+    stamps[::60] += 12_000_000
+    error_ms = (np.array([dejitter(int(t)) for t in stamps]) - true_ns) / 1e6
+    assert not dejitter.bypassed
+    assert np.percentile(np.abs(error_ms[(true_ns - true_ns[0]) > 10e9]), 90) < 1.0
+
+
 def test_a_body_is_interpolated_between_the_bracketing_frames() -> None:
     aligner = FrameAligner(deadline_ns=PERIOD_NS)
     aligner.add_sensor("a")
