@@ -8,8 +8,11 @@ Two pairwise estimators, selectable (docs/calibration.md has the details and the
 - `robust` (default): 6-DoF weighted rigid registration (Kabsch, posegraph.kabsch) of one sensor's uniform
   skeletons onto the other's over a sliding window of time-aligned frames, using the joints both sensors give
   good weight, with Tukey reweighting of each sensor's joints by their distance from the other placed sensors'
-  (in the world), rejection of whole frames that do not fit (a mirrored or mismatched skeleton: a frame RMS above
-  frame_reject_factor times the median frame's), a level prior aligning both sensors' measured up axes when both report their tilt, an
+  (in the world), a mirrored-frame test for pairs not yet locked (a stored frame that a rigid fit of its own
+  explains clearly better with the source's left and right swapped is used swapped: a view of the back, which
+  as labelled fits a pose turned half round the actor; mirror_fit_ratio), rejection of whole frames that do not
+  fit (a mirrored or mismatched skeleton: a frame RMS above frame_reject_factor times the median frame's), a
+  level prior aligning both sensors' measured up axes when both report their tilt, an
   expected error per solve (the information of the points about a rotation), and smoothing over time (an
   information filter with forgetting over the window solves).
 
