@@ -128,6 +128,8 @@ class FlipRepair:
         # ticks averaged, evidence of its person's labels being the wrong way round.
         self._slot: dict[Hashable, int] = {}
         self._next_slot = 0
+        # the last key list and its slots: the engine passes the same list while its bodies stay the same
+        self._slots_cache: tuple[Sequence[Hashable] | None, npt.NDArray[np.intp]] = (None, np.zeros(0, np.intp))
         self._residual = np.full((0, _N_LABEL_FREE, 3), np.nan)
         self._jitter = np.zeros(0)
         self._jitter_ticks = np.zeros(0, dtype=np.intp)
@@ -135,6 +137,7 @@ class FlipRepair:
 
     def forget(self, predicate: object = None) -> None:
         """Forget all states (predicate None) or those whose key the callable predicate accepts."""
+        self._slots_cache = (None, self._slots_cache[1])
         if predicate is None:
             self._mirrored.clear()
             self._slot.clear()
@@ -276,9 +279,13 @@ class FlipRepair:
 
     def _slots_of(self, keys: Sequence[Hashable]) -> npt.NDArray[np.intp]:
         """(N,) each key's slot in the jitter arrays, new keys given fresh slots (the arrays grow by doubling)."""
+        cached_keys, cached_slots = self._slots_cache
+        if keys is cached_keys and len(cached_slots) == len(keys):
+            return cached_slots
         slot = self._slot
         if self._next_slot > 2 * len(slot) + 64:
             self._compact_slots()
+            slot = self._slot
         missing = [k for k in keys if k not in slot]
         if missing:
             # Slots are handed out in order and not reused (a key forgotten leaves a hole): a few hundred bytes each.
@@ -298,7 +305,9 @@ class FlipRepair:
                 self._jitter[k] = 0.0
                 self._jitter_ticks[k] = 0
                 self._evidence[k] = 0.0
-        return np.fromiter(map(slot.__getitem__, keys), dtype=np.intp, count=len(keys))
+        slots = np.fromiter(map(slot.__getitem__, keys), dtype=np.intp, count=len(keys))
+        self._slots_cache = (keys, slots)
+        return slots
 
     def _compact_slots(self) -> None:
         """Renumber the live keys' slots from 0 (forgotten keys leave holes)."""
@@ -310,6 +319,7 @@ class FlipRepair:
         self._evidence = self._evidence[old]
         self._slot = dict(zip(keys, range(len(keys)), strict=True))
         self._next_slot = len(keys)
+        self._slots_cache = (None, self._slots_cache[1])
 
     def _keep_mixed_states(
         self,
