@@ -216,29 +216,36 @@ class HubLink:
 
     # --- data path ------------------------------------------------------------------------------------------
     def send_frame(self, frame: protocol.Frame) -> None:
-        """Send a frame to the hub, or queue it while the hub is away; never blocks. A full queue drops its
-        oldest frame (counted)."""
+        """Send a frame to the hub, or queue it while the hub is away or the socket is full (high-water mark);
+        never blocks. A full queue drops its oldest frame (counted): the newest frames win."""
         if self._connected and not self._queue:
-            self._send_frame(frame)
+            if not self._send_frame(frame):
+                self._queue.append(frame)
             return
         if len(self._queue) == self._queue.maxlen:
             self.counters.frames_dropped += 1
         self._queue.append(frame)
+        self._flush_queue()
 
     def _flush_queue(self) -> None:
+        """Send queued frames, oldest first, until the queue is empty or the socket refuses one (it waits)."""
         while self._connected and self._queue:
-            self._send_frame(self._queue.popleft())
+            if not self._send_frame(self._queue[0]):
+                return
+            self._queue.popleft()
 
-    def _send_frame(self, frame: protocol.Frame) -> None:
+    def _send_frame(self, frame: protocol.Frame) -> bool:
+        """Send one frame; False when the socket refuses it for now (the caller keeps it). A frame the protocol
+        refuses is dropped and counted (True: it is done with)."""
         try:
             sent = self._send(frame)
         except ProtocolError as exc:  # a frame the protocol refuses: drop it, keep streaming
             self._warn_rate_limited("refused to encode frame %d: %s", frame.seq, exc)
-            sent = False
+            self.counters.frames_dropped += 1
+            return True
         if sent:
             self.counters.frames_sent += 1
-        else:
-            self.counters.frames_dropped += 1
+        return sent
 
     def _send(self, message: protocol.Message) -> bool:
         """Send without blocking; False when the socket refuses (no connection or high-water mark reached)."""
@@ -373,6 +380,8 @@ class HubLink:
 
     def _drain(self) -> None:
         # Reading ZMQ_EVENTS also clears ZMQ_FD's signal, so the reader is not called again for nothing.
+        if self._queue and self._connected and self._events() & zmq.POLLOUT:
+            self._flush_queue()  # frames held back by a full socket, which has room again
         while not self._closed and self._events() & zmq.POLLIN:
             try:
                 frames = self.socket.recv_multipart(zmq.NOBLOCK)

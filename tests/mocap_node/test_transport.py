@@ -206,6 +206,39 @@ async def test_while_connected_a_frame_goes_to_the_socket_at_once(context: zmq.a
     hub.close()
 
 
+async def test_newest_frames_win_while_the_hub_does_not_keep_up(context: zmq.asyncio.Context) -> None:
+    """Connected, but the hub stops reading: once ZeroMQ's pipe and the TCP buffers are full the socket refuses
+    frames, and the link keeps the newest in its queue (dropping the oldest, counted) instead of dropping the
+    frame at hand, so when the hub reads again the last frame it gets is the last one sent."""
+    hub = Hub(context, rcvhwm=1, rcvbuf=4096)
+    counters = LinkCounters()
+    link = HubLink(fast_config(hub.endpoint, send_queue=4, sndhwm=1, hub_timeout_s=120.0), HELLO,
+                   context=context, counters=counters)  # fmt: skip
+    async with running(link):
+        identity, _ = await hub.expect(protocol.Hello)
+        await hub.send(identity, protocol.Config(settings={}))
+        await connected(link)
+        seq = 0
+        async with asyncio.timeout(WAIT_S):
+            while link.queued == 0:  # the hub does not read: fill the pipe and the buffers
+                for _ in range(500):
+                    seq += 1
+                    link.send_frame(frame(seq))
+                await asyncio.sleep(0)  # let the link's reader see its socket (no time passes on purpose)
+        last = seq + 20
+        while seq < last:
+            seq += 1
+            link.send_frame(frame(seq))
+        assert link.queued == 4 and counters.frames_dropped >= 16
+        received = -1
+        async with asyncio.timeout(WAIT_S):
+            while received != last:
+                _, message = await hub.expect(protocol.Frame)
+                assert isinstance(message, protocol.Frame)
+                received = message.seq
+    hub.close()
+
+
 async def test_a_ping_whose_signal_a_send_took_is_still_answered(context: zmq.asyncio.Context) -> None:
     """ZMQ_FD is edge-like: a send that runs just after a message arrived takes the FD's signal of it, and the
     loop's reader would not hear of the message until some later signal. The link looks after every send."""
