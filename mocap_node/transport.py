@@ -149,7 +149,12 @@ class HubLink:
         self._monitor = context.socket(zmq.PAIR)
         self._monitor.connect(monitor_endpoint)
         self._last_handshake_warn_ns: int | None = None
-        self.socket.connect(config.hub)
+        try:
+            self.socket.connect(config.hub)
+        except zmq.ZMQError as exc:
+            self._monitor.close(linger=0)
+            self.socket.close(linger=0)
+            raise ConfigError(f"hub endpoint {config.hub!r}: ZeroMQ cannot connect to it ({exc})") from None
 
     def _make_socket(self, context: zmq.asyncio.Context) -> zmq.Socket[bytes]:
         # socket_class: a plain socket, still owned by the context (Context.destroy closes it)
@@ -164,9 +169,13 @@ class HubLink:
         sock.setsockopt(zmq.HEARTBEAT_IVL, ZMTP_HEARTBEAT_IVL_MS)
         sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, ZMTP_HEARTBEAT_TIMEOUT_MS)
         if self.config.curve_server_key is not None and self.config.curve_secret_key is not None:
-            server_public, node_public, node_secret = load_curve_keys(
-                self.config.curve_server_key, self.config.curve_secret_key
-            )
+            try:
+                server_public, node_public, node_secret = load_curve_keys(
+                    self.config.curve_server_key, self.config.curve_secret_key
+                )
+            except BaseException:
+                sock.close(linger=0)  # not left to the context: the link was never made
+                raise
             sock.curve_serverkey = server_public
             sock.curve_publickey = node_public
             sock.curve_secretkey = node_secret

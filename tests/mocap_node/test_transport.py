@@ -378,3 +378,8 @@ async def test_a_hello_the_protocol_refuses_fails_at_once(context: zmq.asyncio.C
     )
     with pytest.raises(ConfigError, match="cannot introduce itself"):
         HubLink(fast_config("tcp://127.0.0.1:1"), bad, context=context)
+
+
+async def test_an_endpoint_zeromq_cannot_connect_to_is_a_config_error(context: zmq.asyncio.Context) -> None:
+    with pytest.raises(ConfigError, match=r"hub endpoint 'tcp://127\.0\.0\.1'"):
+        HubLink(fast_config("tcp://127.0.0.1"), HELLO, context=context)
