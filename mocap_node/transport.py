@@ -56,6 +56,8 @@ RECONNECT_IVL_MAX_MS = 1000
 # ZMTP heartbeats notice a dead TCP peer (hub host gone without closing) well inside hub_timeout_s.
 ZMTP_HEARTBEAT_IVL_MS = 1000
 ZMTP_HEARTBEAT_TIMEOUT_MS = 3000
+#: Hub messages handled per reader call: a hub flooding the node must not starve the sensor's frame timers.
+_DRAIN_BATCH = 64
 # Rate limit of the warnings about rejected hub messages and failed handshakes.
 _REJECT_WARN_INTERVAL_NS = 10_000_000_000
 # CONFIG keys about the link itself, handled here and not passed on: the hub's ack of HELLO and its request for one.
@@ -391,7 +393,9 @@ class HubLink:
         # Reading ZMQ_EVENTS also clears ZMQ_FD's signal, so the reader is not called again for nothing.
         if self._queue and self._connected and self._events() & zmq.POLLOUT:
             self._flush_queue()  # frames held back by a full socket, which has room again
-        while not self._closed and self._events() & zmq.POLLIN:
+        for _ in range(_DRAIN_BATCH):
+            if self._closed or not self._events() & zmq.POLLIN:
+                return
             try:
                 frames = self.socket.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
@@ -405,6 +409,8 @@ class HubLink:
             self._last_heard_ns = self._now_ns()
             self._set_connected(True, f"hub answered with {type(message).__name__}")
             self._dispatch(message, t_node_recv_ns)
+        if self._drain_soon is not None:  # more may be waiting: after the sensor's timers have had their turn
+            self._drain_soon()
 
     def _dispatch(self, message: protocol.Message, t_node_recv_ns: int) -> None:
         if isinstance(message, protocol.ClockPing):
