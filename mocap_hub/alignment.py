@@ -2,8 +2,8 @@
 
 This replaces the paper's MPI barrier (Duong and Choi, section 4.2). Frames arrive whenever they arrive, stamped
 on their node's clock. Each sensor has a bounded ring of recent frames; a frame's capture stamp is first
-de-jittered against the sensor's frame rate (a phase-locked loop on the node clock: the tracker captures on a
-regular beat, its stamps jitter by a few ms), then mapped to hub time through the sensor's ClockModel. At each
+de-jittered against the sensor's frame rate (CaptureDejitter, a least-squares fit of the stamps to the
+tracker's regular capture beat on the node clock: the stamps jitter by a few ms, the beat does not), then mapped to hub time through the sensor's ClockModel. At each
 output tick every sensor's frames within the deadline of the tick are taken; a body seen in the frames on both
 sides of the tick is interpolated linearly to the tick's time, a body seen on one side only is held. Frames
 that arrive after a tick they should have served are counted as late, never waited for.
@@ -179,7 +179,7 @@ class CaptureDejitter:
     towards the nominal period by a prior of PERIOD_PRIOR_PPM (how far a sensor's true rate may be from its
     nominal one on the host's clock: crystals, and rates such as 29.97 Hz announced as 30): N stamps of jitter s
     fix the period only to s * sqrt(12 / N^3), so for the first second the nominal period is the better guess. Unlike a fixed-gain loop, whose error stays at the level its gain lets through, the error
-    keeps falling as the window fills (about 2 s / sqrt(N) at the newest beat).
+    keeps falling as the window fills (about 2 sigma / sqrt(N) at the newest beat, for N stamps of jitter sigma).
 
     A stamp more than _RESTART_FRACTION of a period off the beat, or before the last beat (a clock step either
     way), restarts the fit once the next stamp is off the old beat too; a single such stamp (a host hiccup) is left
@@ -318,6 +318,8 @@ class AlignedBodies:
     sensor_index: (N,) the body's sensor (slot index into the aligner's sensors); body_id: (N,) the sensor's own
     body id; joints_m: (N, 20, 3) uniform skeleton in the sensor's frame, metres, rebuilt with the bone lengths
     given; status: (N, 20) int8; bone_length_m: (N, 19) the bone lengths the sensor measured (NaN where not);
+    alpha_deg, beta_deg: (N,) the confidence angles of the upper and lower body the node computed, degrees, of the
+    frame nearer the tick;
     weight_after: (N,) interpolation weight of the later frame (0: the earlier frame held, 1: the later held);
     seq_before, seq_after: (N,) the frames used (-1 where none); t_before_hub_ns, t_after_hub_ns: (N,) their hub
     times (the later one equals the earlier when a frame is held).
