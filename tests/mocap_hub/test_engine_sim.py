@@ -75,7 +75,6 @@ def test_arc3_flip_repair_within_the_reliable_range(arc3_turn: OfflineRun) -> No
     assert not bins.mirrored[inside].any()
 
 
-@pytest.mark.xfail(strict=True, reason="measured (seed 1): ring4 reliable range -180..+90 deg (k1 alone face-on 52.8 mm), target 360")
 def test_ring4_reliability_full_turn(ring4_turn: OfflineRun) -> None:
     low, high, _, _ = _report("ring4 turntable", ring4_turn, "k1")
     assert low <= -180 and high >= 180
