@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -56,6 +57,195 @@ _HAS_GRANDPARENT = BONE_GRANDPARENT >= 0  # (19,): False for the two bones that 
 _GRANDPARENT = np.maximum(BONE_GRANDPARENT, 0)
 _BASIS = np.eye(3)
 _PLACEHOLDER_AXIS = np.array([1.0, 0.0, 0.0])  # the axis of a bone without a valid angle
+
+# --- The measuring pass: decompose, the confidence angles and a packet's bone lengths share one gather ----------------
+# Per frame the node measures small arrays (one to six bodies), where each numpy call costs more than its arithmetic,
+# so the measurements are laid out for few calls. Every vector is a head joint minus a tail joint, gathered from the
+# flattened joints by precomputed flat indices (far cheaper than fancy indexing over several axes), components first,
+# as (5, N, columns) with rows x, y, z, x, y, so that a cross product of two column blocks is three whole-array
+# operations on plain row slices. Columns come in two aligned blocks, "a" then "b", so that cross(a, b) pairs
+# column k of one block with column k of the other:
+#   a block: bone k's reference (grandparent - parent, section 4.3), then the body planes' first edges
+#   b block: bone k itself (child - parent), then the planes' second edges
+# The plane edges run from the Spine (section 4.6): a = (ShoulderLeft, HipLeft, ShoulderCenter, HipCenter),
+# b = (ShoulderCenter, HipCenter, ShoulderRight, HipRight), so that cross(a, b) is the left triangles' normals then
+# the right ones', shoulders before hips. Bone vectors are normalised before crossing, plane edges are not (as the
+# definitions say). The arithmetic is the definitions', operation for operation and in the same order (a sum of
+# squares adds x*x, y*y, z*z in turn, as numpy sums a (..., 3) axis), so results are bit for bit those of the
+# (..., 3) layout; NaN stands where a division by zero would give one, without a floating-point warning.
+_XYZXY = np.array([0, 1, 2, 0, 1])
+_PLANE_A = np.array([_SHOULDER_LEFT, _HIP_LEFT, _SHOULDER_CENTER, _HIP_CENTER])
+_PLANE_B = np.array([_SHOULDER_CENTER, _HIP_CENTER, _SHOULDER_RIGHT, _HIP_RIGHT])
+_N_PLANE_EDGES = len(_PLANE_A)
+_CACHED_COUNTS = 16  # flat indices kept for up to this many skeletons per call: a sensor frame's bodies
+
+
+class _FlatIndex:
+    """Flat indices of fixed offsets within each of N items that lie `stride` elements apart in a flattened array.
+
+    offsets: the offsets within one item, with a length-1 axis `axis` where the N items go.
+    """
+
+    def __init__(self, offsets: npt.ArrayLike, stride: int, axis: int) -> None:
+        self._offsets = np.asarray(offsets, dtype=np.intp)
+        self._stride = stride
+        self._axis = axis
+        self._cache: dict[int, npt.NDArray[np.intp]] = {}
+
+    def __call__(self, n: int) -> npt.NDArray[np.intp]:
+        index = self._cache.get(n)
+        if index is None:
+            shape = [1] * self._offsets.ndim
+            shape[self._axis] = n
+            index = self._offsets + np.arange(n, dtype=np.intp).reshape(shape) * self._stride
+            if n <= _CACHED_COUNTS:
+                self._cache[n] = index
+        return index
+
+    def take(self, items: npt.NDArray[Any]) -> npt.NDArray[Any]:
+        """The gathered elements of `items` (N, ...), each item `stride` elements: the index's shape with N items."""
+        n = len(items)
+        if n <= _CACHED_COUNTS:
+            return items.ravel()[self(n)]  # one flat gather: the cheapest on few items
+        # Many items (offline, the hub): index within each item instead of building an index as large as the result.
+        gathered = items.reshape(n, self._stride)[:, self._offsets.squeeze(self._axis)]
+        return np.moveaxis(gathered, 0, self._axis)
+
+
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """The gathered columns of a measuring pass: `width` per block; bones first (n_bones of them), then planes."""
+
+    heads: _FlatIndex  # (n) -> (5, n, 2 width) into joints.ravel(): the head joints' x y z x y
+    tails: _FlatIndex
+    divisor_fill: FloatArray  # (2 width,): 1 where a column is not normalised (plane edges), NaN where it is
+    normalised: npt.NDArray[np.bool_]  # (2 width,)
+    cross_sign: FloatArray  # (width,): -1 for the hip triangles (the hip centre is below the spine)
+    n_bones: int
+    width: int
+
+
+def _layout(bones: bool, planes: bool) -> _Layout:
+    heads_a, heads_b, tails, normalised, sign = [], [], [], [], []
+    if bones:
+        heads_a.append(_GRANDPARENT)
+        heads_b.append(BONE_CHILD)
+        tails.append(BONE_PARENT)
+        normalised.append(np.ones(N_BONES, dtype=bool))
+        sign.append(np.ones(N_BONES))
+    if planes:
+        heads_a.append(_PLANE_A)
+        heads_b.append(_PLANE_B)
+        tails.append(np.full(_N_PLANE_EDGES, _SPINE))
+        normalised.append(np.zeros(_N_PLANE_EDGES, dtype=bool))
+        sign.append(np.tile(_PLANE_SIGN[:, 0], 2))  # (shoulders, hips) for the left triangles, then the right
+    tail = np.concatenate(tails)
+    block_normalised = np.concatenate(normalised)
+    both_normalised = np.concatenate([block_normalised, block_normalised])
+
+    def flat(joints: npt.NDArray[np.intp]) -> _FlatIndex:
+        return _FlatIndex((joints * 3)[None, None, :] + _XYZXY[:, None, None], N_UNIFORM_JOINTS * 3, axis=1)
+
+    return _Layout(
+        heads=flat(np.concatenate([*heads_a, *heads_b])),
+        tails=flat(np.concatenate([tail, tail])),
+        divisor_fill=np.where(both_normalised, np.nan, 1.0),
+        normalised=both_normalised,
+        cross_sign=np.concatenate(sign),
+        n_bones=N_BONES if bones else 0,
+        width=len(tail),
+    )
+
+
+_BONES_AND_PLANES = _layout(bones=True, planes=True)
+_PLANES = _layout(bones=False, planes=True)
+_ROOT_BONES = np.flatnonzero(~_HAS_GRANDPARENT)  # their "a" is ROOT_REFERENCE
+_ROOT_REFERENCE_XYZXY = np.array([0.0, 0.0, 1.0, 0.0, 0.0])[:, None, None]
+_XZ = slice(0, 3, 2)  # rows x and z of a (3, ...) component array
+_ZERO = np.float64(0.0)  # comparing with a numpy scalar skips a Python-float conversion per call
+
+
+class _Pass(NamedTuple):
+    """What a measuring pass computed on N skeletons, components first.
+
+    vectors: (5, N, 2 width) the gathered vectors, bone columns normalised (NaN where of zero length);
+    length_m: (N, 2 width) the vectors' lengths before normalising; cross: (3, N, width) cross(a, b), hip
+    triangles' negated; cross_norm: (N, width); unit_cross: (3, N, width) cross / cross_norm, NaN where that is 0.
+    """
+
+    vectors: FloatArray
+    length_m: FloatArray
+    cross: FloatArray
+    cross_norm: FloatArray
+    unit_cross: FloatArray
+
+
+def _safe_divisor(v: FloatArray) -> FloatArray:
+    """v with zeros as NaN: dividing by it gives NaN there, as 0/0 would, without a floating-point warning."""
+    return np.where(v > _ZERO, v, np.nan)
+
+
+def _squared_norm(v: FloatArray) -> FloatArray:
+    """(...) x*x + y*y + z*z of components-first vectors v (3, ...), added in that order."""
+    return np.add.reduce(v * v, axis=0)
+
+
+def _measuring_pass(joints: FloatArray, layout: _Layout) -> _Pass:
+    """joints: (N, 20, 3). See the comment above _FlatIndex."""
+    d = layout.heads.take(joints) - layout.tails.take(joints)  # (5, N, 2 width)
+    length = np.sqrt(_squared_norm(d[:3]))
+    divisor = np.where(layout.normalised & (length > _ZERO), length, layout.divisor_fill)
+    vectors = d / divisor
+    if layout.n_bones:
+        vectors[:, :, _ROOT_BONES] = _ROOT_REFERENCE_XYZXY
+    a, b = vectors[:, :, : layout.width], vectors[:, :, layout.width :]
+    cross = a[1:4] * b[2:5] - a[2:5] * b[1:4]
+    cross *= layout.cross_sign
+    cross_norm = np.sqrt(_squared_norm(cross))
+    return _Pass(vectors, length, cross, cross_norm, cross / _safe_divisor(cross_norm))
+
+
+def _plane_yaw_deg(unit_cross: FloatArray) -> FloatArray:
+    """(N, 2) alpha and beta in degrees from a pass's unit plane normals, (3, N, 4) left then right triangles."""
+    forward = unit_cross[:, :, :2] + unit_cross[:, :, 2:]  # (3, N, 2): shoulders, hips
+    toward = -forward[_XZ] / _safe_divisor(np.sqrt(_squared_norm(forward)))
+    # Facing the sensor means facing -Z; a turn about +Y (counter-clockwise seen from above) is positive.
+    return np.degrees(np.arctan2(toward[0], toward[1]))
+
+
+def _bone_angles(measured: _Pass) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """theta (N, 19), axis (3, N, 19) and whether both are finite (N, 19), from a pass with bones (section 4.3)."""
+    k, width = N_BONES, measured.cross.shape[-1]
+    a, b = measured.vectors[:3, :, :k], measured.vectors[:3, :, width : width + k]
+    sin = measured.cross_norm[:, :k]
+    theta = np.arctan2(sin, np.add.reduce(a * b, axis=0))
+    axis = measured.unit_cross[:, :, :k]  # NaN where a joint is missing: such a bone is invalid
+    finite = np.isfinite(theta)
+    collinear = sin <= _COLLINEAR_EPS
+    if collinear.any():  # collinear bones are rare: most frames skip the perpendiculars' cost
+        perpendicular = _perpendicular(a.transpose(1, 2, 0)).transpose(2, 0, 1)
+        axis = np.where(collinear, perpendicular, axis)
+        finite &= np.isfinite(axis).all(axis=0)
+    # Elsewhere a finite theta means a finite axis: cross / |cross| with |cross| > _COLLINEAR_EPS.
+    return theta, axis, finite
+
+
+#: flat indices into (N, 20) statuses: bone k's parent, child and grandparent (a root bone: its parent again)
+_TRACKED_ENDS = _FlatIndex(
+    np.concatenate([BONE_PARENT, BONE_CHILD, np.where(_HAS_GRANDPARENT, _GRANDPARENT, BONE_PARENT)])[None],
+    N_UNIFORM_JOINTS,
+    axis=0,
+)
+#: flat indices into (N, 20) statuses, (N, 2, 4): the joints each confidence angle needs known, its triangles'
+#: corners and the Spine
+_PLANE_KNOWN = _FlatIndex(
+    np.concatenate([_PLANE_JOINTS, np.full((2, 1), _SPINE)], axis=1)[None], N_UNIFORM_JOINTS, axis=0
+)
+
+
+def _planes_known(states: npt.NDArray[np.int8]) -> npt.NDArray[np.bool_]:
+    """(N, 2) whether every joint of alpha's (column 0) and beta's (column 1) planes is known; states (N, 20)."""
+    return np.logical_and.reduce(_PLANE_KNOWN.take(states != _UNKNOWN), axis=-1)
 
 
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -154,25 +344,74 @@ def decompose(joints_m: npt.ArrayLike, status: npt.ArrayLike) -> AngleSet:
     """
     joints = _check_joints(joints_m, "decompose")
     states = _check_status(status, joints, "decompose")
-    a = _reference_directions(joints)
-    b = _normalise(joints[..., BONE_CHILD, :] - joints[..., BONE_PARENT, :])
-    cross = _cross(a, b)
-    sin = _norm(cross)
-    cos = (a * b).sum(axis=-1)
-    theta = np.arctan2(sin, cos)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        axis = cross / sin[..., None]  # NaN where a joint is missing: such a bone is invalid below
-    collinear = sin <= _COLLINEAR_EPS
-    if collinear.any():  # collinear bones are rare: most frames skip the perpendiculars' cost
-        axis = np.where(collinear[..., None], _perpendicular(a), axis)
-
-    tracked = states == _TRACKED
-    grandparent_tracked = tracked[..., _GRANDPARENT] | ~_HAS_GRANDPARENT
-    valid = tracked[..., BONE_PARENT] & tracked[..., BONE_CHILD] & grandparent_tracked
-    valid &= np.isfinite(theta) & np.isfinite(axis).all(axis=-1)
+    lead = joints.shape[:-2]
+    theta, axis, finite = _bone_angles(_measuring_pass(joints.reshape(-1, N_UNIFORM_JOINTS, 3), _BONES_AND_PLANES))
+    valid = _joints_tracked(states.reshape(-1, N_UNIFORM_JOINTS)) & finite
     theta = np.where(valid, theta, 0.0)
-    axis = np.where(valid[..., None], axis, _PLACEHOLDER_AXIS)
-    return AngleSet(theta, axis, valid)
+    axis = np.where(valid, axis, _PLACEHOLDER_AXIS[:, None, None]).transpose(1, 2, 0).copy()
+    return AngleSet(theta.reshape(*lead, N_BONES), axis.reshape(*lead, N_BONES, 3), valid.reshape(*lead, N_BONES))
+
+
+def _tracked_ends(states: npt.NDArray[np.int8]) -> npt.NDArray[np.bool_]:
+    """(N, 57): whether bone k's parent (column k), child (19 + k) and grandparent (38 + k) are tracked."""
+    return _TRACKED_ENDS.take(states == _TRACKED)
+
+
+def _joints_tracked(states: npt.NDArray[np.int8]) -> npt.NDArray[np.bool_]:
+    """(N, 19): whether bone k's parent, child and (but for a root bone) grandparent joint are all tracked."""
+    ends = _tracked_ends(states)
+    k = N_BONES
+    return np.asarray(ends[:, :k] & ends[:, k : 2 * k] & ends[:, 2 * k :])
+
+
+class BodyMeasurements(NamedTuple):
+    """What a FRAME body packet carries that is measured from the skeleton (sections 4.3 and 4.6), for (...) bodies.
+
+    rotvec: (..., 19, 3) decompose(...).rotvec, radians; valid: (..., 19) its valid bits; bone_length_m: (..., 19)
+    tracked_bone_lengths(...), metres, NaN where not both ends are tracked; alpha_deg, beta_deg: (...) as
+    confidence_angles(joints_m, status) gives them, degrees.
+    """
+
+    rotvec: FloatArray
+    valid: npt.NDArray[np.bool_]
+    bone_length_m: FloatArray
+    alpha_deg: FloatArray
+    beta_deg: FloatArray
+
+
+def body_measurements(joints_m: npt.ArrayLike, status: npt.ArrayLike) -> BodyMeasurements:
+    """decompose, tracked_bone_lengths and confidence_angles of uniform skeletons together, in one measuring pass.
+
+    joints_m: (..., 20, 3) metres, sensor frame; status: (..., 20) JointStatus values. The results are exactly those
+    three functions' (see BodyMeasurements), at a fraction of their cost on the few bodies of one sensor frame:
+    the node measures every frame this way (shared.packets.pack_bodies).
+    """
+    joints = _check_joints(joints_m, "body_measurements")
+    states = _check_status(status, joints, "body_measurements").reshape(-1, N_UNIFORM_JOINTS)
+    lead = joints.shape[:-2]
+    flat = joints.reshape(-1, N_UNIFORM_JOINTS, 3)
+    measured = _measuring_pass(flat, _BONES_AND_PLANES)
+    theta, axis, finite = _bone_angles(measured)
+
+    tracked_ends = _tracked_ends(states)
+    k = N_BONES
+    both_ends = tracked_ends[:, :k] & tracked_ends[:, k : 2 * k]
+    valid = both_ends & tracked_ends[:, 2 * k :] & finite
+    rotvec = np.zeros((len(flat), N_BONES, 3))
+    # rotvec = axis * theta for valid bones, 0 for the others (decompose's theta 0 times its placeholder axis)
+    np.multiply(axis, theta, out=rotvec.transpose(2, 0, 1), where=valid)
+    width = _BONES_AND_PLANES.width
+    bone_length = np.where(both_ends, measured.length_m[:, width : width + k], np.nan)
+
+    yaw = _plane_yaw_deg(measured.unit_cross[:, :, k:])
+    yaw = np.where(_planes_known(states), yaw, np.nan)
+    return BodyMeasurements(
+        rotvec.reshape(*lead, N_BONES, 3),
+        valid.reshape(*lead, N_BONES),
+        bone_length.reshape(*lead, N_BONES),
+        yaw[:, 0].reshape(lead),
+        yaw[:, 1].reshape(lead),
+    )
 
 
 def forward_kinematics(
@@ -232,11 +471,6 @@ def uniform_skeleton(
     return forward_kinematics(joints[..., ROOT, :], angles, bone_length_m, joints, states)
 
 
-def _yaw_deg(forward: FloatArray) -> FloatArray:
-    # Facing the sensor means facing -Z; a turn about +Y (counter-clockwise seen from above) is positive.
-    return np.degrees(np.arctan2(-forward[..., 0], -forward[..., 2]))
-
-
 def confidence_angles(
     joints_m: npt.ArrayLike, status: npt.ArrayLike | None = None
 ) -> tuple[FloatArray, FloatArray]:
@@ -252,18 +486,12 @@ def confidence_angles(
     """
     joints = _check_joints(joints_m, "confidence_angles")
     states = None if status is None else _check_status(status, joints, "confidence_angles")
-    # Both planes at once, (..., 2, 3): row 0 the shoulders (alpha), row 1 the hips (beta).
-    from_spine = joints[..., _PLANE_JOINTS, :] - joints[..., _SPINE, None, None, :]  # (..., 2, 3 joints, 3)
-    to_left, to_right, to_centre = from_spine[..., 0, :], from_spine[..., 1, :], from_spine[..., 2, :]
-    # Shoulders: n_left = left x centre, n_right = centre x right. The hip centre lies below the spine, so the hips'
-    # normals are the opposite crossings, centre x left and right x centre: the same products negated.
-    n_left = _cross(to_left, to_centre) * _PLANE_SIGN
-    n_right = _cross(to_centre, to_right) * _PLANE_SIGN
-    yaw = _yaw_deg(_normalise(_normalise(n_left) + _normalise(n_right)))
+    lead = joints.shape[:-2]
+    # Both planes at once, (N, 2): column 0 the shoulders (alpha), column 1 the hips (beta).
+    yaw = _plane_yaw_deg(_measuring_pass(joints.reshape(-1, N_UNIFORM_JOINTS, 3), _PLANES).unit_cross)
     if states is not None:
-        known = states != _UNKNOWN
-        yaw = np.where(known[..., _PLANE_JOINTS].all(axis=-1) & known[..., _SPINE, None], yaw, np.nan)
-    return yaw[..., 0], yaw[..., 1]
+        yaw = np.where(_planes_known(states.reshape(-1, N_UNIFORM_JOINTS)), yaw, np.nan)
+    return yaw[:, 0].reshape(lead), yaw[:, 1].reshape(lead)
 
 
 #: Table 1: |angle| below 10, 30 and 60 degrees gives rank 1, 2 and 3; anything else (or unknown) rank 4.

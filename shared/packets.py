@@ -12,19 +12,21 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from shared.kinematics import AngleSet, confidence_angles, decompose, forward_kinematics, tracked_bone_lengths
+from shared.kinematics import AngleSet, body_measurements, forward_kinematics
 from shared.protocol import (
     MAX_BONE_LENGTH_M,
     MAX_COORDINATE_M,
     MAX_RAW_OFFSET_M,
     UINT64_MAX,
     BodyPacket,
-    required_raw_joints,
 )
-from shared.topology import N_BONES, N_UNIFORM_JOINTS, ROOT, UNIFORM, JointStatus
+from shared.topology import BONE_CHILD, N_BONES, N_UNIFORM_JOINTS, ROOT, UNIFORM, JointStatus
 
 FloatArray = npt.NDArray[np.float64]
 StatusArray = npt.NDArray[np.int8]
+
+_TRACKED = int(JointStatus.TRACKED)  # plain numbers: an enum member costs a lookup at every use
+_UNKNOWN = int(JointStatus.UNKNOWN)
 
 
 def pack_bodies(
@@ -52,47 +54,68 @@ def pack_bodies(
         raise ValueError(f"pack_bodies: {len(ids)} body ids for {len(joints)} skeletons")
     if len(set(ids)) != len(ids) or any(not 0 <= i <= UINT64_MAX for i in ids):
         raise ValueError(f"pack_bodies: body ids must be unique and within 0 .. 2**64-1, got {ids}")
-    if states.dtype.kind not in "iu" or ((states < JointStatus.UNKNOWN) | (states > JointStatus.TRACKED)).any():
+    if states.dtype.kind not in "iu" or (states.size and (states.min() < _UNKNOWN or states.max() > _TRACKED)):
         raise ValueError("pack_bodies: status values must be JointStatus 0, 1 or 2")
     if len(joints) == 0:
         return ()
 
-    with np.errstate(invalid="ignore"):
-        usable = np.asarray((np.isfinite(joints) & (np.abs(joints) <= MAX_COORDINATE_M)).all(axis=-1))
-        # The wire carries raw joints as offsets from the root of at most MAX_RAW_OFFSET_M: no human joint is that
-        # far from the spine, so a joint that is comes from a tracking glitch.
-        near_root = (np.abs(joints - joints[:, ROOT, None]) <= MAX_RAW_OFFSET_M).all(axis=-1)
+    # The wire carries raw joints as offsets from the root of at most MAX_RAW_OFFSET_M: no human joint is that
+    # far from the spine, so a joint that is comes from a tracking glitch. The usual frame passes a cheaper test
+    # than the joint-by-joint one: every joint that near a root that far inside MAX_COORDINATE_M lies inside it
+    # too. NaN fails it; the root is tested first, so that the offsets are finite or inf without a warning.
+    root = joints[:, ROOT]
+    if not (
+        np.abs(root).max() <= MAX_COORDINATE_M - MAX_RAW_OFFSET_M
+        and np.abs(joints - root[:, None]).max() <= MAX_RAW_OFFSET_M
+    ):
+        joints, states = _without_unusable_joints(ids, joints, states)
+    states = states.astype(np.int8)
+
+    measured = body_measurements(joints, states)
+    # The raw joints: those whose bone has no valid angle and whose status is not UNKNOWN (required_raw_joints).
+    no_angle = np.zeros((len(ids), N_UNIFORM_JOINTS), dtype=bool)  # the root never travels raw
+    no_angle[:, BONE_CHILD] = ~measured.valid
+    raw = np.where((no_angle & (states != _UNKNOWN))[..., None], joints, np.nan)
+    # A longer "bone" is a tracking glitch (NaN compares False: unmeasured bones stay NaN).
+    lengths = measured.bone_length_m
+    lengths = np.where(lengths <= MAX_BONE_LENGTH_M, lengths, np.nan)
+    roots = joints[:, ROOT].copy()
+    rotvec, valid = measured.rotvec, measured.valid
+    alpha_deg, beta_deg = measured.alpha_deg.tolist(), measured.beta_deg.tolist()  # Python floats
+    return tuple(
+        BodyPacket(
+            body_id=ids[b],
+            root_m=roots[b],
+            rotvec=rotvec[b],
+            valid=valid[b],
+            raw_joints_m=raw[b],
+            status=states[b],
+            bone_length_m=lengths[b],
+            alpha_deg=alpha_deg[b],
+            beta_deg=beta_deg[b],
+        )
+        for b in range(len(ids))
+    )
+
+
+def _without_unusable_joints(
+    ids: list[int], joints: FloatArray, states: npt.NDArray[np.integer]
+) -> tuple[FloatArray, npt.NDArray[np.integer]]:
+    """pack_bodies' joints (B, 20, 3) and statuses (B, 20) with unusable joints NaN and UNKNOWN (see there).
+
+    Raises ValueError when a body's Spine is unusable. The root is checked first, so that the offsets from it are
+    finite (inf - inf would warn).
+    """
+    usable = np.asarray(np.abs(joints) <= MAX_COORDINATE_M)  # False for NaN and infinities too
     if not usable[:, ROOT].all():
-        bad = int(np.flatnonzero(~usable[:, ROOT])[0])
+        bad = int(np.flatnonzero(~usable[:, ROOT].all(axis=-1))[0])
         raise ValueError(
             f"pack_bodies: body {ids[bad]} has no usable {UNIFORM.joint_names[ROOT]} position "
             f"{joints[bad, ROOT]} (finite, within {MAX_COORDINATE_M} m)"
         )
-    usable &= near_root
-    joints = np.where(usable[..., None], joints, np.nan)
-    states = np.where(usable, states, JointStatus.UNKNOWN).astype(np.int8)
-
-    angles = decompose(joints, states)
-    raw = np.where(required_raw_joints(angles.valid, states)[..., None], joints, np.nan)
-    lengths = tracked_bone_lengths(joints, states)
-    with np.errstate(invalid="ignore"):
-        lengths = np.where(lengths <= MAX_BONE_LENGTH_M, lengths, np.nan)  # a longer "bone" is a tracking glitch
-    alpha_deg, beta_deg = confidence_angles(joints, states)
-    rotvec = angles.rotvec
-    return tuple(
-        BodyPacket(
-            body_id=ids[b],
-            root_m=joints[b, ROOT].copy(),
-            rotvec=rotvec[b],
-            valid=angles.valid[b],
-            raw_joints_m=raw[b],
-            status=states[b],
-            bone_length_m=lengths[b],
-            alpha_deg=float(alpha_deg[b]),
-            beta_deg=float(beta_deg[b]),
-        )
-        for b in range(len(ids))
-    )
+    usable &= np.abs(joints - joints[:, ROOT, None]) <= MAX_RAW_OFFSET_M
+    usable_joint = np.asarray(usable.all(axis=-1))
+    return np.where(usable_joint[..., None], joints, np.nan), np.where(usable_joint, states, _UNKNOWN)
 
 
 def pack_body(body_id: int, joints_m: npt.ArrayLike, status: npt.ArrayLike) -> BodyPacket:
