@@ -400,6 +400,8 @@ def _project_known(joints: FloatArray, half: FloatArray, rounds: int) -> FloatAr
     (the engine runs this every tick, and each call costs about a microsecond), no test of the bone lengths
     inside the loop; None when a bone came near zero length in some round (the caller then runs the rounds
     that leave such a bone out)."""
+    if joints.size == 0:
+        return joints
     out = joints
     norms: list[FloatArray] = []
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -428,8 +430,10 @@ def impose_bone_lengths(
     if rounds > 0:
         joints_m = project_bone_lengths(joints_m, bone_length_m, rounds)
     lengths = np.asarray(bone_length_m, dtype=np.float64)
-    d, norm = _bone_vectors(np.where(np.isfinite(joints_m), joints_m, 0.0))
-    if np.isfinite(joints_m).all() and np.isfinite(lengths).all() and (norm > 1e-9).all():
+    finite = np.isfinite(joints_m)
+    known = bool(finite.all()) and bool(np.isfinite(lengths).all())
+    d, norm = _bone_vectors(joints_m if known else np.where(finite, joints_m, 0.0))
+    if known and (norm > 1e-9).all():
         # Every joint and length known: the walk is one product with the root-to-joint paths.
         step = d * (lengths / norm)[..., None]
         return joints_m[..., ROOT : ROOT + 1, :] + _PATH @ step

@@ -204,3 +204,16 @@ def test_imposed_lengths_the_same_whether_the_walk_is_one_product_or_level_by_le
     np.testing.assert_allclose(partial[:2], whole[:2], atol=1e-12)
     np.testing.assert_allclose(bone_lengths(whole), np.broadcast_to(target, (3, 19)), atol=1e-9)
     assert np.isnan(partial[2, HAND_L]).all() and np.isfinite(np.delete(partial[2], HAND_L, axis=0)).all()
+
+
+def test_bone_projection_of_no_skeletons_and_of_a_zero_length_bone() -> None:
+    """No persons give no skeletons; a bone whose two joints coincide leaves the rounds that skip it (without a
+    division warning) and still comes out finite."""
+    truth = standing_skeleton()
+    target = bone_lengths(truth)
+    assert impose_bone_lengths(np.zeros((0, 20, 3)), np.zeros((0, 19))).shape == (0, 20, 3)
+    collapsed = truth.copy()[None]
+    collapsed[0, HAND_L] = collapsed[0, UNIFORM.index("WristLeft")]
+    out = project_bone_lengths(collapsed, target)
+    assert np.isfinite(out).all()
+    np.testing.assert_allclose(np.delete(out[0], HAND_L, axis=0), np.delete(truth, HAND_L, axis=0), atol=0.03)
