@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import repeat
 
 import numpy as np
 import numpy.typing as npt
@@ -213,7 +214,7 @@ class PersonTracker:
             return assigned
         keys = self.body_keys(sensor_ids, body_sensor, body_ids)
         get = self._pairing.get
-        previous = np.fromiter((get(key, -1) for key in keys), dtype=np.intp, count=n)  # last tick's person ids
+        previous = np.fromiter(map(get, keys, repeat(-1)), dtype=np.intp, count=n)  # last tick's person ids
         everything = np.arange(n)
         self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, everything, assigned)
 
