@@ -72,7 +72,9 @@ _PLACEHOLDER_AXIS = np.array([1.0, 0.0, 0.0])  # the axis of a bone without a va
 # the right ones', shoulders before hips. Bone vectors are normalised before crossing, plane edges are not (as the
 # definitions say). The arithmetic is the definitions', operation for operation and in the same order (a sum of
 # squares adds x*x, y*y, z*z in turn, as numpy sums a (..., 3) axis), so results are bit for bit those of the
-# (..., 3) layout; NaN stands where a division by zero would give one, without a floating-point warning.
+# (..., 3) layout; NaN stands where a division by zero would give one, without a floating-point warning. (One
+# difference: a bone vector whose squared length overflows, coordinates beyond 1e154 m, is NaN, not the zero vector
+# d / inf would give; such a bone has no valid angle.)
 _XYZXY = np.array([0, 1, 2, 0, 1])
 _PLANE_A = np.array([_SHOULDER_LEFT, _HIP_LEFT, _SHOULDER_CENTER, _HIP_CENTER])
 _PLANE_B = np.array([_SHOULDER_CENTER, _HIP_CENTER, _SHOULDER_RIGHT, _HIP_RIGHT])
@@ -109,7 +111,7 @@ class _FlatIndex:
             return items.ravel()[self(n)]  # one flat gather: the cheapest on few items
         # Many items (offline, the hub): index within each item instead of building an index as large as the result.
         gathered = items.reshape(n, self._stride)[:, self._offsets.squeeze(self._axis)]
-        return np.moveaxis(gathered, 0, self._axis)
+        return np.ascontiguousarray(np.moveaxis(gathered, 0, self._axis))
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,7 +121,9 @@ class _Layout:
     heads: _FlatIndex  # (n) -> (5, n, 2 width) into joints.ravel(): the head joints' x y z x y
     tails: _FlatIndex
     divisor_fill: FloatArray  # (2 width,): 1 where a column is not normalised (plane edges), NaN where it is
-    normalised: npt.NDArray[np.bool_]  # (2 width,)
+    # (2 width,): a length below it divides its column: inf for the normalised columns (an infinite length gives
+    # NaN, as inf / inf would, without the warning), -inf for the others (divided by 1)
+    divisor_limit: FloatArray
     cross_sign: FloatArray  # (width,): -1 for the hip triangles (the hip centre is below the spine)
     n_bones: int
     width: int
@@ -150,7 +154,7 @@ def _layout(bones: bool, planes: bool) -> _Layout:
         heads=flat(np.concatenate([*heads_a, *heads_b])),
         tails=flat(np.concatenate([tail, tail])),
         divisor_fill=np.where(both_normalised, np.nan, 1.0),
-        normalised=both_normalised,
+        divisor_limit=np.where(both_normalised, np.inf, -np.inf),
         cross_sign=np.concatenate(sign),
         n_bones=N_BONES if bones else 0,
         width=len(tail),
@@ -158,6 +162,7 @@ def _layout(bones: bool, planes: bool) -> _Layout:
 
 
 _BONES_AND_PLANES = _layout(bones=True, planes=True)
+_BONES = _layout(bones=True, planes=False)
 _PLANES = _layout(bones=False, planes=True)
 _ROOT_BONES = np.flatnonzero(~_HAS_GRANDPARENT)  # their "a" is ROOT_REFERENCE
 _ROOT_REFERENCE_XYZXY = np.array([0.0, 0.0, 1.0, 0.0, 0.0])[:, None, None]
@@ -194,7 +199,7 @@ def _measuring_pass(joints: FloatArray, layout: _Layout) -> _Pass:
     """joints: (N, 20, 3). See the comment above _FlatIndex."""
     d = layout.heads.take(joints) - layout.tails.take(joints)  # (5, N, 2 width)
     length = np.sqrt(_squared_norm(d[:3]))
-    divisor = np.where(layout.normalised & (length > _ZERO), length, layout.divisor_fill)
+    divisor = np.where((length > _ZERO) & (length < layout.divisor_limit), length, layout.divisor_fill)
     vectors = d / divisor
     if layout.n_bones:
         vectors[:, :, _ROOT_BONES] = _ROOT_REFERENCE_XYZXY
@@ -345,7 +350,7 @@ def decompose(joints_m: npt.ArrayLike, status: npt.ArrayLike) -> AngleSet:
     joints = _check_joints(joints_m, "decompose")
     states = _check_status(status, joints, "decompose")
     lead = joints.shape[:-2]
-    theta, axis, finite = _bone_angles(_measuring_pass(joints.reshape(-1, N_UNIFORM_JOINTS, 3), _BONES_AND_PLANES))
+    theta, axis, finite = _bone_angles(_measuring_pass(joints.reshape(-1, N_UNIFORM_JOINTS, 3), _BONES))
     valid = _joints_tracked(states.reshape(-1, N_UNIFORM_JOINTS)) & finite
     theta = np.where(valid, theta, 0.0)
     axis = np.where(valid, axis, _PLACEHOLDER_AXIS[:, None, None]).transpose(1, 2, 0).copy()
@@ -384,7 +389,8 @@ def body_measurements(joints_m: npt.ArrayLike, status: npt.ArrayLike) -> BodyMea
 
     joints_m: (..., 20, 3) metres, sensor frame; status: (..., 20) JointStatus values. The results are exactly those
     three functions' (see BodyMeasurements), at a fraction of their cost on the few bodies of one sensor frame:
-    the node measures every frame this way (shared.packets.pack_bodies).
+    the node measures every frame this way (shared.packets.pack_bodies). As with confidence_angles, an infinite
+    coordinate of a body-plane joint may raise a floating-point warning; NaN never does.
     """
     joints = _check_joints(joints_m, "body_measurements")
     states = _check_status(status, joints, "body_measurements").reshape(-1, N_UNIFORM_JOINTS)

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from shared.kinematics import (
     ROOT_REFERENCE,
     AngleSet,
+    body_measurements,
     bone_lengths,
     confidence_angles,
     decompose,
@@ -584,3 +585,82 @@ def test_a_bone_without_a_known_length_falls_back_to_the_raw_joint() -> None:
     assert np.isfinite(rebuilt[tracked]).all()  # a tracked joint always has a position
     np.testing.assert_array_equal(rebuilt[J("ElbowLeft")], joints[J("ElbowLeft")])
     assert status[J("ElbowLeft")] == INFERRED
+
+
+# --- The node's measuring pass ---------------------------------------------------------------------------------------
+
+
+def _reference_angle_set(joints: np.ndarray, status: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Section 4.3 written out with np.cross and np.linalg.norm over the (..., 3) axis: theta, axis, valid bits."""
+    reference = np.where(
+        (BONE_GRANDPARENT >= 0)[:, None],
+        joints[..., np.maximum(BONE_GRANDPARENT, 0), :] - joints[..., BONE_PARENT, :],
+        ROOT_REFERENCE,
+    )
+    a = reference / np.linalg.norm(reference, axis=-1, keepdims=True)
+    b = _unit(joints[..., BONE_CHILD, :] - joints[..., BONE_PARENT, :])
+    cross = np.cross(a, b)
+    sin = np.linalg.norm(cross, axis=-1)
+    tracked = status == TRACKED
+    valid = tracked[..., BONE_PARENT] & tracked[..., BONE_CHILD]
+    valid &= tracked[..., np.maximum(BONE_GRANDPARENT, 0)] | (BONE_GRANDPARENT < 0)
+    with np.errstate(invalid="ignore"):  # exactly collinear bones: no axis to measure
+        axis = cross / sin[..., None]
+    return np.arctan2(sin, np.sum(a * b, axis=-1)), axis, valid
+
+
+@PROPERTY
+@given(seed=SEEDS)
+def test_decompose_matches_the_definition_written_out(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    joints = random_poses(rng, 40, default_bone_lengths() * rng.uniform(0.8, 1.2, N_BONES))
+    status = rng.choice(np.array([TRACKED, TRACKED, TRACKED, INFERRED], dtype=np.int8), size=(40, 20))
+    theta, axis, valid = _reference_angle_set(joints, status)
+    angles = decompose(joints, status)
+    np.testing.assert_array_equal(angles.valid, valid)
+    np.testing.assert_allclose(angles.theta_rad[valid], theta[valid], rtol=0, atol=1e-12)
+    measured_axis = np.abs(np.sin(theta)) > 1e-6  # elsewhere the axis is chosen, not measured
+    np.testing.assert_allclose(angles.axis[valid & measured_axis], axis[valid & measured_axis], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(angles.theta_rad[~valid], 0.0)
+    np.testing.assert_allclose(np.linalg.norm(angles.axis, axis=-1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("lead", [(), (1,), (4,), (6,), (3, 7)])  # 21 skeletons: past the cached index sizes
+def test_body_measurements_are_exactly_the_three_functions(lead: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(31 + len(lead))
+    n = int(np.prod(lead))
+    joints = random_poses(rng, n, default_bone_lengths()).reshape(*lead, 20, 3)
+    status = rng.choice(np.array([TRACKED, TRACKED, INFERRED, UNKNOWN], dtype=np.int8), size=(*lead, 20))
+    joints[(status == UNKNOWN) & (rng.random(status.shape) < 0.5)] = np.nan
+    if n:  # coincident joints: a zero-length bone and a degenerate body plane
+        joints.reshape(n, 20, 3)[0, J("HandLeft")] = joints.reshape(n, 20, 3)[0, J("WristLeft")]
+        joints.reshape(n, 20, 3)[-1, J("ShoulderLeft")] = joints.reshape(n, 20, 3)[-1, J("ShoulderCenter")]
+    measured = body_measurements(joints, status)
+    angles = decompose(joints, status)
+    alpha, beta = confidence_angles(joints, status)
+    np.testing.assert_array_equal(measured.rotvec, angles.rotvec)
+    np.testing.assert_array_equal(measured.valid, angles.valid)
+    np.testing.assert_array_equal(measured.bone_length_m, tracked_bone_lengths(joints, status))
+    np.testing.assert_array_equal(measured.alpha_deg, alpha)
+    np.testing.assert_array_equal(measured.beta_deg, beta)
+    assert measured.rotvec.shape == (*lead, N_BONES, 3) and measured.alpha_deg.shape == lead
+
+
+def test_few_and_many_skeletons_measure_alike_and_without_warnings() -> None:
+    # Up to 16 skeletons gather by cached flat indices, more by per-skeleton indices: the same numbers either way.
+    rng = np.random.default_rng(41)
+    joints = random_poses(rng, 40, default_bone_lengths())
+    status = rng.choice(np.array([TRACKED, TRACKED, INFERRED, UNKNOWN], dtype=np.int8), size=(40, 20))
+    joints[0, J("ElbowLeft")] = np.inf  # tracked but not finite: no angle, no warning (warnings are errors)
+    joints[1, J("Head")] = joints[1, J("ShoulderCenter")]
+    many = body_measurements(joints, status)
+    for start in range(0, 40, 8):
+        few = body_measurements(joints[start : start + 8], status[start : start + 8])
+        for got, want in zip(few, many, strict=True):
+            np.testing.assert_array_equal(got, want[start : start + 8])
+    assert not many.valid[0, BONE_OF_JOINT[J("ElbowLeft")]]
+    assert not many.valid[1, BONE_OF_JOINT[J("Head")]]
+    angles = decompose(joints, status)
+    one_by_one = np.stack([decompose(j, s).axis for j, s in zip(joints, status, strict=True)])
+    np.testing.assert_array_equal(angles.axis, one_by_one)
+    assert angles.axis.flags.c_contiguous and angles.theta_rad.flags.c_contiguous

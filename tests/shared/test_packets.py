@@ -5,9 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.kinematics import default_bone_lengths, uniform_skeleton
+from shared.kinematics import (
+    confidence_angles,
+    decompose,
+    default_bone_lengths,
+    tracked_bone_lengths,
+    uniform_skeleton,
+)
 from shared.packets import pack_bodies, pack_body, rebuild_bodies, rebuild_body
-from shared.protocol import Frame, decode, encode
+from shared.protocol import MAX_BONE_LENGTH_M, Frame, decode, encode, required_raw_joints
 from shared.topology import BONE_CHILD, BONE_LEVELS, BONE_OF_JOINT, BONE_PARENT, ROOT, UNIFORM, JointStatus
 
 TRACKED, INFERRED, UNKNOWN = JointStatus.TRACKED, JointStatus.INFERRED, JointStatus.UNKNOWN
@@ -205,3 +211,36 @@ def test_confidence_angles_and_bone_lengths_travel() -> None:
     np.testing.assert_allclose(decoded.bone_length_m[measured], packet.bone_length_m[measured], atol=5e-5)
     # the bones of the pointing arm that touch an inferred joint are not measured
     assert not measured[BONE_OF_JOINT[[UNIFORM.index("ElbowRight"), UNIFORM.index("WristRight"), UNIFORM.index("HandRight")]]].any()
+
+
+@pytest.mark.parametrize("n_bodies", [1, 2, 4, 6])
+def test_packets_hold_exactly_what_the_kinematics_functions_give(n_bodies: int) -> None:
+    # pack_bodies measures in one pass and tests joints cheaply when it can: the packets must be bit for bit what
+    # the definitions give, on usual frames, on glitches (far, infinite, NaN joints) and near the coordinate limit.
+    rng = np.random.default_rng(60 + n_bodies)
+    for case in range(12):
+        joints, status, _ = random_poses(rng, n_bodies)
+        if case % 3 == 1:
+            hand = UNIFORM.index("HandLeft")
+            joints[0, hand] = [np.inf, 0.0, 0.0] if case % 2 else joints[0, ROOT] + [3.5, 0.0, 0.0]
+        if case % 3 == 2:  # 17-19 m away: inside the limit but past the cheap test
+            joints += [0.0, 0.0, rng.uniform(17.0, 19.0)] - joints[:, ROOT, None] * [0.0, 0.0, 1.0]
+        packets = pack_bodies(list(range(n_bodies)), joints, status)
+        usable = (np.abs(joints) <= 20.0).all(-1) & (np.abs(joints - joints[:, ROOT, None]) <= 3.2).all(-1)
+        clean = np.where(usable[..., None], joints, np.nan)
+        states = np.where(usable, status, UNKNOWN).astype(np.int8)
+        angles = decompose(clean, states)
+        lengths = tracked_bone_lengths(clean, states)
+        with np.errstate(invalid="ignore"):
+            lengths = np.where(lengths <= MAX_BONE_LENGTH_M, lengths, np.nan)
+        alpha, beta = confidence_angles(clean, states)
+        raw = np.where(required_raw_joints(angles.valid, states)[..., None], clean, np.nan)
+        for b, packet in enumerate(packets):
+            np.testing.assert_array_equal(packet.root_m, joints[b, ROOT])
+            np.testing.assert_array_equal(packet.rotvec, angles.rotvec[b])
+            np.testing.assert_array_equal(packet.valid, angles.valid[b])
+            np.testing.assert_array_equal(packet.raw_joints_m, raw[b])
+            np.testing.assert_array_equal(packet.status, states[b])
+            np.testing.assert_array_equal(packet.bone_length_m, lengths[b])
+            np.testing.assert_array_equal([packet.alpha_deg, packet.beta_deg], [alpha[b], beta[b]])
+            assert type(packet.alpha_deg) is float and packet.status.dtype == np.int8
