@@ -6,6 +6,9 @@ The frames are the simulated room's (arc3, turntable, typical preset, seed 1), m
 the node's pipeline before timing. Each figure is CPU time of this thread (time.thread_time_ns) over --calls calls
 of shared.packets.pack_bodies, cycling through the frames, best of --repeat passes (the machine is shared: the best
 pass is the least disturbed). A B-body call packs B consecutive frames' skeletons as one sensor frame's bodies.
+"Cold" figures write a 32 MB buffer between calls (not timed), so that each call starts with caches that other work
+has filled, as on the node, which packs one frame every 33 ms among its other work; they are medians over --calls/10
+calls.
 """
 
 from __future__ import annotations
@@ -65,6 +68,18 @@ def best_us_per_call(work: list[Batch], calls: int, repeat: int) -> float:
     return best / calls / 1e3
 
 
+def cold_us_per_call(work: list[Batch], calls: int) -> float:
+    scratch = np.empty(4 << 20)  # 32 MB: more than the caches
+    times = []
+    for i in range(calls):
+        scratch.fill(float(i))
+        ids, joints, status = work[i % len(work)]
+        start = time.thread_time_ns()
+        pack_bodies(ids, joints, status)
+        times.append(time.thread_time_ns() - start)
+    return float(np.median(times)) / 1e3
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=2000)
@@ -76,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(joints)} simulated skeletons (arc3 turntable typical, seed 1), {args.calls} calls, best of {args.repeat}")
     for n_bodies in (int(b) for b in args.bodies.split(",")):
         us = best_us_per_call(batches(joints, states, n_bodies), args.calls, args.repeat)
-        print(f"pack_bodies, {n_bodies} bod{'y' if n_bodies == 1 else 'ies'}: {us:8.1f} us per frame (thread CPU)")
+        cold = cold_us_per_call(batches(joints, states, n_bodies), max(args.calls // 10, 1))
+        name = f"{n_bodies} bod{'y' if n_bodies == 1 else 'ies'}"
+        print(f"pack_bodies, {name}: {us:8.1f} us per frame hot, {cold:8.1f} us cold (thread CPU)")
     return 0
 
 
