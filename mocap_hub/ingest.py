@@ -290,6 +290,12 @@ class Ingest:
                         receive(raw.recv_multipart(zmq.NOBLOCK), now_ns())
                 except zmq.Again:
                     return
+                except zmq.ZMQError:
+                    raise
+                except Exception:  # a bug in handling one message must not stop the drain chain or kill run()
+                    self.rejects["internal"] += 1
+                    if self._warn_due("internal"):
+                        log.exception("ingest failed on a message (counted as 'internal')")
                 if count % 16 == 15 and now_ns() >= drain_until_ns:
                     break
             self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
@@ -425,10 +431,14 @@ class Ingest:
         if not 0 <= round_trip_ns <= MAX_PING_ROUND_TRIP_NS:
             sensor.rejects["pong_stale"] += 1
             return
+        try:
+            self.engine.clock_sample(sensor.sensor_id, pong.t_hub_send_ns, pong.t_node_recv_ns, pong.t_node_send_ns,
+                                     t_hub_recv_ns)
+        except ValueError as exc:  # impossible timestamps (a node clock stepped mid-exchange, or a bad peer)
+            self._reject(sensor, "pong_invalid", "clock pong from %r refused: %s", sensor.sensor_id, exc)
+            return
         sensor.pongs += 1
         sensor.last_round_trip_ns = round_trip_ns
-        self.engine.clock_sample(sensor.sensor_id, pong.t_hub_send_ns, pong.t_node_recv_ns, pong.t_node_send_ns,
-                                 t_hub_recv_ns)
 
     def _unknown_peer(self, identity: bytes, t_ns: int) -> None:
         """A peer we have no HELLO from (the hub restarted): ask it to introduce itself again."""
@@ -489,8 +499,13 @@ class Ingest:
         self._warn(reason, message, *args)
 
     def _warn(self, key: str, message: str, *args: object) -> None:
+        if self._warn_due(key):
+            log.warning(message + " (further %s warnings muted for 5 s)", *args, key)
+
+    def _warn_due(self, key: str) -> bool:
         now_ns = self._now_ns()
         last = self._warned_at.get(key)
         if last is None or now_ns - last >= WARNING_PERIOD_NS:
             self._warned_at[key] = now_ns
-            log.warning(message + " (further %s warnings muted for 5 s)", *args, key)
+            return True
+        return False
