@@ -413,7 +413,7 @@ def fuse_recording(
     engine_factory: EngineFactory | None = None,
 ) -> int:
     """`mocap-hub fuse`: replay `path`; write a new recording to `out` and/or JSON lines; returns the tick count."""
-    from mocap_hub.ws import tick_message
+    from mocap_hub.ws import encode_json, tick_message
 
     recorder = None
     if out is not None:
@@ -431,7 +431,7 @@ def fuse_recording(
                 continue
             seq, t_tick_ns, tick = fused
             ticks += 1
-            text = json.dumps(tick_message(tick, seq, with_skeletons=True), separators=(",", ":"), allow_nan=False)
+            text = encode_json(tick_message(tick, seq, with_skeletons=True)).decode()  # as the live hub writes it
             if recorder is not None:
                 recorder.write_fused(message.log_time_ns, t_tick_ns, seq, text.encode())
             if json_lines is not None:

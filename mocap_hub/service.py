@@ -147,6 +147,7 @@ class HubService:
         self._now_ns = now_ns
         self._ctx: zmq.asyncio.Context | None = None
         self._runner: asyncio.Task[None] | None = None
+        self._frozen = False  # this hub froze the start-up heap out of the cyclic collector (see start)
         self._sink_error_logged: set[str] = set()
         self._closing: set[asyncio.Future[None]] = set()
         self._tick_errors_logged: set[str] = set()
@@ -173,7 +174,9 @@ class HubService:
         # What exists now (modules, the app, the engine's tables) lives as long as the hub: out of the cyclic
         # collector's sight, a full collection scans only what the run allocates and stays short (one of the
         # whole heap took ~30 ms, a missed tick). stop() hands it back.
+        gc.collect()  # once, so no start-up garbage is frozen in with the rest
         gc.freeze()
+        self._frozen = True
         self._runner = asyncio.create_task(self._run(), name="hub")
 
     async def _run(self) -> None:
@@ -209,7 +212,9 @@ class HubService:
         if self._ctx is not None:
             self._ctx.term()
             self._ctx = None
-        gc.unfreeze()
+        if self._frozen:
+            gc.unfreeze()
+            self._frozen = False
 
     @property
     def running(self) -> bool:

@@ -432,8 +432,8 @@ def _bodies_from_wire(maps: Any) -> tuple[BodyPacket, ...]:
 
     The hub decodes about a thousand frames a second, so well-formed bodies take a fast path (_body_if_valid)
     that runs the same checks as _checked_bodies_from_wire on integers and a few small arrays; a body the fast path
-    does not accept goes through _checked_bodies_from_wire, which names what is wrong (or, should the two ever
-    disagree, is the one that decides).
+    does not accept goes through _checked_bodies_from_wire, which names what is wrong. A body the fast path accepts
+    is final: tests/shared/test_protocol_fast_path.py pins that both paths agree wherever the fast one answers.
     """
     if type(maps) is list and len(maps) <= MAX_BODIES:
         bodies = []
