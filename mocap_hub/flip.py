@@ -406,6 +406,15 @@ WALKING_DISPLACEMENT_M = 0.25
 MOTION_WINDOW_S = 0.6
 #: A walking person whose fused forward direction is this far from the walking direction faces backwards.
 BACKWARDS_COS = -0.5
+#: ... for this long (the ticks facing backwards, each counting the time since the tick before, at most
+#: _MAX_TICK_S) before the prediction is swapped; a tick facing forwards starts the count again, one without a
+#: walking direction or forward direction neither counts nor breaks it. The CMU clip turns its torso while a
+#: path carries it, which takes the forward direction past BACKWARDS_COS for a moment: swapped then, a person
+#: whose views all had the right labels turned over as a whole (arc3 walk seed 1 at 3.2 s, ring4 two_people
+#: seed 2). A prediction that really has its labels swapped stays backwards until it is swapped, so the hold
+#: only delays the correction (12 ticks at 30 Hz).
+BACKWARDS_HOLD_S = 0.39
+_MAX_TICK_S = 0.1
 
 
 class MotionPrior:
@@ -415,14 +424,27 @@ class MotionPrior:
     when every view was swapped the same wrong way (the actor started with their back to the sensors, or all of
     them saw the back at once). The walking direction is independent evidence: the root's displacement over the
     last MOTION_WINDOW_S, used only when it exceeds WALKING_DISPLACEMENT_M, so noise and turning in place never
-    trigger it. Keys identify persons across ticks.
+    trigger it; and only once a person has faced backwards for BACKWARDS_HOLD_S (hold_s), so a torso turned for
+    a moment while walking does not. Keys identify persons across ticks.
     """
 
-    def __init__(self, window_s: float = MOTION_WINDOW_S, min_displacement_m: float = WALKING_DISPLACEMENT_M) -> None:
+    def __init__(
+        self,
+        window_s: float = MOTION_WINDOW_S,
+        min_displacement_m: float = WALKING_DISPLACEMENT_M,
+        hold_s: float = BACKWARDS_HOLD_S,
+    ) -> None:
         self.window_ns = int(window_s * 1e9)
+        self.hold_ns = int(hold_s * 1e9)
         self.min_displacement_m = float(min_displacement_m)
         self._history: dict[Hashable, list[tuple[int, list[float]]]] = {}
         self.corrections = 0
+        # the persons of the last walking_direction call, the time since the call before (capped), and how long
+        # each person has faced backwards
+        self._keys: list[Hashable] = []
+        self._t_ns: int | None = None
+        self._tick_ns = 0
+        self._backwards_ns: dict[Hashable, int] = {}
 
     def walking_direction(self, keys: Sequence[Hashable], t_ns: int, root_m: npt.ArrayLike) -> FloatArray:
         """(P, 3) horizontal unit walking direction of each person (NaN when not walking), remembering roots.
@@ -430,6 +452,9 @@ class MotionPrior:
         root_m: (P, 3) each person's root (Spine) in a Y-up world frame at t_ns.
         """
         roots = np.asarray(root_m, dtype=np.float64)
+        self._keys = list(keys)
+        self._tick_ns = 0 if self._t_ns is None else min(max(t_ns - self._t_ns, 0), int(_MAX_TICK_S * 1e9))
+        self._t_ns = t_ns
         if roots.shape != (len(keys), 3):
             raise ValueError(f"MotionPrior: root_m must be ({len(keys)}, 3), got {roots.shape}")
         oldest = np.full((len(keys), 3), np.nan)
@@ -454,9 +479,23 @@ class MotionPrior:
         return np.divide(step, distance, out=np.full(step.shape, np.nan), where=walking)
 
     def backwards(self, forward: npt.ArrayLike, walking: npt.ArrayLike) -> BoolArray:
-        """(P,) which persons face against their walking direction. forward, walking: (P, 3) unit, NaN unknown."""
+        """(P,) which persons face against their walking direction and have for hold_s (BACKWARDS_HOLD_S).
+
+        forward, walking: (P, 3) unit, NaN unknown, for the persons and tick of the last walking_direction call
+        (called once per tick after it, as the engine does)."""
         cos = np.sum(np.asarray(forward, dtype=np.float64) * np.asarray(walking, dtype=np.float64), axis=-1)
-        result = np.isfinite(cos) & (cos < BACKWARDS_COS)
+        known = np.isfinite(cos).tolist()
+        now = (np.isfinite(cos) & (cos < BACKWARDS_COS)).tolist()
+        # (the persons of the last walking_direction call, in its order; by position when called without one)
+        keys: Sequence[Hashable] = self._keys if len(self._keys) == len(now) else range(len(now))
+        held = self._backwards_ns
+        result = np.zeros(len(now), dtype=bool)
+        for p, key in enumerate(keys):  # per person (a handful)
+            if now[p]:
+                held[key] = held.get(key, 0) + self._tick_ns
+                result[p] = held[key] >= self.hold_ns
+            elif known[p]:
+                held.pop(key, None)
         self.corrections += int(np.count_nonzero(result))
         return result
 
@@ -465,3 +504,5 @@ class MotionPrior:
         alive = set(keep)
         for key in [k for k in self._history if k not in alive]:
             del self._history[key]
+        for key in [k for k in self._backwards_ns if k not in alive]:
+            del self._backwards_ns[key]

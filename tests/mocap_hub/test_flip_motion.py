@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocap_hub.flip import MotionPrior, forward_direction
+from mocap_hub.flip import BACKWARDS_HOLD_S, MotionPrior, forward_direction
 from shared.topology import UNIFORM
 
 FRAME_NS = 33_333_333
@@ -38,12 +38,55 @@ def test_walking_forwards_is_not_backwards() -> None:
     assert not prior.backwards(forward, walking)[0]
 
 
-def test_a_mirrored_skeleton_walking_forwards_is_caught() -> None:
+def test_a_mirrored_skeleton_walking_forwards_is_caught_once_held() -> None:
+    """Caught once it has faced backwards for BACKWARDS_HOLD_S of ticks; ticks without a forward direction
+    (NaN) neither count nor break the hold."""
     prior = MotionPrior()
     mirrored = standing_skeleton()[UNIFORM.mirror]  # labels swapped: its forward points +Z
-    walking = _walk(prior, np.array([0.0, 0.0, -1.2]))
-    assert prior.backwards(forward_direction(mirrored[None]), walking)[0]
-    assert prior.corrections == 1
+    forward = forward_direction(mirrored[None])
+    unknown = np.full((1, 3), np.nan)
+    velocity = np.array([0.0, 0.0, -1.2])
+    answers: list[tuple[bool, bool]] = []  # (forward known, caught) per tick asked
+    for k in range(60):
+        walking = prior.walking_direction(["p"], k * FRAME_NS, np.array([[0.0, 1.0, 2.5]]) + velocity * k / 30.0)
+        if not np.isnan(walking).all():  # as the engine: asked only while someone walks
+            seen = len(answers) % 3 != 2
+            answers.append((seen, bool(prior.backwards(forward if seen else unknown, walking)[0])))
+    assert not any(caught for seen, caught in answers if not seen)
+    backwards_ticks = [caught for seen, caught in answers if seen]
+    first = backwards_ticks.index(True)  # (each tick counts the 1/30 s since the one before)
+    assert (first + 1) * FRAME_NS >= BACKWARDS_HOLD_S * 1e9 > first * FRAME_NS
+    assert all(backwards_ticks[first:])
+    assert prior.corrections == len(backwards_ticks) - first
+
+
+def test_a_torso_turned_for_a_moment_is_not_backwards() -> None:
+    """Facing against the walk for less than the hold, then a tick facing forwards: never caught."""
+    prior = MotionPrior()
+    ahead = forward_direction(standing_skeleton()[None])
+    behind = -ahead
+    velocity = np.array([0.0, 0.0, -1.2])
+    hold_ticks = int(np.ceil(BACKWARDS_HOLD_S * 1e9 / FRAME_NS))
+    pattern = ([behind] * (hold_ticks - 1) + [ahead]) * 3
+    answers: list[bool] = []
+    for k in range(60):
+        walking = prior.walking_direction(["p"], k * FRAME_NS, np.array([[0.0, 1.0, 2.5]]) + velocity * k / 30.0)
+        if not np.isnan(walking).all():
+            answers.append(bool(prior.backwards(pattern[len(answers) % len(pattern)], walking)[0]))
+    assert len(answers) > len(pattern)
+    assert not any(answers)
+    assert prior.corrections == 0
+
+
+def test_the_hold_is_per_person() -> None:
+    prior = MotionPrior(hold_s=0.0)
+    ahead = forward_direction(standing_skeleton()[None])[0]
+    roots = np.array([[0.0, 1.0, 2.5], [2.0, 1.0, 2.5]])
+    velocity = np.array([[0.0, 0.0, -1.2], [0.0, 0.0, -1.2]])
+    for k in range(30):
+        walking = prior.walking_direction(["a", "b"], k * FRAME_NS, roots + velocity * k / 30.0)
+    assert not np.isnan(walking).any()
+    np.testing.assert_array_equal(prior.backwards(np.stack([ahead, -ahead]), walking), [False, True])
 
 
 @pytest.mark.parametrize("velocity", [np.zeros(3), np.array([0.0, 0.0, -0.1])])
