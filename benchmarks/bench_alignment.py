@@ -25,32 +25,18 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_fusion import LOOP_FRAMES, PERIOD_NS, _ring, _skeleton
+from bench_fusion import LOOP_FRAMES, PERIOD_NS, _ring, pack_ring_frames
 
 from mocap_hub.alignment import CaptureDejitter, FrameAligner
 from shared import protocol
 from shared.kinematics import default_bone_lengths
-from shared.packets import pack_bodies
-from shared.topology import JointStatus
 
 BONES = default_bone_lengths()
 
 
 def _frames(n_sensors: int, n_people: int, rng: np.random.Generator) -> list[list[tuple[protocol.BodyPacket, ...]]]:
-    roots = np.array([[0.8 * np.sin(a), 1.0, 0.8 * np.cos(a)] for a in np.linspace(0, 2 * np.pi, n_people, endpoint=False)])
-    if n_people == 1:
-        roots[:] = [0.0, 1.0, 0.0]
-    packed = []
-    for pose in _ring(n_sensors):
-        inverse = np.linalg.inv(pose)
-        frames = []
-        for f in range(LOOP_FRAMES):
-            world = np.stack([_skeleton(r, 180.0 + f + 40.0 * p) for p, r in enumerate(roots)])
-            local = world @ inverse[:3, :3].T + inverse[:3, 3] + rng.normal(0, 0.01, world.shape)
-            status = np.full(local.shape[:2], JointStatus.TRACKED, dtype=np.int8)
-            frames.append(pack_bodies(list(range(n_people)), local, status))
-        packed.append(frames)
-    return packed
+    """The fusion benchmark's frames (bench_fusion.pack_ring_frames) on its 3 m ring."""
+    return pack_ring_frames(_ring(n_sensors), n_people, rng)
 
 
 def bench(n_sensors: int, n_people: int, ticks: int, tick_offset_ns: int, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -58,6 +58,27 @@ def _ring(n: int, radius_m: float = 3.0) -> np.ndarray:
     return poses
 
 
+def pack_ring_frames(
+    poses: np.ndarray, n_people: int, rng: np.random.Generator
+) -> list[list[tuple[protocol.BodyPacket, ...]]]:
+    """LOOP_FRAMES packed frames per sensor (poses: (S, 4, 4) world_from_sensor), replayed in a loop: P actors
+    standing 0.8 m apart round the centre (one at the centre), turning 1 deg per frame, 10 mm of noise."""
+    roots = np.array([[0.8 * np.sin(a), 1.0, 0.8 * np.cos(a)] for a in np.linspace(0, 2 * np.pi, n_people, endpoint=False)])
+    if n_people == 1:
+        roots[:] = [0.0, 1.0, 0.0]
+    packed: list[list[tuple[protocol.BodyPacket, ...]]] = []
+    for pose in poses:
+        inverse = np.linalg.inv(pose)
+        frames = []
+        for f in range(LOOP_FRAMES):
+            world = np.stack([_skeleton(r, 180.0 + f + 40.0 * p) for p, r in enumerate(roots)])
+            local = world @ inverse[:3, :3].T + inverse[:3, 3] + rng.normal(0, 0.01, world.shape)
+            status = np.full(local.shape[:2], JointStatus.TRACKED, dtype=np.int8)
+            frames.append(pack_bodies(list(range(n_people)), local, status))
+        packed.append(frames)
+    return packed
+
+
 def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     engine = FusionEngine(EngineConfig(render_delay_s=0.0))
     # At least 0.8 m between neighbours: the engine resets a calibration that puts two sensors within 0.6 m
@@ -70,20 +91,7 @@ def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator) -
         for k in range(4):
             t = k * 1_000_000
             engine.clock_sample(sensor_id, t, t + 400_000, t + 410_000, t + 810_000)
-    roots = np.array([[0.8 * np.sin(a), 1.0, 0.8 * np.cos(a)] for a in np.linspace(0, 2 * np.pi, n_people, endpoint=False)])
-    if n_people == 1:
-        roots[:] = [0.0, 1.0, 0.0]
-    # Pre-pack LOOP_FRAMES frames per sensor (the actors turn 1 deg per frame), replayed in a loop.
-    packed: list[list[tuple[protocol.BodyPacket, ...]]] = []
-    for pose in poses:
-        inverse = np.linalg.inv(pose)
-        frames = []
-        for f in range(LOOP_FRAMES):
-            world = np.stack([_skeleton(r, 180.0 + f + 40.0 * p) for p, r in enumerate(roots)])
-            local = world @ inverse[:3, :3].T + inverse[:3, 3] + rng.normal(0, 0.01, world.shape)
-            status = np.full(local.shape[:2], JointStatus.TRACKED, dtype=np.int8)
-            frames.append(pack_bodies(list(range(n_people)), local, status))
-        packed.append(frames)
+    packed = pack_ring_frames(poses, n_people, rng)
     push_ns: list[int] = []
     warm = 30
     for k in range(warm + ticks):
