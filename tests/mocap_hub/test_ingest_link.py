@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import AsyncIterator
 
 import pytest
 import zmq
@@ -86,10 +87,9 @@ async def test_a_backlogged_hub_keeps_the_connection_of_a_flooding_node() -> Non
         ctx.destroy(linger=0)
 
 
-async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) -> None:
-    # A drain that runs out of budget schedules the rest behind the ready callbacks; the reader callback or the
-    # housekeeping may start another meanwhile. There must stay one chain: drains that multiplied (a new one
-    # every 20 ms of a flood) starved the tick loop and moved the fused output by centimetres.
+@contextlib.asynccontextmanager
+async def flooded_ingest(monkeypatch: pytest.MonkeyPatch, messages: int) -> AsyncIterator[Ingest]:
+    """An Ingest on a real ROUTER with `messages` heartbeats from one node waiting in its pipe, drains of 10."""
     monkeypatch.setattr("mocap_hub.ingest.MAX_DRAIN_BATCH", 10)
     ctx = zmq.asyncio.Context()
     ingest = Ingest(FusionEngine())
@@ -99,12 +99,27 @@ async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) ->
         node.setsockopt(zmq.IDENTITY, b"k1")
         node.setsockopt(zmq.LINGER, 0)
         node.connect(endpoint)
-        for seq in range(200):
+        for seq in range(messages):
             await node.send_multipart(protocol.encode(protocol.Heartbeat("k1", seq)))
         assert ingest._socket is not None and ingest._raw is not None
         async with asyncio.timeout(5):  # the first messages are in the hub's pipe
             while not int(ingest._raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
                 await ingest._socket.poll(100)
+        yield ingest
+    finally:
+        if ingest._drain_again is not None:
+            ingest._drain_again.cancel()
+        node.close(linger=0)
+        ingest.close()
+        ctx.destroy(linger=0)
+
+
+async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A drain that runs out of budget schedules the rest behind the ready callbacks; the reader callback or the
+    # housekeeping may start another meanwhile. There must stay one chain: drains that multiplied (a new one
+    # every 20 ms of a flood) starved the tick loop and moved the fused output by centimetres.
+    async with flooded_ingest(monkeypatch, 200) as ingest:
+        assert ingest._socket is not None
         for _ in range(3):  # three starts, as the reader and the housekeeping would make them
             ingest._drain()
         assert 1 <= ingest.messages <= 30
@@ -118,9 +133,16 @@ async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) ->
                     await ingest._socket.poll(100)  # what the reader callback waits for
                     ingest._drain()
         assert ingest.messages == 200 and max(counts) <= 10, counts
-    finally:
-        if ingest._drain_again is not None:
-            ingest._drain_again.cancel()
-        node.close(linger=0)
-        ingest.close()
-        ctx.destroy(linger=0)
+
+
+async def test_a_second_start_while_a_drain_is_scheduled_drains_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Under a flood, one drain batch per loop pass: the reader and the housekeeping add none while one is
+    scheduled (found in review: they cancelled it and drained again, two or three batches a pass)."""
+    async with flooded_ingest(monkeypatch, 100) as ingest:
+        ingest._drain()
+        assert ingest._drain_again is not None and ingest.messages == 10
+        ingest._drain()  # the reader callback and the housekeeping, in the same loop pass
+        ingest._drain()
+        assert ingest.messages == 10
+        await asyncio.sleep(0)  # the scheduled drain runs: one more batch
+        assert ingest.messages == 20
