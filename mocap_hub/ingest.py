@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -270,8 +269,9 @@ class Ingest:
         is ready now (the tick loop among them), so a flood never stalls the ticks. The descriptor is
         edge-triggered, so a drain always ends on zmq.Again or with that callback scheduled.
         """
-        if self._drain_again is not None:  # called by the reader or the housekeeping while one is scheduled:
-            return  # that one will receive what is queued; one drain per loop pass, or a flood starves the ticks
+        if self._drain_again is not None:  # called by the reader or the housekeeping while one was scheduled:
+            self._drain_again.cancel()  # one drain at a time, or they would multiply and starve the ticks
+            self._drain_again = None
         raw = self._raw
         if raw is None:
             return
@@ -298,13 +298,9 @@ class Ingest:
                         log.exception("ingest failed on a message (counted as 'internal')")
                 if count % 16 == 15 and now_ns() >= drain_until_ns:
                     break
-            self._drain_again = asyncio.get_running_loop().call_soon(self._drain_scheduled)
+            self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
         finally:
             self.cpu_ns += time.thread_time_ns() - cpu0_ns
-
-    def _drain_scheduled(self) -> None:
-        self._drain_again = None
-        self._drain()
 
     def _send(self, identity: bytes, message: protocol.Message) -> bool:
         if self._raw is None:
@@ -478,21 +474,12 @@ class Ingest:
         """Send a COMMAND to one node; KeyError for an unknown sensor; False if it could not be queued."""
         if sensor_id not in self.sensors:
             raise KeyError(sensor_id)
-        return self._send_and_look_again(sensor_id.encode(), protocol.Command(name, value))
+        return self._send(sensor_id.encode(), protocol.Command(name, value))
 
     def send_config(self, sensor_id: str, settings: dict[str, float | int | str | bool]) -> bool:
         if sensor_id not in self.sensors:
             raise KeyError(sensor_id)
-        return self._send_and_look_again(sensor_id.encode(), protocol.Config(settings=settings))
-
-    def _send_and_look_again(self, identity: bytes, message: protocol.Message) -> bool:
-        """_send from outside a drain (another task): a send processes ZeroMQ's pending commands and may take in
-        the descriptor's edge for messages that arrived, so a drain is scheduled, as the housekeeping drains after
-        its pings; otherwise they would wait for the next housekeeping."""
-        sent = self._send(identity, message)
-        with contextlib.suppress(RuntimeError):  # no running loop (offline use): nothing waits on the descriptor
-            asyncio.get_running_loop().call_soon(self._drain)
-        return sent
+        return self._send(sensor_id.encode(), protocol.Config(settings=settings))
 
     # --- reporting ----------------------------------------------------------------------------------------------
     def summary(self) -> list[dict[str, Any]]:

@@ -316,7 +316,6 @@ async def test_100k_fuzzed_messages_leave_the_honest_output_alone(tmp_path: Path
                 np.testing.assert_allclose(baseline[0], STANDING_M, atol=0.02)  # the merge is near the truth
                 before = await http.get("/api/status")
                 rejects_before = before.json()["rejects_total"]
-                messages_before = before.json()["messages"]
 
                 # Blast the corpus while watching the stream: every tick keeps exactly the honest person.
                 during: list[np.ndarray] = []
@@ -328,8 +327,12 @@ async def test_100k_fuzzed_messages_leave_the_honest_output_alone(tmp_path: Path
                 watcher = asyncio.create_task(watch())
                 t_blast = time.monotonic()
                 await asyncio.to_thread(blast, hostile, corpus)
+                def fuzz_rejected() -> int:  # rejects since the blast began: the honest sensors' messages are not
+                    total = hub.service.rejects_total()
+                    return sum(total.values()) - sum(rejects_before.values())
+
                 async with asyncio.timeout(DRAIN_TIMEOUT_S):
-                    while ingest.messages - messages_before < N_MESSAGES:
+                    while fuzz_rejected() < N_MESSAGES:
                         await asyncio.sleep(0.05)  # ok-sleep: polls the hub thread's counter, under a timeout
                 blast_s = time.monotonic() - t_blast
                 seen = len(during)

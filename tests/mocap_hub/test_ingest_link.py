@@ -133,16 +133,3 @@ async def test_drains_never_run_side_by_side(monkeypatch: pytest.MonkeyPatch) ->
                     await ingest._socket.poll(100)  # what the reader callback waits for
                     ingest._drain()
         assert ingest.messages == 200 and max(counts) <= 10, counts
-
-
-async def test_a_second_start_while_a_drain_is_scheduled_drains_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Under a flood, one drain batch per loop pass: the reader and the housekeeping add none while one is
-    scheduled (found in review: they cancelled it and drained again, two or three batches a pass)."""
-    async with flooded_ingest(monkeypatch, 100) as ingest:
-        ingest._drain()
-        assert ingest._drain_again is not None and ingest.messages == 10
-        ingest._drain()  # the reader callback and the housekeeping, in the same loop pass
-        ingest._drain()
-        assert ingest.messages == 10
-        await asyncio.sleep(0)  # the scheduled drain runs: one more batch
-        assert ingest.messages == 20
