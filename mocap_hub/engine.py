@@ -499,7 +499,8 @@ class FusionEngine:
         if reference is None and aligned.n:
             reference = self._choose_first_reference(sensor_ids, aligned)
         ref_index = sensor_ids.index(reference) if reference is not None else -1
-        calibrated = np.all(np.isfinite(world_from_sensor.reshape(n_sensors, 16)), axis=1)
+        # (a sum over the 16 entries is finite only when every entry is: one call cheaper than isfinite + all)
+        calibrated = np.isfinite(world_from_sensor.reshape(n_sensors, 16).sum(axis=1))
         calibrated &= posed
         if ref_index >= 0 and not calibrated[ref_index]:
             # Before the calibrator has anchored the world, the world is the reference's (levelled) frame.
@@ -519,7 +520,8 @@ class FusionEngine:
         status = aligned.status
         if n:
             world = _apply(world_from_sensor[s_of], local)
-            world = np.where(calibrated[s_of][:, None, None], world, np.nan)
+            if not calibrated.all():
+                world = np.where(calibrated[s_of][:, None, None], world, np.nan)
         else:
             world = np.full_like(local, np.nan)
         bones = aligned.bone_length_m
@@ -598,8 +600,10 @@ class FusionEngine:
             alpha[rows] = np.where(np.isnan(a_f), alpha[rows], a_f)
             beta[rows] = np.where(np.isnan(b_f), beta[rows], b_f)
         rank_upper, rank_lower = ranks(alpha, beta)
-        # Scatter the views into (P, S) grids; one body per sensor and person (the assignment guarantees it).
-        # One flat index into the (P, S) cells; every body matched (the usual case) needs no selection at all.
+        # The views into (P, S) grids; one body per sensor and person (the assignment guarantees it), so one flat
+        # index into the (P, S) cells. Every body matched (the usual case) needs no selection at all, and when
+        # every cell is filled too (each sensor sees each person) the flat index is a permutation of the cells:
+        # each grid is then one gather in cell order instead of a fill and a scatter.
         has = person_index >= 0
         matched_all = bool(has.all())
         pick: slice | npt.NDArray[np.bool_] = slice(None) if matched_all else has
@@ -607,19 +611,28 @@ class FusionEngine:
         s_has = s_of[pick]
         cell = p_of * n_sensors + s_has
         n_cells = n_persons * n_sensors
-        grid_angles = np.full((2, n_cells), np.nan)
-        grid_angles[0, cell] = alpha[pick]
-        grid_angles[1, cell] = beta[pick]
-        grid_alpha = grid_angles[0].reshape(n_persons, n_sensors)
-        grid_beta = grid_angles[1].reshape(n_persons, n_sensors)
-        grid_ranks = np.full((2, n_cells), 4, dtype=np.int8)
-        grid_ranks[0, cell] = rank_upper[pick]
-        grid_ranks[1, cell] = rank_lower[pick]
-        grid_ru = grid_ranks[0].reshape(n_persons, n_sensors)
-        grid_rl = grid_ranks[1].reshape(n_persons, n_sensors)
-        observed_flat = np.zeros(n_cells, dtype=bool)
-        observed_flat[cell] = True
-        observed = observed_flat.reshape(n_persons, n_sensors)
+        dense = matched_all and n == n_cells
+        in_cell_order = np.argsort(cell) if dense else cell
+
+        def to_grid(values: npt.NDArray[Any], fill: float, index: npt.NDArray[np.intp] = cell,
+                    order: npt.NDArray[np.intp] = in_cell_order) -> npt.NDArray[Any]:
+            """(n_cells, ...) the matched views' values (N, ...) in their cells, `fill` in empty cells."""
+            if dense:
+                return values[order]
+            out = np.full((n_cells, *values.shape[1:]), fill, dtype=values.dtype)
+            out[index] = values[pick]
+            return out
+
+        grid_alpha = to_grid(alpha, np.nan).reshape(n_persons, n_sensors)
+        grid_beta = to_grid(beta, np.nan).reshape(n_persons, n_sensors)
+        grid_ru = to_grid(rank_upper, 4).reshape(n_persons, n_sensors)
+        grid_rl = to_grid(rank_lower, 4).reshape(n_persons, n_sensors)
+        if dense:
+            observed = np.ones((n_persons, n_sensors), dtype=bool)
+        else:
+            observed_flat = np.zeros(n_cells, dtype=bool)
+            observed_flat[cell] = True
+            observed = observed_flat.reshape(n_persons, n_sensors)
         eligible = observed & (health[None, :] > 0)
         lead = lead_sensors(grid_ru, grid_rl, grid_alpha, eligible)
         if self._place_tick < 0 or self._ticks - self._place_tick >= int(cfg.output_rate_hz) or len(
@@ -646,12 +659,14 @@ class FusionEngine:
             )  # fmt: skip
             # (S, P) cells, sensor-major for the calibrator.
             cell_sp = s_has * n_persons + p_of
-            local_cells = np.full((n_cells, N_UNIFORM_JOINTS, 3), np.nan)
-            local_cells[cell_sp] = local_has
-            weight_cells = np.zeros((n_cells, N_UNIFORM_JOINTS))
-            weight_cells[cell_sp] = weight
-            grid_local = local_cells.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS, 3)
-            grid_weight = weight_cells.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS)
+            sp_order = np.argsort(cell_sp) if dense else cell_sp
+            grid_local = to_grid(local, np.nan, cell_sp, sp_order).reshape(n_sensors, n_persons, N_UNIFORM_JOINTS, 3)
+            if dense:
+                grid_weight = weight[sp_order]
+            else:
+                grid_weight = np.zeros((n_cells, N_UNIFORM_JOINTS))
+                grid_weight[cell_sp] = weight
+            grid_weight = grid_weight.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS)
             self._calibrator.update(t, sensor_ids, grid_local, grid_weight, reference)
             if self._ticks % _REPORT_EVERY_TICKS == 0:
                 self._reject_colliding_poses(t)
@@ -661,18 +676,12 @@ class FusionEngine:
         # 6. Merge, over (P, S, 20) at once.
         results: MergeResult | None = None
         if n_persons:
-            world_cells = np.full((n_cells, N_UNIFORM_JOINTS, 3), np.nan)
-            world_cells[cell] = world[pick]
-            grid_world = world_cells.reshape(n_persons, n_sensors, N_UNIFORM_JOINTS, 3)
-            status_cells = np.zeros((n_cells, N_UNIFORM_JOINTS), dtype=np.int8)
-            status_cells[cell] = status[pick]
-            grid_status = status_cells.reshape(n_persons, n_sensors, N_UNIFORM_JOINTS)
+            grid_world = to_grid(world, np.nan).reshape(n_persons, n_sensors, N_UNIFORM_JOINTS, 3)
+            grid_status = to_grid(status, 0).reshape(n_persons, n_sensors, N_UNIFORM_JOINTS)
             lead_place = np.where(lead >= 0, self._place[np.maximum(lead, 0)], -1) if n_sensors else lead
             available = observed & (health[None, :] > 0) & locality_mask(self._place, lead_place, cfg.locality_k)
             if cfg.merge_mode == "table":
-                local_p_cells = np.full((n_cells, N_UNIFORM_JOINTS, 3), np.nan)
-                local_p_cells[cell] = local[pick]
-                grid_local_p = local_p_cells.reshape(n_persons, n_sensors, N_UNIFORM_JOINTS, 3)
+                grid_local_p = to_grid(local, np.nan).reshape(n_persons, n_sensors, N_UNIFORM_JOINTS, 3)
                 results = merge_table(grid_world, grid_status, grid_ru, grid_rl, available, lead, grid_local_p)
             else:
                 results = merge_weighted(grid_world, grid_status, grid_alpha, grid_beta, available, health,
