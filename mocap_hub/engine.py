@@ -182,9 +182,11 @@ class EngineConfig:
         object.__setattr__(self, "potential_references", tuple(self.potential_references))
 
 
-@dataclass(frozen=True, eq=False)
+# FusedPerson and SensorView are read-only by convention rather than frozen: the tick builds one per person and
+# per sensor, and a frozen dataclass costs eight times as much to construct (1.8 against 0.23 us here).
+@dataclass(eq=False, slots=True)
 class FusedPerson:
-    """One fused person at one tick.
+    """One fused person at one tick (read-only).
 
     joints_m: (20, 3) world frame, metres (NaN where no sensor has the joint); status: (20,) int8 JointStatus;
     confidence: (20,) in [0, 1]; sources: (20, S) bool over FusedTick.sensors; bone_length_m: (19,) the person's
@@ -201,9 +203,9 @@ class FusedPerson:
     bone_length_m: FloatArray
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class SensorView:
-    """One sensor at one tick. alpha/beta/ranks are its view of the first person it sees (NaN / 4 when none).
+    """One sensor at one tick (read-only). alpha/beta/ranks are its view of the first person it sees (NaN / 4 when none).
 
     joints_world_m: (B, 20, 3) its uniform skeletons (flip-repaired) in the world frame (NaN when uncalibrated);
     person_of_body: (B,) the person id of each body, -1 for none. body_ids: (B,) the sensor's own body ids.
@@ -293,6 +295,11 @@ class FusionEngine:
         # the sensor ids, (S,) posed (state not UNCALIBRATED), health by state and residual, usable as reference
         self._report_derived: tuple[object, list[str], npt.NDArray[np.bool_], FloatArray, npt.NDArray[np.bool_]] | None
         self._report_derived = None
+        # _sensor_views' sort of the views, kept while the same bodies have the same persons: (signature, order,
+        # per-sensor starts, each sensor's first row, whether the order is the identity)
+        self._views_order: tuple[tuple[int, bytes, bytes], npt.NDArray[np.intp], list[int], npt.NDArray[np.intp], bool] | None
+        self._views_order = None
+        self._uncalibrated: dict[str, SensorCalibration] = {}
         self._default_bones = default_bone_lengths()
         self._stage_ns = np.zeros((_STAGE_HISTORY, len(STAGES)), dtype=np.int64)
         self._ticks = 0
@@ -883,9 +890,13 @@ class FusionEngine:
         # flip-repaired, from behind included at their low weights: they are what links a sensor that sees the
         # actor's front to one that sees the side or back (with cos^2, zero at 90 deg, they gave nothing).
         weight = np.where(status == JointStatus.TRACKED, variance_weight(joint_angles_deg(alpha, beta), status), 0.0)
-        blocked = np.array([self._blocked_until.get(sensor_ids[int(k)], -1) > t for k in s_has.tolist()], dtype=bool)
-        weight[blocked] = 0.0
-        unsure = np.flatnonzero(~calibrated[s_has] & ~blocked)
+        # (the usual case, nothing blocked and every sensor calibrated, costs no further numpy call)
+        if self._blocked_until and max(self._blocked_until.values()) > t:
+            blocked = np.array([self._blocked_until.get(sensor_ids[k], -1) > t for k in s_has.tolist()], dtype=bool)
+            weight[blocked] = 0.0
+            unsure = np.flatnonzero(~calibrated[s_has] & ~blocked)
+        else:
+            unsure = np.zeros(0, dtype=np.intp) if calibrated.all() else np.flatnonzero(~calibrated[s_has])
         if len(unsure):
             # Before a sensor is calibrated nothing places its view in the world, so its mirror state cannot be
             # read from a fit, and a mirrored view fed to the calibration puts the sensor on the wrong side of
@@ -1053,26 +1064,33 @@ class FusionEngine:
         reference: str | None,
     ) -> tuple[SensorView, ...]:
         # One sort by (sensor, person id, unmatched last) and per-sensor slices of the sorted arrays: a handful of
-        # numpy calls per tick however many sensors, rather than a handful per sensor.
+        # numpy calls per tick however many sensors, rather than a handful per sensor. The same bodies with the
+        # same persons (tick after tick) reuse last tick's sort, and views already in order are not copied.
         n_sensors = len(sensor_ids)
         person_ids = np.array([p.person_id for p in persons] + [-1], dtype=np.intp)
         pid = person_ids[person_index]
-        order = np.lexsort((np.where(person_index >= 0, pid, 1 << 30), s_of))
-        starts = np.searchsorted(s_of[order], np.arange(n_sensors + 1)).tolist()
-        world_sorted = world[order]
-        pid_sorted = pid[order]
-        body_sorted = body_id[order].astype(np.intp)
-        any_mirrored = (np.bincount(s_of[mirrored], minlength=n_sensors) > 0).tolist()
-        firsts = order[np.minimum(starts[:-1], max(len(order) - 1, 0))] if len(order) else order
+        signature = (n_sensors, s_of.tobytes(), pid.tobytes())
+        if self._views_order is None or self._views_order[0] != signature:
+            order = np.lexsort((np.where(person_index >= 0, pid, 1 << 30), s_of))
+            starts = np.searchsorted(s_of[order], np.arange(n_sensors + 1)).tolist()
+            firsts = order[np.minimum(starts[:-1], max(len(order) - 1, 0))] if len(order) else order
+            in_order = bool((order == np.arange(len(order))).all())
+            self._views_order = (signature, order, starts, firsts, in_order)
+        _, order, starts, firsts, in_order = self._views_order
+        world_sorted = world if in_order else world[order]
+        pid_sorted = pid if in_order else pid[order]
+        body_sorted = (body_id if in_order else body_id[order]).astype(np.intp, copy=False)
+        if mirrored.any():
+            any_mirrored = (np.bincount(s_of[mirrored], minlength=n_sensors) > 0).tolist()
+        else:
+            any_mirrored = [False] * n_sensors
         first_alpha, first_beta = alpha[firsts].tolist(), beta[firsts].tolist()
         first_ru, first_rl = rank_upper[firsts].tolist(), rank_lower[firsts].tolist()
         lead_set = set(lead[lead >= 0].tolist())
         views = []
         for s, sensor_id in enumerate(sensor_ids):
             start, stop = starts[s], starts[s + 1]
-            calibration = report.get(sensor_id) or SensorCalibration(
-                sensor_id, CalibrationState.UNCALIBRATED, np.full((4, 4), np.nan), math.nan, 0, 0, "none"
-            )
+            calibration = report.get(sensor_id) or self._no_calibration(sensor_id)
             seen = stop > start
             views.append(
                 SensorView(
@@ -1091,6 +1109,16 @@ class FusionEngine:
                 )
             )
         return tuple(views)
+
+    def _no_calibration(self, sensor_id: str) -> SensorCalibration:
+        """The report entry of a sensor the calibrator does not know yet (one per sensor, reused)."""
+        entry = self._uncalibrated.get(sensor_id)
+        if entry is None:
+            pose = np.full((4, 4), np.nan)
+            pose.flags.writeable = False
+            entry = SensorCalibration(sensor_id, CalibrationState.UNCALIBRATED, pose, math.nan, 0, 0, "none")
+            self._uncalibrated[sensor_id] = entry
+        return entry
 
     def _maybe_save(self, t: int, report: dict[str, SensorCalibration]) -> None:
         path = self._config.calibration_path
