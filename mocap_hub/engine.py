@@ -769,7 +769,10 @@ class FusionEngine:
         sensor where a sensor facing the actor would be (the back view is the front view turned half round the
         actor): on the far side, often right on another sensor. Such a pose is reset, and the sensor kept out of
         the calibration for a while."""
-        report = self._calibrator.report()
+        # The report this tick read (refreshed every _REPORT_EVERY_TICKS, one update old), not a second one: at
+        # 32 sensors a report costs half a millisecond.
+        cached = self._report_cache
+        report = list(cached.values()) if cached is not None else self._calibrator.report()
         posed = [c for c in report if c.state in _POSED and np.all(np.isfinite(c.world_from_sensor))]
         if len(posed) < 2:
             return
