@@ -47,6 +47,9 @@ BONE_HISTORY = 240
 BONE_MIN_SAMPLES = 10
 BONE_REFRESH_TICKS = 30
 BONE_ROWS_PER_TICK = 4
+#: up to this many (body, person) pairs a tick, the first match is worked out in Python floats (cheaper than numpy
+#: calls on so few)
+_MATCH_IN_PYTHON = 64
 #: up to this many bodies a tick, the persons' running mean sizes are updated one body at a time in Python floats
 _SIZES_IN_PYTHON = 16
 
@@ -209,14 +212,30 @@ class PersonTracker:
         """
         self._retire(t_ns)
         n = len(body_sensor)
-        assigned = np.full(n, -1, dtype=np.intp)
         if n == 0:
-            return assigned
+            return np.full(0, -1, dtype=np.intp)
         keys = self.body_keys(sensor_ids, body_sensor, body_ids)
         get = self._pairing.get
-        previous = np.fromiter(map(get, keys, repeat(-1)), dtype=np.intp, count=n)  # last tick's person ids
-        everything = np.arange(n)
-        self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, everything, assigned)
+        if n * len(self.persons) <= _MATCH_IN_PYTHON:
+            # Few bodies and persons (the usual case): the first match in Python floats, where every body found
+            # its person no numpy call at all.
+            sizes = size_m.tolist()
+            first = self._match_few(
+                t_ns, body_sensor.tolist(), list(map(get, keys, repeat(-1))), roots_world_m.tolist(), sizes,
+                calibrated.tolist(),
+            )  # fmt: skip
+            if first is not None and -1 not in first:
+                person_ids = [p.person_id for p in self.persons]
+                self._pairing.update(zip(keys, [person_ids[i] for i in first], strict=True))
+                self._update_sizes_few(first, sizes)
+                return np.array(first, dtype=np.intp)
+            previous = np.fromiter(map(get, keys, repeat(-1)), dtype=np.intp, count=n)  # last tick's person ids
+            assigned = np.array(first, dtype=np.intp) if first is not None else np.full(n, -1, dtype=np.intp)
+        else:
+            previous = np.fromiter(map(get, keys, repeat(-1)), dtype=np.intp, count=n)  # last tick's person ids
+            assigned = np.full(n, -1, dtype=np.intp)
+            self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, np.arange(n),
+                        assigned)  # fmt: skip
 
         # Unmatched bodies of creating sensors start persons: greedy clusters within the gate.
         unmatched = assigned < 0
@@ -256,6 +275,19 @@ class PersonTracker:
         self._update_sizes(assigned, size_m)
         return assigned
 
+    def _update_sizes_few(self, assigned: list[int], size_m: list[float]) -> None:
+        """_update_sizes for every body matched, in Python lists (assigned: (N,) person index of each body)."""
+        rows = [(k, size) for k, size in zip(assigned, size_m, strict=True) if size > 0 and math.isfinite(size)]
+        persons = self.persons
+        if len(rows) > _SIZES_IN_PYTHON:
+            who, sizes = zip(*rows, strict=True)
+            self._update_sizes_at_once(np.array(who, dtype=np.intp), np.array(sizes))
+            return
+        for k, size in rows:
+            person = persons[k]
+            current = person.size_m
+            person.size_m = size if math.isnan(current) else current + 0.1 * (size - current)
+
     def _update_sizes(self, assigned: IntArray, size_m: FloatArray) -> None:
         """Each person's running mean size moves 0.1 of the way to each of their bodies' sizes, in body order (the
         first measurement sets it). Python floats: cheaper than numpy scalars one body at a time."""
@@ -284,6 +316,91 @@ class PersonTracker:
         mean = np.where(fresh, 0.0, current * 0.9**count) + np.bincount(who, weights=share * sizes, minlength=len(persons))
         for k in np.flatnonzero(count).tolist():
             persons[k].size_m = float(mean[k])
+
+    def _match_few(
+        self,
+        t_ns: int,
+        body_sensor: list[int],
+        previous: list[int],
+        roots_world_m: list[list[float]],
+        size_m: list[float],
+        calibrated: list[bool],
+    ) -> list[int] | None:
+        """_match of every body, none assigned yet, in Python floats (the same arithmetic in the same order: a
+        squared distance is (x^2 + z^2) + y^2, as np.einsum sums it). Returns (N,) each body's person index, -1
+        unassigned; None when there are no persons."""
+        persons = self.persons
+        if not persons:
+            return None
+        gate_m, bonus = self.gate_m, self.sticky_bonus_m
+        predicted = []
+        for p in persons:
+            dt_s = min(max((t_ns - p.last_seen_ns) * 1e-9, 0.0), 0.5)
+            predicted.append([r + v * dt_s for r, v in zip(p.root_m.tolist(), p.velocity_mps.tolist(), strict=True)])
+        person_ids = [p.person_id for p in persons]
+        person_sizes = [p.size_m for p in persons]
+        columns = range(len(persons))
+        # cost[b][q] as _match builds it: gated-out pairs 1e6, last tick's pairing sticky_bonus_m cheaper
+        cost: list[list[float]] = []
+        gate: list[list[bool]] = []
+        for b, s in enumerate(body_sensor):
+            before = previous[b]
+            if calibrated[s]:
+                x, y, z = roots_world_m[b]
+                row, ok = [], []
+                for q in columns:
+                    px, py, pz = predicted[q]
+                    dx, dy, dz = x - px, y - py, z - pz
+                    distance = math.sqrt((dx * dx + dz * dz) + dy * dy)
+                    within = distance <= gate_m  # False for NaN
+                    ok.append(within)
+                    row.append((distance - bonus if before == person_ids[q] else distance) if within else 1e6)
+            else:
+                size = size_m[b]
+                row, ok = [], [True] * len(persons)
+                for q in columns:
+                    size_cost = abs(size - person_sizes[q]) * 0.1
+                    if not math.isfinite(size_cost):
+                        size_cost = 0.0
+                    row.append(size_cost - bonus if before == person_ids[q] else size_cost)
+            cost.append(row)
+            gate.append(ok)
+        n = len(body_sensor)
+        assigned = [-1] * n
+        if len(persons) == 1:
+            # One person: each sensor gives it its best body within the gate (the first of equal costs).
+            best: dict[int, int] = {}
+            for b, s in enumerate(body_sensor):
+                if s not in best or cost[b][0] < cost[best[s]][0]:
+                    best[s] = b
+            for b in best.values():
+                if gate[b][0]:
+                    assigned[b] = 0
+            return assigned
+        # Per sensor, as in _match: each row's minimum where it is strictly cheapest and no other body of the
+        # sensor has the same cheapest person, else the Hungarian assignment of the sensor's bodies.
+        groups: dict[int, list[int]] = {}
+        for b, s in enumerate(body_sensor):
+            groups.setdefault(s, []).append(b)
+        for group in groups.values():
+            picks = []
+            for b in group:
+                row = cost[b]
+                low = min(row)
+                picks.append(row.index(low))
+                if sorted(row)[1] <= low:
+                    break
+            else:
+                if len(set(picks)) == len(picks):
+                    for b, q in zip(group, picks, strict=True):
+                        if gate[b][q]:
+                            assigned[b] = q
+                    continue
+            rows, cols = linear_sum_assignment(np.array([cost[b] for b in group]))
+            for r, q in zip(rows.tolist(), cols.tolist(), strict=True):
+                if gate[group[r]][q]:
+                    assigned[group[r]] = q
+        return assigned
 
     def _match(
         self,

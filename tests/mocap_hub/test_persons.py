@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from mocap_hub.persons import PersonTracker, estimate_person_bones
+import mocap_hub.persons as persons_module
+from mocap_hub.persons import Person, PersonTracker, estimate_person_bones
 from shared.kinematics import default_bone_lengths
 from shared.topology import BONE_OF_JOINT, UNIFORM
 
@@ -140,3 +143,51 @@ def test_a_body_outside_the_gate_pairs_with_nobody_and_sizes_average_in_body_ord
     # Person 0's size (3.0) moves 0.1 of the way to 4.0, then 0.1 of the way to 5.0; person 1 keeps 3.0.
     assert tracker.persons[index[0]].size_m == pytest.approx(3.1 + 0.1 * (5.0 - 3.1), abs=1e-12)
     assert tracker.persons[tracker.person_index(1)].size_m == 3.0
+
+
+def _random_tracker(rng: np.random.Generator, n_persons: int) -> PersonTracker:
+    """A tracker with n_persons persons near the origin (moving, some without a size) and some pairings."""
+    tracker = PersonTracker()
+    for k in range(n_persons):
+        person = Person(10 + k, rng.uniform(-0.8, 0.8, 3), rng.normal(0.0, 0.5, 3), -int(rng.integers(0, 4e8)), 0)
+        person.size_m = float(rng.uniform(2.0, 4.0)) if rng.random() < 0.7 else math.nan
+        tracker.persons.append(person)
+    tracker._next_id = 10 + n_persons
+    for s in range(4):
+        for b in range(3):
+            if rng.random() < 0.5:
+                tracker._pairing[(f"s{s}", b)] = 10 + int(rng.integers(0, max(n_persons, 1)))
+    return tracker
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_few_bodies_match_in_python_floats_equals_the_numpy_match(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """associate's Python-float first match (few bodies and persons) and its numpy match give the same persons,
+    pairings and sizes: random persons and bodies, several bodies per sensor (some at one spot: ties the
+    assignment must settle), uncalibrated sensors (matched by size), bodies outside the gate, NaN roots."""
+    rng = np.random.default_rng(seed)
+    ids = [f"s{s}" for s in range(4)]
+    for trial in range(60):
+        n_persons = int(rng.integers(0, 4))
+        state = rng.bit_generator.state
+        trackers = []
+        for _ in range(2):
+            rng.bit_generator.state = state
+            trackers.append(_random_tracker(rng, n_persons))
+        sensors = np.sort(rng.integers(0, 4, int(rng.integers(1, 9))))
+        bodies = np.arange(len(sensors)) % 3
+        roots = rng.uniform(-1.0, 1.0, (len(sensors), 3))
+        if trial % 3 == 0 and len(roots) > 1:
+            roots[1] = roots[0]  # one spot: equal costs
+        roots[rng.random(len(roots)) < 0.1] = np.nan
+        sizes = np.where(rng.random(len(sensors)) < 0.8, rng.uniform(2.0, 4.0, len(sensors)), np.nan)
+        calibrated = rng.random(4) < 0.8
+        may_create = rng.random(4) < 0.3
+        t_ns = int(rng.integers(0, 3e8))
+        got = []
+        for tracker, limit in zip(trackers, (10**9, 0), strict=True):
+            monkeypatch.setattr(persons_module, "_MATCH_IN_PYTHON", limit)
+            index = tracker.associate(t_ns, ids, sensors, bodies, roots, sizes, calibrated, may_create)
+            got.append((index.tolist(), [p.person_id for p in tracker.persons], dict(tracker._pairing),
+                        [p.size_m for p in tracker.persons]))  # fmt: skip
+        assert repr(got[0]) == repr(got[1])  # (repr: NaN sizes compare equal)
