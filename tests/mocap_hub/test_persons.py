@@ -149,7 +149,7 @@ def _random_tracker(rng: np.random.Generator, n_persons: int) -> PersonTracker:
     """A tracker with n_persons persons near the origin (moving, some without a size) and some pairings."""
     tracker = PersonTracker()
     for k in range(n_persons):
-        person = Person(10 + k, rng.uniform(-0.8, 0.8, 3), rng.normal(0.0, 0.5, 3), -int(rng.integers(0, 4e8)), 0)
+        person = Person(10 + k, rng.uniform(-0.8, 0.8, 3), rng.normal(0.0, 0.5, 3), -int(rng.integers(0, 400_000_000)), 0)
         person.size_m = float(rng.uniform(2.0, 4.0)) if rng.random() < 0.7 else math.nan
         tracker.persons.append(person)
     tracker._next_id = 10 + n_persons
@@ -183,7 +183,7 @@ def test_the_few_bodies_match_in_python_floats_equals_the_numpy_match(seed: int,
         sizes = np.where(rng.random(len(sensors)) < 0.8, rng.uniform(2.0, 4.0, len(sensors)), np.nan)
         calibrated = rng.random(4) < 0.8
         may_create = rng.random(4) < 0.3
-        t_ns = int(rng.integers(0, 3e8))
+        t_ns = int(rng.integers(0, 300_000_000))
         got = []
         for tracker, limit in zip(trackers, (10**9, 0), strict=True):
             monkeypatch.setattr(persons_module, "_MATCH_IN_PYTHON", limit)
