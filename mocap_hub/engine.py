@@ -909,14 +909,17 @@ class FusionEngine:
             # stays within UNCALIBRATED_JITTER_RATIO of the reference's own (and its |alpha| is small).
             quality = self._view_quality(sensor_ids, s_has, body_id, local, status)
             ref_rows = np.flatnonzero(s_has == ref_index)
+            # A view whose shoulders are not both tracked (part of the body out of its field of view) has no
+            # alpha: its hips' beta tells front from back instead.
+            facing = np.abs(np.where(np.isnan(alpha), beta, alpha))
             for k in unsure.tolist():
                 mine = ref_rows[p_of[ref_rows] == p_of[k]]
                 usable = False
-                if len(mine) and abs(alpha[k]) < _UNCALIBRATED_MAX_ALPHA_DEG:
+                if len(mine) and facing[k] < _UNCALIBRATED_MAX_ALPHA_DEG:
                     ref_jitter, ref_untracked = quality[int(mine[0])]
                     usable = bool(
                         quality[k, 0] <= _UNCALIBRATED_JITTER_RATIO * ref_jitter
-                        and (abs(alpha[k]) >= _UNCALIBRATED_FACE_ON_DEG
+                        and (facing[k] >= _UNCALIBRATED_FACE_ON_DEG
                              or quality[k, 1] <= ref_untracked + _UNCALIBRATED_UNTRACKED_MARGIN)
                     )
                 if not usable:
