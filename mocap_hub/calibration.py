@@ -33,11 +33,13 @@ Both feed the same machinery:
   the anchor last) is declared moved: its edges and their windows are dropped and it is re-solved from the frames
   after the jump.
 
-Cadence and cost: frames are stored at most at sample_hz. A stored frame's correspondence moments for every
-sensor pair come from a few matrix products (posegraph.pair_moments: 28 numbers per pair; a joint counts at the
-geometric mean of the two sensors' weights, times each sensor's Tukey agreement with the other placed sensors), so
-a window solve sums per-frame moments and costs the same whatever the joints, frames and people under it; frames
-that do not fit are dropped by their moments. Each update call does one piece of work: a call that stores a frame
+Cadence and cost: frames are stored at most at sample_hz. A stored frame's correspondence moments per sensor pair
+(posegraph.edge_moments: 28 numbers per pair, as labelled and with the source's left and right swapped; a joint
+counts at the geometric mean of the two sensors' weights, times each sensor's Tukey agreement with the other placed
+sensors) are kept for every pair up to max_pairs_per_store pairs (14 sensors), and past that for the pairs that
+place a sensor in the pose graph and those next in the re-solve queue (the solves cannot take more pairs than that
+anyway), so the work per frame follows the sensors, not the pairs. A window solve sums per-frame moments and costs
+the same whatever the joints, frames and people under it; frames that do not fit are dropped by their moments. Each update call does one piece of work: a call that stores a frame
 checks it for jumps; a call between two stores re-solves up to max_pairs_per_solve due pairs (converging ones
 first, then the longest unsolved; converging pairs at solve_hz, locked ones at locked_solve_hz), or else the pose
 graph (at most at solve_hz, and only when an edge changed). report() is cached until something changes.
@@ -65,9 +67,9 @@ from scipy.spatial.transform import Rotation
 from mocap_hub.posegraph import (
     MOMENT_SIZE,
     best_fit_ss_from_moments,
+    edge_moments,
     kabsch_from_moments,
     matrix_from_rotvec,
-    pair_moments,
     residual_ss_from_moments,
     rotation_angle_rad,
     rotation_information_from_moments,
@@ -140,6 +142,9 @@ class CalibratorConfig:
     solve_hz: float = 3.0
     locked_solve_hz: float = 1.0
     max_pairs_per_solve: int = 8
+    #: a stored frame keeps the moments of at most this many sensor pairs (all of them up to 14 sensors): past
+    #: that, the pairs placing a sensor in the pose graph and the next ones to re-solve (see _pairs_to_store)
+    max_pairs_per_store: int = 96
     irls_iterations: int = 3
     #: Tukey's c as a multiple of the weighted RMS joint residual of the previous round (floored at
     #: residual_floor_mm)
@@ -373,7 +378,7 @@ class RuntimeCalibrator:
         self._e = _EdgeTable.empty(0, self.config.spread_solves)
         self._ring_x: FloatArray = np.zeros((0, self._frames, 1, N_UNIFORM_JOINTS, 3))
         self._ring_w: FloatArray = np.zeros((0, self._frames, 1, N_UNIFORM_JOINTS))
-        # per stored frame and edge: the correspondence moments (posegraph.pair_moments) and a bit mask of the
+        # per stored frame and edge: the correspondence moments (posegraph.edge_moments) and a bit mask of the
         # joints co-observed; a window solve sums these, whatever the number of joints and people under them
         self._ring_m: FloatArray = np.zeros((self._frames, 0, MOMENT_SIZE))
         self._ring_joints: npt.NDArray[np.int64] = np.zeros((self._frames, 0), dtype=np.int64)
@@ -384,6 +389,7 @@ class RuntimeCalibrator:
         self._version = 0
         self._report_cache: tuple[int, list[SensorCalibration]] | None = None
         self._rows_cache: dict[tuple[str, ...], npt.NDArray[np.intp]] = {}
+        self._store_pairs_cache: dict[tuple[bytes, int], tuple[npt.NDArray[np.intp], ...]] = {}
         self._frame: tuple[Any, ...] | None = None  # the newest stored frame's pairs and moments (_check_jumps)
         self._tilt: dict[str, tuple[float, float] | None] = {}
         self._departed: dict[str, FloatArray] = {}  # removed sensors' last poses
@@ -679,9 +685,10 @@ class RuntimeCalibrator:
         if len(rows) < 2:
             return
 
-        # Every pair's moments of this frame at once (posegraph.pair_moments). A joint counts when both sensors
-        # give it at least min_weight, at the product of the two weights.
+        # Every pair's moments of this frame (posegraph.edge_moments), as labelled and with the source's left and
+        # right swapped, from the same products. A joint counts when both sensors give it at least min_weight.
         n = len(rows)
+        target, source, edge, target_rows, source_rows, stacked_target, stacked_source = self._store_pairs(rows)
         # the pair weight is the geometric mean of the two (separable, and exact for equal weights; the harmonic
         # mean 2 w_a w_b / (w_a + w_b) of two variances adding is not separable)
         source_w = np.sqrt(np.where(w >= cfg.min_weight, w, 0.0)).reshape(n, -1)  # (S, N), N = P * 20
@@ -690,39 +697,96 @@ class RuntimeCalibrator:
         target_w = source_w
         if cfg.joint_weight is not None:
             target_w = source_w * np.tile(np.asarray(cfg.joint_weight, dtype=np.float64), persons)
-        moments = pair_moments(points, target_w, points, source_w)  # (S, S, K): [target, source]
-        i, j = _pairs_of(n)
-        # edge (a, b), a < b, is T_a_from_b: a's points are the target
-        a_first = rows[i] < rows[j]
-        target, source = np.where(a_first, i, j), np.where(a_first, j, i)
-        edge = self._pair_rows(rows[target], rows[source], self._capacity)
-        present = source_w > 0
-        bits = (present.reshape(n, persons, N_UNIFORM_JOINTS) * _JOINT_BITS).sum(-1)  # (S, P) joint bit masks
-        joint_bits = np.bitwise_or.reduce(bits[target] & bits[source], axis=-1)
-        co_observed = present.astype(np.float64) @ present.T.astype(np.float64)  # (S, S) joints seen by both
-        self._ring_m[slot, edge] = moments[target, source]
+        # joints seen by both, as bit masks per person: their union is the pair's joints, their count (summed over
+        # persons) says whether the pair co-observed the frame
+        bits = ((source_w > 0).reshape(n, persons, N_UNIFORM_JOINTS) * _JOINT_BITS).sum(-1)  # (S, P)
+        both = bits[target] & bits[source]  # (E, P)
+        if persons == 1:
+            joint_bits, co_observed = both[:, 0], np.bitwise_count(both[:, 0])
+        else:
+            joint_bits, co_observed = np.bitwise_or.reduce(both, axis=-1), np.bitwise_count(both).sum(-1)
+        seen = co_observed >= cfg.min_joints
+        self._s.last_seen_ns[target_rows[seen]] = t
+        self._s.last_seen_ns[source_rows[seen]] = t
+        chosen = self._pairs_to_store(edge, co_observed)
+        if chosen is not None:
+            target, source, edge, seen, joint_bits = (
+                target[chosen], source[chosen], edge[chosen], seen[chosen], joint_bits[chosen]
+            )
+            stacked_target, stacked_source = np.concatenate([target, target]), np.concatenate([source, source + n])
+        mirror = self._mirror_index(persons)
+        stacked = edge_moments(
+            points, target_w, np.concatenate([points, points[:, mirror]]),
+            np.concatenate([source_w, source_w[:, mirror]]), stacked_target, stacked_source,
+        )  # (2E, K): as labelled, then swapped
+        n_pairs = len(edge)
+        moments, flipped = stacked[:n_pairs], stacked[n_pairs:]
+        self._ring_m[slot, edge] = moments
         self._ring_joints[slot, edge] = joint_bits
         # the left/right-swapped moments, for the solves that look for mirrored frames (when that test is on)
         if cfg.mirror_fit_ratio > 0:
-            self._ring_flip[slot, edge] = self._flipped_moments(points, target_w, source_w)[target, source]
-        seen = co_observed[target, source] >= cfg.min_joints
+            self._ring_flip[slot, edge] = flipped
         self._e.new_data[edge[seen]] += 1
-        self._s.last_seen_ns[rows[target[seen]]] = t
-        self._s.last_seen_ns[rows[source[seen]]] = t
         # kept for the jump check of this frame
-        self._frame = (target, source, edge, seen, moments, points, target_w, source_w)
+        self._frame = (target, source, edge, seen, moments, flipped)
+
+    def _pairs_to_store(
+        self, edge: npt.NDArray[np.intp], co_observed: npt.NDArray[np.integer[Any]]
+    ) -> npt.NDArray[np.intp] | None:
+        """Which of a frame's pairs (E,) get their moments stored: all (None) up to max_pairs_per_store; past that,
+        the edges that place a sensor in the pose graph, and then the pairs next in the re-solve queue (converging
+        before locked, the longest unsolved first, as _solve_due takes them), among those with joints in common.
+
+        The solves take at most max_pairs_per_solve pairs per call, so with many sensors a pair is re-solved every
+        few seconds whatever is stored (32 sensors: 496 pairs, 120 solves/s): a frame's moments are worth storing
+        for the pairs whose solve comes next. The queue moves on by the solves, so each pair is stored for the
+        frames before its solve (max_pairs_per_store / max_pairs_per_solve of them) and none for most of the rest;
+        the work per frame follows the budget and the sensors, not the pairs."""
+        cfg = self.config
+        if len(edge) <= cfg.max_pairs_per_store:
+            return None
+        overlap = np.flatnonzero(co_observed > 0)
+        if len(overlap) <= cfg.max_pairs_per_store:
+            return overlap
+        parents = self._s.parent_edge[: len(self._ids)]
+        tree = np.isin(edge[overlap], parents[parents >= 0])
+        # the queue's order as one int64 key: locked pairs (always solved before, so last_solve_ns is a real time)
+        # after converging ones
+        key = self._e.last_solve_ns[edge[overlap]] + np.where(self._e.locked[edge[overlap]], np.int64(1) << 62, 0)
+        key = np.where(tree, np.iinfo(np.int64).min, key)
+        budget = cfg.max_pairs_per_store
+        return np.sort(overlap[np.argpartition(key, budget - 1)[:budget]])
+
+    def _store_pairs(self, rows: npt.NDArray[np.intp]) -> tuple[npt.NDArray[np.intp], ...]:
+        """The pairs of a frame's sensors (S,) slots, cached per slots: indices into the frame of each pair's target
+        (the lower slot: edge (a, b), a < b, is T_a_from_b) and source, its edge row, the two slots, and the target
+        and source indices into the stack of the S sources and their S left/right-swapped copies (2E,)."""
+        key = (rows.tobytes(), self._capacity)
+        cached = self._store_pairs_cache.get(key)
+        if cached is None:
+            n = len(rows)
+            i, j = _pairs_of(n)
+            a_first = rows[i] < rows[j]
+            target, source = np.where(a_first, i, j), np.where(a_first, j, i)
+            target_rows, source_rows = rows[target], rows[source]
+            edge = self._pair_rows(target_rows, source_rows, self._capacity)
+            cached = (target, source, edge, target_rows, source_rows, np.concatenate([target, target]),
+                      np.concatenate([source, source + n]))
+            if len(self._store_pairs_cache) > 64:
+                self._store_pairs_cache.clear()
+            self._store_pairs_cache[key] = cached
+        return cached
 
     @staticmethod
-    def _flipped_moments(points: FloatArray, target_w: FloatArray, source_w: FloatArray) -> FloatArray:
-        """(S, S, K) pair_moments with every source skeleton's left and right swapped."""
-        persons = points.shape[1] // N_UNIFORM_JOINTS
-        mirror = (np.arange(persons)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
-        return pair_moments(points, target_w, points[:, mirror], source_w[:, mirror])
+    @functools.lru_cache(maxsize=8)
+    def _mirror_index(persons: int) -> npt.NDArray[np.intp]:
+        """(P * 20,) the left/right-swapped joint order of P skeletons flattened."""
+        return (np.arange(persons)[:, None] * N_UNIFORM_JOINTS + _MIRROR[None, :]).ravel()
 
     def _joint_agreement(self, rows: npt.NDArray[np.intp], points: FloatArray, weight: FloatArray) -> FloatArray:
         """(S, N) Tukey biweights of each sensor's joints by their distance, in the world, from the other placed
         sensors' weighted mean of the same joint (1 where no other placed sensor sees it, or for an unplaced
-        sensor). A per sensor and joint factor keeps the pair weights separable (pair_moments), and with two
+        sensor). A per sensor and joint factor keeps the pair weights separable (posegraph.edge_moments), and with two
         sensors it is the pairwise Tukey weight of the joint's residual. The scale is each sensor's weighted RMS
         distance (at least residual_floor_mm), so a sensor whose pose is still rough is not cut to nothing."""
         cfg = self.config
@@ -765,20 +829,20 @@ class RuntimeCalibrator:
         cfg = self.config
         if self._frame is None:
             return
-        target, source, edge, seen, moments, points, target_w, source_w = self._frame
+        target, source, edge, seen, moments, flipped = self._frame
         check = self._e.locked[edge] & seen
         if not check.any():
             return
         target, source, edge = target[check], source[check], edge[check]
         rotation, translation = self._e.rotation[edge], self._e.translation[edge]
-        frame = moments[target, source]
+        frame = moments[check]
         frame_mm = 1000.0 * np.sqrt(residual_ss_from_moments(frame, rotation, translation) / frame[:, 0])
         edge_mm = self._e.residual_mm[edge]
         limit_mm = np.maximum(cfg.jump_factor * edge_mm, edge_mm + cfg.jump_margin_mm)
         bad = frame_mm > limit_mm
         if bad.any():
             # a flipped skeleton is not a moved sensor: the source's left/right-swapped joints may fit instead
-            flipped = self._flipped_moments(points, target_w, source_w)[target[bad], source[bad]]
+            flipped = flipped[check][bad]
             flipped_mm = 1000.0 * np.sqrt(residual_ss_from_moments(flipped, rotation[bad], translation[bad])
                                           / np.maximum(flipped[:, 0], 1e-12))
             bad[bad] = np.where(flipped[:, 0] > 0, flipped_mm, np.inf) > limit_mm[bad]

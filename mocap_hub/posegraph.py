@@ -6,8 +6,9 @@
   to dozens of pairs per call.
 - `pair_moments`, `kabsch_from_moments`, `residual_ss_from_moments`: the same registration from the weighted
   moments of the correspondences (28 numbers per pair and frame), computed for every sensor pair of a frame at once
-  by a few matrix products, so a sliding window is a sum of per-frame moments and a window solve costs the same
-  whatever the number of joints, frames and people under it.
+  by a few matrix products (`edge_moments`: for chosen pairs only, by small batched products), so a sliding window
+  is a sum of per-frame moments and a window solve costs the same whatever the number of joints, frames and people
+  under it.
 - `solve_pose_graph`: world poses of every sensor from pairwise relative poses: a shortest-path spanning tree from
   the fixed sensors (edge cost = 1 / information) for the initial guess, then chordal L2 rotation averaging and
   linear least-squares translations over all edges, so loops of co-observing sensors share out their errors.
@@ -87,6 +88,50 @@ def pair_moments(
         out[..., _W2] = (wt * wt) @ (ws * ws).T
         wxx = (wx[..., :, None] * source_m[..., None, :]).reshape(n_sets, n_points, 9)
         out[..., _SXX] = (wt @ wxx.transpose(1, 0, 2).reshape(n_points, 9 * n_sets)).reshape(n_sets, n_sets, 9)
+    return out
+
+
+def edge_moments(
+    target_m: FloatArray, target_weight: FloatArray, source_m: FloatArray, source_weight: FloatArray,
+    target: npt.NDArray[np.intp], source: npt.NDArray[np.intp],
+) -> FloatArray:
+    """(E, MOMENT_SIZE) pair_moments of the E pairs (target[e], source[e]) only, with every moment (second ones too).
+
+    target_m: (S, N, 3), source_m: (M, N, 3) metres, zero where the weight is 0; target_weight (S, N), source_weight
+    (M, N) >= 0; target, source: (E,) indices into them. The same sums as pair_moments (to rounding), pair by pair:
+    per-point features of each set are made once, gathered per pair and summed by small batched products, so the
+    cost follows E, not S x M (the calibrator stores a subset of the pairs of many sensors), and no product is big
+    enough for the BLAS to spread over threads (which on a loaded machine costs more than it saves).
+    """
+    n_sets, n_points = target_weight.shape
+    n_sources = source_weight.shape[0]
+    wt, ws = target_weight, source_weight
+    # per source set and point (rows of N, so each is made by one contiguous operation): w, w x, w |x|^2,
+    # w x x^T, w^2; per target set and point: w, w y, w |y|^2, w^2
+    x = source_m.transpose(0, 2, 1)  # (M, 3, N)
+    wx = ws[:, None, :] * x
+    source_features = np.empty((n_sources, 15, n_points))
+    source_features[:, 0] = ws
+    source_features[:, 1:4] = wx
+    source_features[:, 4] = (wx * x).sum(1)
+    source_features[:, 5:14] = (wx[:, :, None, :] * x[:, None, :, :]).reshape(n_sources, 9, n_points)
+    source_features[:, 14] = ws * ws
+    target_features = np.empty((n_sets, n_points, 6))
+    target_features[..., 0] = wt
+    target_features[..., 1:4] = wt[..., None] * target_m
+    target_features[..., 4] = wt * (target_m * target_m).sum(-1)
+    target_features[..., 5] = wt * wt
+    # every product of a source feature by a target feature, summed over the points: (E, 15, 6)
+    sums = source_features[source] @ target_features[target]
+    out = np.empty((len(target), MOMENT_SIZE))
+    out[:, _W] = sums[:, 0, 0]
+    out[:, _W2] = sums[:, 14, 5]
+    out[:, _SX] = sums[:, 1:4, 0]
+    out[:, _SY] = sums[:, 0, 1:4]
+    out[:, _SXY] = sums[:, 1:4, 1:4].reshape(-1, 9)  # sum w x_c y_d at [c, d]
+    out[:, _SXX] = sums[:, 5:14, 0]
+    out[:, _SYY] = sums[:, 0, 4]
+    out[:, _SXX_TRACE] = sums[:, 4, 0]
     return out
 
 

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from mocap_hub.calibration import CalibrationState, CalibratorConfig, RuntimeCalibrator
 from mocap_hub.posegraph import (
     best_fit_ss_from_moments,
+    edge_moments,
     kabsch,
     kabsch_from_moments,
     pair_moments,
@@ -130,3 +131,18 @@ def test_mirrored_frames_are_used_swapped_back_when_the_test_is_on(ratio: float)
         assert error_deg < 0.01 and error_mm < 0.5
     else:
         assert error_deg > 1.0 or error_mm > 20.0
+
+
+def test_edge_moments_are_pair_moments_picked_pair_by_pair(rng: np.random.Generator) -> None:
+    # the calibrator's store: every pair as labelled and with the source's left and right swapped, stacked
+    n_sets, n_points = 5, 40
+    points = rng.normal(size=(n_sets, n_points, 3))
+    weight = rng.uniform(0.0, 1.0, size=(n_sets, n_points)) * (rng.uniform(size=(n_sets, n_points)) > 0.2)
+    points = np.where(weight[..., None] > 0, points, 0.0)
+    swap = rng.permutation(n_points)
+    i, j = np.triu_indices(n_sets, k=1)
+    got = edge_moments(points, weight, np.concatenate([points, points[:, swap]]),
+                       np.concatenate([weight, weight[:, swap]]), np.concatenate([j, i]), np.concatenate([i, j + n_sets]))
+    np.testing.assert_allclose(got[: len(i)], pair_moments(points, weight, points, weight)[j, i], rtol=1e-12, atol=1e-12)
+    swapped = pair_moments(points, weight, points[:, swap], weight[:, swap])[i, j]
+    np.testing.assert_allclose(got[len(i):], swapped, rtol=1e-12, atol=1e-12)
