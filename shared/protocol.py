@@ -343,6 +343,30 @@ def _stack_field(
 
 
 def _bodies_to_wire(bodies: Sequence[BodyPacket]) -> list[dict[str, Any]]:
+    """The compact wire form of a FRAME's bodies, validated and quantised (the layout: _checked_bodies_to_wire).
+
+    A node encodes a frame every 33 ms, with caches cold from other work, so what counts is the number of Python
+    and numpy calls: usual bodies take a fast path (_wire_body_if_usual) that gives the checked path's bytes with a
+    third of its calls, and anything it does not accept goes through _checked_bodies_to_wire, which names what is
+    wrong. tests/shared/test_protocol_encode_fast_path.py pins that both paths give the same bytes wherever the fast
+    one answers.
+    """
+    if not bodies:
+        return []
+    if len(bodies) <= MAX_BODIES:
+        maps = []
+        for body in bodies:
+            wire = _wire_body_if_usual(body)
+            if wire is None:
+                break
+            maps.append(wire)
+        else:
+            if len(maps) < 2 or len({m["id"] for m in maps}) == len(maps):
+                return maps
+    return _checked_bodies_to_wire(bodies)
+
+
+def _checked_bodies_to_wire(bodies: Sequence[BodyPacket]) -> list[dict[str, Any]]:
     """The compact wire form of a FRAME's bodies, validated and quantised together (vectorised over bodies).
 
     One msgpack map per body (docs/protocol.md has the byte budget):
@@ -571,6 +595,134 @@ def _body_if_valid(body: Any) -> BodyPacket | None:
         alpha_deg=math.nan if alpha_units == ANGLE_NAN else alpha_units / ANGLE_UNITS_PER_DEG,
         beta_deg=math.nan if beta_units == ANGLE_NAN else beta_units / ANGLE_UNITS_PER_DEG,
     )
+
+
+def _status_facts(status_bytes: bytes) -> int:
+    """The packed facts (_STATUS_FACTS) of a body's five status bytes, OR-ed together."""
+    facts = 0
+    for position, byte in enumerate(status_bytes):
+        facts |= _STATUS_FACTS[position][byte]
+    return facts
+
+
+# Tables of the encoder's fast path.
+_F64, _BOOL, _I8 = np.dtype(np.float64), np.dtype(np.bool_), np.dtype(np.int8)
+_STATUS_VALUES = bytes(range(int(_UNKNOWN), int(_TRACKED) + 1))  # what a status byte may hold: 0, 1, 2
+#: Statuses (one byte each) to the wire's 2-bit fields, on the whole body as one integer: with joint j's status in
+#: bits 8j.., OR-ing the integer shifted right by 6, 12 and 18 moves joints 4i+1, 4i+2, 4i+3 next to joint 4i
+#: (bits 32i..32i+7, every status below 4), and this mask keeps those bytes; the packed bytes are then every 4th.
+_STATUS_LANES = sum(0xFF << 32 * i for i in range(_STATUS_BYTES))
+#: A rotvec whose rounded units have a squared norm up to this lies, before and after rounding (each component
+#: moves by at most half a unit), more than half a unit inside MAX_ROTVEC_RAD: both limits hold without the
+#: truncation of _checked_bodies_to_wire (integers: the squares are exact).
+_FAST_MAX_ROTVEC_UNITS_SQ = math.floor((MAX_ROTVEC_RAD * ROTVEC_UNITS_PER_RAD - 1.0) ** 2)
+#: A raw joint this far inside MAX_COORDINATE_M stays inside it however its offset rounds (half a unit, 0.05 mm).
+_FAST_MAX_RAW_M = MAX_COORDINATE_M - 1.0 / RAW_UNITS_PER_M
+#: Bone lengths that round to at most this many units were below MAX_BONE_LENGTH_M before rounding.
+_FAST_MAX_BONE_LENGTH_UNITS = _MAX_BONE_LENGTH_UNITS - 1
+_JOINT_MASKS: dict[int, npt.NDArray[np.bool_]] = {}  # raw masks by their bits: a sensor sends few different ones
+
+
+def _joint_mask(bits: int) -> npt.NDArray[np.bool_]:
+    """(20,) bool of joint bits, cached (read-only)."""
+    mask = _JOINT_MASKS.get(bits)
+    if mask is None:
+        if len(_JOINT_MASKS) >= 1024:
+            _JOINT_MASKS.clear()
+        mask = _bits_array(bits, N_UNIFORM_JOINTS)
+        mask.setflags(write=False)
+        _JOINT_MASKS[bits] = mask
+    return mask
+
+
+def _centideg_if_usual(angle_deg: float) -> int | None:
+    """alpha or beta in wire units (ANGLE_NAN for NaN), None outside [-180, 180]. round() rounds half to even,
+    as np.rint does."""
+    if angle_deg != angle_deg:
+        return ANGLE_NAN
+    if not -180.0 <= angle_deg <= 180.0:
+        return None
+    return round(angle_deg * ANGLE_UNITS_PER_DEG)
+
+
+def _wire_body_if_usual(body: Any) -> dict[str, Any] | None:
+    """One body's wire map, byte for byte _checked_bodies_to_wire's, if the body is a usual one; else None.
+
+    Usual: a BodyPacket with exactly the dtypes the node's packer and the decoder produce (float64 arrays, bool
+    valid, int8 status, Python int id and float angles) that passes _check_body_arrays and _check_raw_offsets with a
+    margin that rules out the checked path's rare truncations (see _FAST_MAX_*), so both paths quantise alike. The
+    status and validity rules run on bit masks, as in the decoder's fast path (_STATUS_FACTS); the limits on the
+    values gathered for the wire. Anything else, valid or not, is for the checked path to encode or to reject.
+    """
+    if type(body) is not BodyPacket:
+        return None
+    body_id, alpha_deg, beta_deg = body.body_id, body.alpha_deg, body.beta_deg
+    root, rotvec, valid, raw = body.root_m, body.rotvec, body.valid, body.raw_joints_m
+    status, bone_length = body.status, body.bone_length_m
+    if not (type(body_id) is int and 0 <= body_id <= UINT64_MAX
+            and type(alpha_deg) is float and type(beta_deg) is float
+            and type(root) is np.ndarray and root.dtype is _F64 and root.shape == (3,)
+            and type(rotvec) is np.ndarray and rotvec.dtype is _F64 and rotvec.shape == (N_BONES, 3)
+            and type(valid) is np.ndarray and valid.dtype is _BOOL and valid.shape == (N_BONES,)
+            and type(raw) is np.ndarray and raw.dtype is _F64 and raw.shape == (N_UNIFORM_JOINTS, 3)
+            and type(status) is np.ndarray and status.dtype is _I8 and status.shape == (N_UNIFORM_JOINTS,)
+            and type(bone_length) is np.ndarray and bone_length.dtype is _F64 and bone_length.shape == (N_BONES,)):
+        return None
+    alpha_units, beta_units = _centideg_if_usual(alpha_deg), _centideg_if_usual(beta_deg)
+    x, y, z = root.tolist()
+    if (alpha_units is None or beta_units is None
+            or not (-MAX_COORDINATE_M <= x <= MAX_COORDINATE_M and -MAX_COORDINATE_M <= y <= MAX_COORDINATE_M
+                    and -MAX_COORDINATE_M <= z <= MAX_COORDINATE_M)):  # False for NaN too
+        return None
+
+    joint_status = status.tobytes()
+    if joint_status.translate(None, _STATUS_VALUES):  # a status other than 0, 1, 2
+        return None
+    lanes = int.from_bytes(joint_status, "little")
+    status_bytes = ((lanes | lanes >> 6 | lanes >> 12 | lanes >> 18) & _STATUS_LANES).to_bytes(
+        4 * _STATUS_BYTES, "little")[::4]
+    facts = _status_facts(status_bytes)
+    valid_bits = int.from_bytes(np.packbits(valid, bitorder="little").tobytes(), "little")
+    if valid_bits & facts:  # a valid angle on an untracked joint (section 4.3)
+        return None
+    angle_joints = _ROOT_BIT | _ANGLE_JOINTS_LOW[valid_bits & 0x3FF] | _ANGLE_JOINTS_HIGH[valid_bits >> _HALF_BONES]
+    raw_bits = facts >> _KNOWN_SHIFT & _JOINTS_MASK & ~angle_joints  # required_raw_joints(valid, status)
+
+    rv = b""
+    if valid_bits:
+        sent = rotvec[valid]
+        if not np.abs(sent).max() <= MAX_ROTVEC_RAD:  # False for NaN too; no overflow in what follows
+            return None
+        units = np.rint(sent * ROTVEC_UNITS_PER_RAD)
+        if (units * units).sum(axis=1).max() > _FAST_MAX_ROTVEC_UNITS_SQ:
+            return None
+        rv = units.astype("<i2").tobytes()
+    root_bytes = _ROOT_STRUCT.pack(x, y, z)
+    raw_bytes = b""
+    if raw_bits:
+        joints = raw[_joint_mask(raw_bits)]
+        if not np.abs(joints).max() <= _FAST_MAX_RAW_M:
+            return None
+        # offsets from the root as sent (float32), as the checked path computes them
+        offset_units = np.rint((joints - _ROOT_STRUCT.unpack(root_bytes)) * RAW_UNITS_PER_M)
+        if not np.abs(offset_units).max() <= _MAX_RAW_OFFSET_UNITS:
+            return None
+        raw_bytes = offset_units.astype("<i2").tobytes()
+    length_units = np.rint(bone_length * BONE_LENGTH_UNITS_PER_M)
+    # fmax and fmin skip NaN (not measured); a body with no bone measured gives NaN, which passes as it should
+    if np.fmax.reduce(length_units) > _FAST_MAX_BONE_LENGTH_UNITS or np.fmin.reduce(bone_length) < 0.0:
+        return None
+    return {
+        "id": body_id,
+        "root": root_bytes,
+        "ok": valid_bits,
+        "rv": rv,
+        "st": status_bytes,
+        "rm": raw_bits,
+        "raw": raw_bytes,
+        "bl": np.fmin(length_units, float(BONE_LENGTH_NAN)).astype("<u2").tobytes(),  # fmin: NaN becomes the NaN code
+        "ab": _ANGLES_STRUCT.pack(alpha_units, beta_units),
+    }
 
 
 def _checked_bodies_from_wire(maps: Any) -> tuple[BodyPacket, ...]:
