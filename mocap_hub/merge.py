@@ -99,6 +99,13 @@ for _bone in range(N_BONES):  # import-time only, over the tree's 19 bones
     while _up >= 0:
         _PATH[BONE_CHILD[_bone], _up] = 1.0
         _up = int(PARENT_BONE[_up])
+#: (19, 19) how one round's corrections change the bone vectors (the bone map of _JOINT_FROM_FIX): the rounds
+#: of `project_bone_lengths` run on the bone vectors alone, one product a round instead of two ...
+_BONE_COUPLING = _BONE_FROM_JOINT @ _JOINT_FROM_FIX
+#: ... and (20, 19) the joints' total move from the bone vectors' total change (the coupling, a tree's edge
+#: Laplacian, is invertible: condition number about 60), and its root row (19,) for the walk that follows.
+_JOINT_FROM_BONE_CHANGE = _JOINT_FROM_FIX @ np.linalg.inv(_BONE_COUPLING)
+_ROOT_FROM_BONE_CHANGE = np.ascontiguousarray(_JOINT_FROM_BONE_CHANGE[ROOT])
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,8 +132,8 @@ def joint_angles_deg(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike) -> Float
     angles = np.empty((*np.broadcast_shapes(a.shape, b.shape), 3))
     angles[..., 0] = a
     angles[..., 1] = b
-    angles[..., 2] = np.where(np.isnan(a), b, np.where(np.isnan(b), a, 0.5 * (a + b)))
-    return angles[..., _GOVERNING_ANGLE]
+    angles[..., 2] = 0.5 * (np.fmax(a, b) + np.fmin(a, b))  # the mean, or whichever is known (fmax/fmin skip NaN)
+    return np.take(angles, _GOVERNING_ANGLE, axis=-1)  # np.take: cheaper than indexing with an array
 
 
 def facing_weight(angle_deg: npt.ArrayLike, zero_at_deg: float = ZERO_AT_DEG) -> FloatArray:
@@ -138,17 +145,51 @@ def facing_weight(angle_deg: npt.ArrayLike, zero_at_deg: float = ZERO_AT_DEG) ->
 
 
 def _tracked_sigma_mm(angle_deg: FloatArray) -> FloatArray:
-    """A tracked joint's per-axis sigma (mm) at facing angles |angle_deg| (NaN: a view of the back)."""
-    x = np.minimum(angle_deg, 90.0)  # NaN stays NaN, and is a view of the back below (NaN <= 90 is False)
-    return np.where(angle_deg <= 90.0, SIGMA_FACE_ON_MM + (2.0 * SIGMA_FACE_ON_MM / 8100.0) * (x * x), SIGMA_BACK_MM)
+    """A tracked joint's per-axis sigma (mm) at facing angles |angle_deg| (NaN: a view of the back). At most
+    3 x SIGMA_FACE_ON_MM (side-on) or SIGMA_BACK_MM."""
+    # Past 90 deg, and for NaN (NaN <= 90 is False), the view is of the back: the square there is never used.
+    side = (2.0 * SIGMA_FACE_ON_MM / 8100.0) * (angle_deg * angle_deg)
+    return np.where(angle_deg <= 90.0, SIGMA_FACE_ON_MM + side, SIGMA_BACK_MM)
 
 
-def _view_variance_weight(
-    alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, states: npt.NDArray[np.int8], health: FloatArray
-) -> FloatArray:
-    """(P, S, 20) variance_weight(joint_angles_deg(alpha_deg, beta_deg), states) x health (S,), worked out per
-    view: the three governing angles of each view, a (status x angle) table of their weights, one gather by
-    each joint's status (0..2; above 2 counts as tracked) and governing angle."""
+#: A tracked face-on joint's per-axis error variance (mm^2), the unit of the variance weights ...
+_BEST_VARIANCE_MM2 = SIGMA_FACE_ON_MM * SIGMA_FACE_ON_MM + BIAS_MM * BIAS_MM
+#: ... and an inferred joint's weight: its sigma, max(tracked sigma, SIGMA_INFERRED_MM), is SIGMA_INFERRED_MM at
+#: every facing angle, since a tracked sigma never exceeds 3 x SIGMA_FACE_ON_MM or SIGMA_BACK_MM (test_merge_equivalence
+#: pins it; error_variance_mm2 keeps the general form).
+_INFERRED_WEIGHT = _BEST_VARIANCE_MM2 / (SIGMA_INFERRED_MM * SIGMA_INFERRED_MM + BIAS_MM * BIAS_MM)
+#: (3, 20) the column of a view's weight table (_view_variance_weight) that each joint takes, by status (rows:
+#: unknown, inferred, tracked): 4 (zero), 3 (the inferred weight), or its governing angle's tracked weight.
+_VIEW_COLUMN = np.stack([np.full(N_UNIFORM_JOINTS, 4), np.full(N_UNIFORM_JOINTS, 3), _GOVERNING_ANGLE]).astype(np.intp)
+#: the gather indices of the last statuses seen per shape (_gather_index): a tick's statuses are nearly always
+#: the last tick's. Keyed on the statuses' bytes, so any caller may share it; one entry per (P, S, 20) shape.
+_GATHER_CACHE: dict[tuple[int, ...], tuple[bytes, npt.NDArray[np.intp]]] = {}
+_GATHER_CACHE_SIZE = 64
+
+
+def _gather_index(states: npt.NDArray[np.int8]) -> npt.NDArray[np.intp]:
+    """(P, 20, S) flat indices into a (P, S, 5) table of view weights (_view_variance_weight) for statuses
+    (P, S, 20): view (p, s), column by each joint's status (above 2 counts as tracked, below 0 as unknown) and
+    governing angle; joint-major, as the weighted merge works."""
+    key = states.tobytes()
+    cached = _GATHER_CACHE.get(states.shape)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    n_persons, n_sensors = states.shape[:2]
+    column = _VIEW_COLUMN[np.clip(states, 0, 2), np.arange(N_UNIFORM_JOINTS)]
+    view = np.arange(0, 5 * n_persons * n_sensors, 5).reshape(n_persons, n_sensors, 1)
+    index = np.ascontiguousarray(np.swapaxes(view + column, 1, 2))
+    if len(_GATHER_CACHE) >= _GATHER_CACHE_SIZE:
+        _GATHER_CACHE.clear()
+    _GATHER_CACHE[states.shape] = (key, index)
+    return index
+
+
+def _view_weight_table(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, health: FloatArray) -> FloatArray:
+    """(P, S, 5) each view's variance weights x health (S,), by column: tracked at each of its three governing
+    angles (|alpha|, |beta| and their mean: joint_angles_deg), inferred, unknown (0). alpha_deg, beta_deg: (P, S).
+    Gathered by _gather_index, it gives variance_weight(joint_angles_deg(alpha_deg, beta_deg), states) x health:
+    the formula runs per view, not per joint."""
     a = np.abs(np.asarray(alpha_deg, dtype=np.float64))
     b = np.abs(np.asarray(beta_deg, dtype=np.float64))
     angles = np.empty((*a.shape, 3))
@@ -156,15 +197,11 @@ def _view_variance_weight(
     angles[..., 1] = b
     angles[..., 2] = 0.5 * (np.fmax(a, b) + np.fmin(a, b))  # the mean, or whichever is known (fmax/fmin skip NaN)
     sigma = _tracked_sigma_mm(angles)
-    best = SIGMA_FACE_ON_MM * SIGMA_FACE_ON_MM + BIAS_MM * BIAS_MM
-    inferred = np.maximum(sigma, SIGMA_INFERRED_MM)
-    table = np.zeros((*a.shape, 3, 3))  # [..., status, governing angle]
-    table[..., JointStatus.INFERRED, :] = best / (inferred * inferred + BIAS_MM * BIAS_MM)
-    table[..., JointStatus.TRACKED, :] = best / (sigma * sigma + BIAS_MM * BIAS_MM)
-    table *= health[:, None, None]
-    # Flat indices into the table (np.take: far cheaper than take_along_axis): view, status, governing angle.
-    view = (np.arange(0, 9 * a.size, 9).reshape(*a.shape, 1) + _GOVERNING_ANGLE)
-    return np.take(table, view + np.minimum(states, 2) * 3, mode="clip")
+    table = np.zeros((*a.shape, 5))
+    table[..., :3] = _BEST_VARIANCE_MM2 / (sigma * sigma + BIAS_MM * BIAS_MM)
+    table[..., 3] = _INFERRED_WEIGHT
+    table *= health[:, None]
+    return table
 
 
 def error_variance_mm2(angle_deg: npt.ArrayLike, status: npt.ArrayLike) -> FloatArray:
@@ -179,8 +216,7 @@ def error_variance_mm2(angle_deg: npt.ArrayLike, status: npt.ArrayLike) -> Float
 def variance_weight(angle_deg: npt.ArrayLike, status: npt.ArrayLike) -> FloatArray:
     """Inverse-variance weight in [0, 1] of a joint (1: tracked face-on): error_variance_mm2 relative to a
     tracked face-on joint's. Shapes broadcast."""
-    best = SIGMA_FACE_ON_MM * SIGMA_FACE_ON_MM + BIAS_MM * BIAS_MM
-    return best / error_variance_mm2(angle_deg, status)
+    return _BEST_VARIANCE_MM2 / error_variance_mm2(angle_deg, status)
 
 
 def _check(joints_m: npt.ArrayLike, status: npt.ArrayLike, where: str) -> tuple[FloatArray, npt.NDArray[np.int8]]:
@@ -193,37 +229,53 @@ def _check(joints_m: npt.ArrayLike, status: npt.ArrayLike, where: str) -> tuple[
     return joints, states.astype(np.int8, copy=False)
 
 
-def _known_joints(joints: FloatArray) -> tuple[BoolArray, FloatArray]:
-    """(P, S, 20) which joints are finite, and the joints (P, S, 20, 3) with the others set to 0 (so that a
-    weighted sum over sensors with zero weights there stays finite)."""
+def _joint_major(joints: FloatArray) -> tuple[BoolArray | None, FloatArray]:
+    """The views (P, S, 20, 3) joint-major for the weighted sums over sensors: (P, 20, S) which joints are
+    finite (None: all of them), and (P, 20, S, 4) the joints with the others set to 0 (so that a weighted sum
+    with zero weights there stays finite) and a fourth coordinate of 1, so that one product gives a weighted sum
+    and its total weight (_weighted_mean, _finish)."""
+    n_persons, n_sensors = joints.shape[:2]
+    stacked = np.empty((n_persons, N_UNIFORM_JOINTS, n_sensors, 4))
+    xyz = stacked[..., :3]
+    xyz[...] = np.swapaxes(joints, 1, 2)
+    stacked[..., 3] = 1.0
+    # One sum tells whether every coordinate is finite (an overflowing sum only takes the path below).
+    if np.isfinite(joints.sum()):
+        return None, stacked
     # A coordinate sum is NaN when any coordinate is: cheaper than a reduction over 3-vectors. A joint with one
     # unknown coordinate keeps the others, which its zero weight ignores.
-    total = joints[..., 0] + joints[..., 1]
-    total += joints[..., 2]
-    finite = np.isfinite(total)
-    return finite, (joints if finite.all() else np.where(np.isfinite(joints), joints, 0.0))
+    total = stacked[..., 0] + stacked[..., 1]
+    total += stacked[..., 2]
+    np.copyto(xyz, 0.0, where=~np.isfinite(xyz))
+    return np.isfinite(total), stacked
 
 
-def _weighted_sum(joints0: FloatArray, weight: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """(P, 20, 3) the weighted sum over sensors of joints0 (P, S, 20, 3), finite everywhere, and (P, 20) the
-    total weight."""
-    return np.einsum("psj,psjk->pjk", weight, joints0), weight.sum(axis=1)
+def _weighted_mean(stacked: FloatArray, weight: FloatArray) -> FloatArray:
+    """(P, 20, 1, 4) the weighted mean over sensors of stacked (P, 20, S, 4) with weight (P, 20, S) (fourth
+    coordinate 1 where the total weight is positive). Where the total is 0 every weight is 0 too: dividing by
+    at least _TINY instead of testing it gives 0 there."""
+    summed = weight[:, :, None, :] @ stacked  # the weighted sum of the joints, and in the fourth place the total
+    return summed / np.maximum(summed[..., 3:], _TINY)
 
 
-def _finish(joints0: FloatArray, states: npt.NDArray[np.int8], weight: FloatArray, quality: FloatArray) -> MergeResult:
-    """The merge's result from the final weights; joints0 as from _known_joints (zero weight where unknown)."""
-    summed, total = _weighted_sum(joints0, weight)
+def _finish(stacked: FloatArray, states: npt.NDArray[np.int8], weight: FloatArray, quality: FloatArray) -> MergeResult:
+    """The merge's result from the final weights, all joint-major: stacked (P, 20, S, 4) as from _joint_major
+    (zero weight where unknown); states, weight, quality: (P, 20, S)."""
+    summed = (weight[:, :, None, :] @ stacked)[:, :, 0]  # (P, 20, 4): the weighted sum, and the total weight
+    total = summed[..., 3]
     # Dividing by at least _TINY instead of testing total > 0: where the total is 0 every weight is 0 too.
     divisor = np.maximum(total, _TINY)
-    mean = np.where(total[..., None] > 0, summed / divisor[..., None], np.nan)
-    sources = weight / divisor[:, None, :] >= SOURCE_SHARE
-    fused_status = np.where(sources, states, 0).max(axis=1).astype(np.int8)
-    confidence = np.clip(np.where(sources, quality, 0.0).max(axis=1), 0.0, 1.0)
-    return MergeResult(mean, fused_status, confidence, np.swapaxes(sources, 1, 2), weight)
+    mean = np.where(total[..., None] > 0, summed[..., :3] / divisor[..., None], np.nan)
+    sources = weight / divisor[..., None] >= SOURCE_SHARE
+    fused_status = np.multiply(sources, states).max(axis=-1)  # int8: a non-source's status counts as 0
+    confidence = np.minimum(np.maximum(np.where(sources, quality, 0.0).max(axis=-1), 0.0), 1.0)
+    return MergeResult(mean, fused_status, confidence, sources, np.swapaxes(weight, 1, 2))
 
 
 _TINY = 1e-300
 _ONES3 = np.ones(3)
+#: the squared length of a (x, y, z, 1) point's first three coordinates as one product (_joint_major's layout)
+_XYZ = np.array([1.0, 1.0, 1.0, 0.0])
 
 
 def merge_weighted(
@@ -263,22 +315,31 @@ def merge_weighted(
         )
     if facing not in FACING_MODES:
         raise ValueError(f"merge_weighted: facing must be one of {FACING_MODES}, got {facing!r}")
-    finite, joints0 = _known_joints(joints)
+    # Joint-major (P, 20, S) from here on: each weighted sum over sensors is then one product (_weighted_mean).
+    finite, stacked = _joint_major(joints)
+    # The prior: the quality x the agreement where the sensor may be merged (0 where not), 0 for unknown joints.
+    # Per view first, where it is cheaper.
+    agree_ok = np.where(ok, agree, 0.0)
     if facing == "variance":
-        quality = _view_variance_weight(alpha_deg, beta_deg, states, health)
+        table = _view_weight_table(alpha_deg, beta_deg, health)
+        index = _gather_index(states)
+        quality = np.take(table, index)
+        prior = np.take(table * agree_ok[..., None], index)
     else:
         angles = joint_angles_deg(alpha_deg, beta_deg)
         quality = STATUS_WEIGHT[np.clip(states, 0, 2)] * facing_weight(angles, zero_at_deg) * health[:, None]
-    prior = np.where(finite & ok[..., None], quality * agree[..., None], 0.0)
+        quality = np.swapaxes(quality, 1, 2)
+        prior = quality * agree_ok[:, None, :]
+    if finite is not None:
+        prior = np.where(finite, prior, 0.0)
     weight = prior
     inverse_scale2 = 1.0 / (robust_scale_m * robust_scale_m)
     for _ in range(robust_rounds):
         # Cauchy reweighting against the weighted mean. Where a joint's total weight is 0 so is every prior,
-        # so the mean there (0, from dividing by _TINY) never matters; unknown joints have zero prior.
-        summed, total = _weighted_sum(joints0, weight)
-        off = joints0 - (summed / np.maximum(total, _TINY)[..., None])[:, None]
-        weight = prior / (1.0 + ((off * off) @ _ONES3) * inverse_scale2)  # @ ones: the cheapest sum of 3-vectors
-    return _finish(joints0, states, weight, quality)
+        # so the mean there (0) never matters; unknown joints have zero prior.
+        off = stacked - _weighted_mean(stacked, weight)
+        weight = prior / (1.0 + ((off * off) @ _XYZ) * inverse_scale2)  # @: the cheapest sum of 3-vectors
+    return _finish(stacked, np.swapaxes(states, 1, 2), weight, quality)
 
 
 def merge_table(
@@ -300,13 +361,17 @@ def merge_table(
     joints, states = _check(joints_m, status, "merge_table")
     n_sensors = joints.shape[1]
     ok = np.asarray(available, dtype=bool)
-    ru = np.asarray(rank_upper, dtype=np.int8)
-    rl = np.asarray(rank_lower, dtype=np.int8)
+    # Joint-major (P, 20, S) like the weighted merge: per-view values (P, S) enter as (P, 1, S), per-joint
+    # ones (20,) as (20, 1).
+    ru = np.asarray(rank_upper, dtype=np.int8)[:, None, :]
+    rl = np.asarray(rank_lower, dtype=np.int8)[:, None, :]
     lead = np.asarray(lead_index, dtype=np.intp)
+    upper, lower, side = _UPPER[:, None], _LOWER[:, None], _SIDE[:, None]
     # Per joint, the rank of the angle that governs it (alpha upper, beta lower; the Spine takes the better one).
-    rank = np.where(_UPPER, ru[..., None], np.where(_LOWER, rl[..., None], np.minimum(ru, rl)[..., None]))
-    finite, joints0 = _known_joints(joints)
-    present = finite & ok[..., None]
+    rank = np.where(upper, ru, np.where(lower, rl, np.minimum(ru, rl)))
+    finite, stacked = _joint_major(joints)
+    states = np.swapaxes(states, 1, 2)
+    present = ok[:, None, :] if finite is None else finite & ok[:, None, :]
     tracked = present & (states == JointStatus.TRACKED)
     inferred = present & (states == JointStatus.INFERRED)
 
@@ -316,8 +381,8 @@ def merge_table(
         local = np.asarray(joints_sensor_m, dtype=np.float64)
         upper_left_far = local[..., _SHOULDER_L, 2] > local[..., _SHOULDER_R, 2]  # +Z points away from the sensor
         lower_left_far = local[..., _HIP_L, 2] > local[..., _HIP_R, 2]
-        left_far = np.where(_UPPER, upper_left_far[..., None], lower_left_far[..., None])
-        far_side = np.where(_SIDE > 0, left_far, np.where(_SIDE < 0, ~left_far, False))
+        left_far = np.where(upper, upper_left_far[:, None, :], lower_left_far[:, None, :])
+        far_side = np.where(side > 0, left_far, np.where(side < 0, ~left_far, False))
     rank3_far = tracked & (rank == 3) & far_side
 
     # Priority per sensor and joint (lower is better); status before rank (Table 2).
@@ -326,13 +391,13 @@ def merge_table(
     priority = np.where(rank3_far, np.int16(7), priority)  # ignored when anything else has the joint
     priority = np.where(tracked & (rank == 4), np.int16(5), priority)  # rank 4 only if nothing better
     is_lead = np.arange(n_sensors)[None, :] == lead[:, None]
-    inferred_priority = np.where(is_lead[..., None], np.int16(6), np.int16(8))  # the top-ranked sensor's guess first
+    inferred_priority = np.where(is_lead[:, None, :], np.int16(6), np.int16(8))  # the top-ranked sensor's guess
     priority = np.where(inferred & ~tracked, inferred_priority, priority)
-    best = priority.min(axis=1, keepdims=True)
+    best = priority.min(axis=-1, keepdims=True)
     chosen = (priority == best) & (best < big)
     weight = chosen.astype(np.float64)
     quality = np.where(tracked, 1.0 / rank.astype(np.float64), np.where(inferred, 0.1, 0.0))
-    return _finish(joints0, states, weight, quality)
+    return _finish(stacked, states, weight, quality)
 
 
 def agreement_update(
@@ -395,22 +460,51 @@ def project_bone_lengths(
     return out if everything else np.where(known, out, joints)
 
 
+def _bone_rounds(d: FloatArray, half: FloatArray, rounds: int, norms: FloatArray) -> FloatArray:
+    """`rounds` of project_bone_lengths' Jacobi rounds for skeletons with every joint and length known, run on
+    their bone vectors d (..., 19, 3) (half: (..., 19) or (19,), half the target lengths): a round moves the
+    bones by _BONE_COUPLING times its corrections, so it needs one product, not one to the bones and one back
+    to the joints (the engine runs 12 rounds a tick, each numpy call costing about a microsecond). Each round's
+    bone lengths go into norms[k] (norms: (>= rounds, ..., 19)) for the caller's test that no bone came near
+    zero length; none is tested inside the loop. Returns the bone vectors after the rounds."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(rounds):
+            norm = np.sqrt(np.vecdot(d, d), out=norms[k])
+            d = d + _BONE_COUPLING @ ((half / norm - 0.5)[..., None] * d)
+    return d
+
+
 def _project_known(joints: FloatArray, half: FloatArray, rounds: int) -> FloatArray | None:
-    """project_bone_lengths' rounds for skeletons with every joint and length known: seven numpy calls a round
-    (the engine runs this every tick, and each call costs about a microsecond), no test of the bone lengths
-    inside the loop; None when a bone came near zero length in some round (the caller then runs the rounds
-    that leave such a bone out)."""
+    """project_bone_lengths' rounds for skeletons with every joint and length known (_bone_rounds), the joints
+    moved by the bone vectors' total change; None when a bone came near zero length in some round (the caller
+    then runs the rounds that leave such a bone out)."""
     if joints.size == 0:
         return joints
-    out = joints
-    norms: list[FloatArray] = []
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for _ in range(rounds):
-            d = _BONE_FROM_JOINT @ out
-            norm = np.sqrt(np.vecdot(d, d))
-            norms.append(norm)
-            out = out + _JOINT_FROM_FIX @ ((half / norm - 0.5)[..., None] * d)
-    return out if np.min(norms) > 1e-9 else None
+    start = _BONE_FROM_JOINT @ joints
+    norms = np.empty((rounds, *start.shape[:-1]))
+    bones = _bone_rounds(start, half, rounds, norms)
+    return joints + _JOINT_FROM_BONE_CHANGE @ (bones - start) if norms.min() > 1e-9 else None
+
+
+def _impose_known(joints: FloatArray, lengths: FloatArray, rounds: int) -> FloatArray | None:
+    """impose_bone_lengths for skeletons with every joint and length known (lengths > 0), `rounds` > 0 and
+    lengths (19,) or one row per skeleton: the rounds on the bone vectors (_bone_rounds), then the walk from the
+    root with them, without going back to the joints in between (only the root's move is needed). None when
+    that does not apply or a bone came near zero length (the caller then takes the general path)."""
+    if joints.size == 0 or (lengths.ndim > 1 and lengths.shape[:-1] != joints.shape[:-2]):
+        return None
+    # Sums instead of np.isfinite(...).all(): fewer calls; the lengths are positive, so their sum is finite
+    # exactly when they are (an overflowing sum only sends the call down the general path).
+    if not ((lengths > 0).all() and np.isfinite(joints.sum() + lengths.sum())):
+        return None
+    start = _BONE_FROM_JOINT @ joints
+    norms = np.empty((rounds + 1, *start.shape[:-1]))
+    bones = _bone_rounds(start, 0.5 * lengths, rounds, norms)
+    norm = np.sqrt(np.vecdot(bones, bones), out=norms[rounds])
+    if not norms.min() > 1e-9:
+        return None
+    root = joints[..., ROOT, :] + _ROOT_FROM_BONE_CHANGE @ (bones - start)
+    return root[..., None, :] + _PATH @ (bones * (lengths / norm)[..., None])
 
 
 def impose_bone_lengths(
@@ -428,6 +522,9 @@ def impose_bone_lengths(
     bone_length_m: (..., 19) or (19,). Returns (..., 20, 3).
     """
     if rounds > 0:
+        fast = _impose_known(np.asarray(joints_m, dtype=np.float64), np.asarray(bone_length_m, dtype=np.float64), rounds)
+        if fast is not None:
+            return fast
         joints_m = project_bone_lengths(joints_m, bone_length_m, rounds)
     lengths = np.asarray(bone_length_m, dtype=np.float64)
     finite = np.isfinite(joints_m)
