@@ -70,6 +70,7 @@ from mocap_hub.posegraph import (
     edge_moments,
     kabsch_from_moments,
     matrix_from_rotvec,
+    residual_coefficients,
     residual_ss_from_moments,
     rotation_angle_rad,
     rotation_information_from_moments,
@@ -385,6 +386,8 @@ class RuntimeCalibrator:
         # ... and the moments with the source's left and right swapped: a frame that fits better that way is a
         # mirrored view (section 5) of one of the two sensors, and is used swapped back
         self._ring_flip: FloatArray = np.zeros((self._frames, 0, MOMENT_SIZE))
+        # ... and per stored frame and edge the mirrored-frame test's verdict once made (_unmirror)
+        self._ring_swap: npt.NDArray[np.int8] = np.zeros((self._frames, 0), dtype=np.int8)
         #: bumped whenever a pose, state or edge changes: report() is cached against it
         self._version = 0
         self._report_cache: tuple[int, list[SensorCalibration]] | None = None
@@ -426,6 +429,7 @@ class RuntimeCalibrator:
         ring_m = np.zeros((self._frames, n_edges, MOMENT_SIZE))
         ring_joints = np.zeros((self._frames, n_edges), dtype=np.int64)
         ring_flip = np.zeros((self._frames, n_edges, MOMENT_SIZE))
+        ring_swap = np.zeros((self._frames, n_edges), dtype=np.int8)
         if old:
             sensors.copy_rows(self._s, np.arange(old), np.arange(old))
             # an edge's row depends on the capacity: map pair by pair
@@ -435,8 +439,9 @@ class RuntimeCalibrator:
             ring_x[:old], ring_w[:old] = self._ring_x, self._ring_w
             ring_m[:, to_rows], ring_joints[:, to_rows] = self._ring_m[:, from_rows], self._ring_joints[:, from_rows]
             ring_flip[:, to_rows] = self._ring_flip[:, from_rows]
+            ring_swap[:, to_rows] = self._ring_swap[:, from_rows]
         self._s, self._e, self._ring_x, self._ring_w = sensors, edges, ring_x, ring_w
-        self._ring_m, self._ring_joints, self._ring_flip = ring_m, ring_joints, ring_flip
+        self._ring_m, self._ring_joints, self._ring_flip, self._ring_swap = ring_m, ring_joints, ring_flip, ring_swap
         self._capacity = capacity
         self._rows_cache.clear()
 
@@ -532,6 +537,7 @@ class RuntimeCalibrator:
         self._ring_m[:, rows] = 0.0
         self._ring_joints[:, rows] = 0
         self._ring_flip[:, rows] = 0.0
+        self._ring_swap[:, rows] = 0
         if not keep_pose:
             self._s.pose[k] = np.nan
             self._s.state[k] = _STATES.index(CalibrationState.UNCALIBRATED)
@@ -681,6 +687,7 @@ class RuntimeCalibrator:
         self._ring_m[slot] = 0.0
         self._ring_joints[slot] = 0
         self._ring_flip[slot] = 0.0
+        self._ring_swap[slot] = 0
         self._frame = None
         if len(rows) < 2:
             return
@@ -924,13 +931,18 @@ class RuntimeCalibrator:
             self._ring_t[None, :] >= self._e.valid_from_ns[edge][:, None]
         )  # (B, F)
         if self.method == "robust":
-            moments = np.swapaxes(self._ring_m[:, edge], 0, 1) * in_window[..., None]  # (B, F, K)
-            flipped = np.swapaxes(self._ring_flip[:, edge], 0, 1) * in_window[..., None]  # (B, F, K)
-            joint_bits = np.where(in_window, self._ring_joints[:, edge].T, 0)
+            # only the stored frames with data for one of the pairs: the others add nothing to any sum or test
+            frame_w = self._ring_m[:, edge, 0]  # (F, B)
+            slots = np.flatnonzero((in_window.T & (frame_w > 0)).any(axis=1))
+            in_window = in_window[:, slots]
+            moments = np.swapaxes(self._ring_m[slots[:, None], edge], 0, 1) * in_window[..., None]  # (B, F', K)
+            joint_bits = np.where(in_window, self._ring_joints[slots[:, None], edge].T, 0)
             # a locked pair's sensors are placed, and the engine repairs their mirrored views itself
             converging = ~self._e.locked[edge]
-            if converging.any():
-                moments[converging] = self._unmirror(moments[converging], flipped[converging])
+            if converging.any() and cfg.mirror_fit_ratio > 0:
+                flipped = np.swapaxes(self._ring_flip[slots[:, None], edge[converging]], 0, 1)
+                flipped = flipped * in_window[converging][..., None]  # (B', F', K)
+                moments[converging] = self._unmirror(moments[converging], flipped, slots, edge[converging])
             solve = self._solve_robust(moments, joint_bits, a, b, edge)
         else:
             xa, xb = self._ring_x[a], self._ring_x[b]  # (B, F, P, 20, 3)
@@ -941,29 +953,36 @@ class RuntimeCalibrator:
         self._accept(t, edge, solve, new_frames)
         return True
 
-    def _unmirror(self, moments: FloatArray, flipped: FloatArray) -> FloatArray:
+    def _unmirror(
+        self, moments: FloatArray, flipped: FloatArray, slots: npt.NDArray[np.intp], edge: npt.NDArray[np.intp]
+    ) -> FloatArray:
         """(B, F, K) each frame's moments as they are or with left and right swapped, whichever a rigid fit of that
         frame alone explains far better (mirror_fit_ratio): a mirrored view (the actor's back to a sensor) claims
         the front, and before a sensor is placed nothing else can tell; swapped back, its joints are good data.
-        (Swapping the source's labels repairs either sensor's mirroring: the correspondences are physical again.)"""
+        (Swapping the source's labels repairs either sensor's mirroring: the correspondences are physical again.)
+        slots: (F,) the ring slots of the frames, edge: (B,) the pairs' rows. A frame's verdict depends on its own
+        moments only, so it is kept per slot and edge (_ring_swap) for the pair's next solves over the window."""
         cfg = self.config
-        if cfg.mirror_fit_ratio <= 0:
+        candidate = (moments[..., 0] > 0) & (flipped[..., 0] > 0)  # (B, F)
+        verdict = self._ring_swap[slots[None, :], edge[:, None]]  # (B, F): 0 not judged yet, 1 as is, 2 swapped
+        todo = candidate & (verdict == 0)
+        if todo.any():
+            pair, frame = np.nonzero(todo)
+            flat, flat_flipped = moments[pair, frame], flipped[pair, frame]
+            ms_plain = best_fit_ss_from_moments(flat) / flat[:, 0]
+            ms_flip = best_fit_ss_from_moments(flat_flipped) / flat_flipped[:, 0]
+            floor_m = cfg.residual_floor_mm / 1000.0
+            swap = (ms_flip < cfg.mirror_fit_ratio**2 * ms_plain) & (
+                ms_plain > (cfg.mirror_min_mm / 1000.0) ** 2 + floor_m**2
+            )
+            verdict[pair, frame] = np.where(swap, 2, 1)
+            self._ring_swap[slots[frame], edge[pair]] = verdict[pair, frame]
+        swapped = candidate & (verdict == 2)
+        if not swapped.any():
             return moments
-        frame_w = moments[..., 0]
-        rows = np.flatnonzero((frame_w > 0).ravel() & (flipped[..., 0] > 0).ravel())
-        if len(rows) == 0:
-            return moments
-        flat = moments.reshape(-1, MOMENT_SIZE)[rows]
-        flat_flipped = flipped.reshape(-1, MOMENT_SIZE)[rows]
-        ms_plain = best_fit_ss_from_moments(flat) / flat[:, 0]
-        ms_flip = best_fit_ss_from_moments(flat_flipped) / flat_flipped[:, 0]
-        floor_m = cfg.residual_floor_mm / 1000.0
-        swap = (ms_flip < cfg.mirror_fit_ratio**2 * ms_plain) & (ms_plain > (cfg.mirror_min_mm / 1000.0) ** 2 + floor_m**2)
-        if not swap.any():
-            return moments
-        out = moments.reshape(-1, MOMENT_SIZE).copy()
-        out[rows[swap]] = flat_flipped[swap]
-        return out.reshape(moments.shape)
+        out = moments.copy()
+        out[swapped] = flipped[swapped]
+        return out
 
     def _solve_robust(
         self, moments: FloatArray, joint_bits: npt.NDArray[np.int64], a: npt.NDArray[np.intp],
@@ -978,67 +997,81 @@ class RuntimeCalibrator:
         n_pairs = len(moments)
         frame_w = moments[..., 0]
         has_frame = frame_w > 0
-        joints_seen = np.bitwise_count(np.bitwise_or.reduce(joint_bits, axis=1))
-        ok = (has_frame.sum(axis=-1) >= cfg.min_frames) & (joints_seen >= cfg.min_joints)
-        rotation = np.tile(np.eye(3), (n_pairs, 1, 1))
-        translation = np.zeros((n_pairs, 3))
-        result = _Solve(rotation, translation, np.full(n_pairs, np.nan), np.zeros(n_pairs, np.intp),
-                        np.zeros(n_pairs, np.intp), ok, np.full(n_pairs, np.inf))
-        if not ok.any():
-            return result
-        moments, joint_bits, frame_w, has_frame = moments[ok], joint_bits[ok], frame_w[ok], has_frame[ok]
-        up_a, up_b = self._s.up[a[ok]], self._s.up[b[ok]]
-        both_up = np.all(np.isfinite(up_a), axis=-1) & np.all(np.isfinite(up_b), axis=-1)
-        up_a, up_b = np.nan_to_num(up_a), np.nan_to_num(up_b)
+        count = has_frame.sum(-1)
+        ok = (count >= cfg.min_frames) & (np.bitwise_count(np.bitwise_or.reduce(joint_bits, axis=1)) >= cfg.min_joints)
+        all_ok = bool(ok.all())
+        if not all_ok:
+            if not ok.any():
+                return _Solve(np.tile(np.eye(3), (n_pairs, 1, 1)), np.zeros((n_pairs, 3)), np.full(n_pairs, np.nan),
+                              np.zeros(n_pairs, np.intp), np.zeros(n_pairs, np.intp), ok, np.full(n_pairs, np.inf))
+            moments, joint_bits, frame_w, has_frame, count = (
+                moments[ok], joint_bits[ok], frame_w[ok], has_frame[ok], count[ok]
+            )
+            a, b, edge = a[ok], b[ok], edge[ok]
+        up = self._s.up[np.concatenate([a, b])]  # (2B, 3), NaN without a tilt
+        known = ~np.isnan(up)
+        both_up = known[: len(a)].all(-1) & known[len(a):].all(-1)
+        up = np.where(known, up, 0.0)
+        up_a, up_b = up[: len(a)], up[len(a):]
         # The level prior |R u_b - u_a|^2 weighs like the data when scaled by the points' noise: (tilt_sigma)^-2
         # information times sigma_axis^2 / the correlation factor, in the data's weight units. The noise is not
         # known before the solve: the first pass takes a 50 mm guess, later passes the residual scale.
         tilt_information = np.where(both_up, np.radians(cfg.tilt_sigma_deg) ** -2, 0.0)
-        sigma_axis_m = np.full(len(moments), 0.05)
 
-        def prior(total: FloatArray) -> FloatArray:
+        def prior(total: FloatArray, sigma_axis_m: FloatArray | float) -> FloatArray:
             n_eff = total[:, 0] ** 2 / np.maximum(total[:, 1], 1e-12) / cfg.correlation_factor
             return tilt_information * sigma_axis_m**2 * total[:, 0] / np.maximum(n_eff, 1e-12)
 
-        total = moments.sum(axis=1)
         # start from the current estimate where there is one
-        has = self._e.has[edge[ok]]
-        if has.all():
-            r_est, t_est = self._e.rotation[edge[ok]], self._e.translation[edge[ok]]
-        else:
-            r_est, t_est = kabsch_from_moments(total, up_b, up_a, prior(total))
-            r_est = np.where(has[:, None, None], self._e.rotation[edge[ok]], r_est)
-            t_est = np.where(has[:, None], self._e.translation[edge[ok]], t_est)
-        floor_m = cfg.residual_floor_mm / 1000.0
-        n_frames = has_frame.shape[1]
-        count = has_frame.sum(-1)
-        use = has_frame
+        has = self._e.has[edge]
+        warm = bool(has.all())
         # a warm start needs fewer rounds; a locked estimate, one (its residuals already pick the frames)
-        rounds = cfg.irls_iterations - (1 if has.all() else 0)
-        if self._e.locked[edge[ok]].all():
+        rounds = cfg.irls_iterations - (1 if warm else 0)
+        if self._e.locked[edge].all():
             rounds = 1
+        total = moments.sum(axis=1) if not warm or rounds < 1 else moments  # (the rounds make their own)
+        if warm:
+            r_est, t_est = self._e.rotation[edge], self._e.translation[edge]
+        else:
+            r_est, t_est = kabsch_from_moments(total, up_b, up_a, prior(total, 0.05))
+            r_est = np.where(has[:, None, None], self._e.rotation[edge], r_est)
+            t_est = np.where(has[:, None], self._e.translation[edge], t_est)
+        floor_m = cfg.residual_floor_mm / 1000.0
+        use = has_frame
+        median_at = (np.arange(len(count)), np.minimum(count // 2, has_frame.shape[1] - 1))
         for _ in range(rounds):
-            frame_ms = residual_ss_from_moments(moments, r_est[:, None], t_est[:, None]) / np.maximum(frame_w, 1e-12)
+            # every frame's residual under the estimate at once: the residual is linear in the moments
+            coefficients = residual_coefficients(r_est, t_est)  # (B, K)
+            frame_ss = np.maximum((moments @ coefficients[:, :, None])[..., 0], 0.0)
+            frame_ms = frame_ss / np.maximum(frame_w, 1e-12)
             # the median frame's mean square (frames without data sort last)
-            ordered = np.sort(np.where(has_frame, frame_ms, np.inf), axis=-1)
-            median_ms = np.take_along_axis(ordered, np.minimum(count // 2, n_frames - 1)[:, None], axis=-1)[:, 0]
+            median_ms = np.sort(np.where(has_frame, frame_ms, np.inf), axis=-1)[median_at]
             limit_ms = cfg.frame_reject_factor**2 * np.maximum(median_ms, floor_m**2)
             use = has_frame & (frame_ms <= limit_ms[:, None])
             total = (moments * use[..., None]).sum(axis=1)
-            sigma_axis_m = np.sqrt(residual_ss_from_moments(total, r_est, t_est) / total[:, 0] / 3.0)
-            r_est, t_est = kabsch_from_moments(total, up_b, up_a, prior(total))
-        rms_m = np.sqrt(residual_ss_from_moments(total, r_est, t_est) / total[:, 0])
-        result.rotation[ok] = r_est
-        result.translation[ok] = t_est
-        result.residual_mm[ok] = 1000.0 * rms_m
+            total_ss = np.maximum((total * coefficients).sum(-1), 0.0)
+            sigma_axis_m = np.sqrt(total_ss / total[:, 0] / 3.0)
+            r_est, t_est = kabsch_from_moments(total, up_b, up_a, prior(total, sigma_axis_m))
+        total_ss = np.maximum((total * residual_coefficients(r_est, t_est)).sum(-1), 0.0)
+        rms_m = np.sqrt(total_ss / total[:, 0])
         # the expected error: the points' information about a rotation (see _rotation_sigma_deg) plus the prior's
         sigma_axis = np.maximum(rms_m, floor_m) / np.sqrt(3.0)
         information = rotation_information_from_moments(total, cfg.correlation_factor) / sigma_axis[:, None, None] ** 2
         information += tilt_information[:, None, None] * (np.eye(3) - up_b[:, :, None] * up_b[:, None, :])
         smallest = np.linalg.eigvalsh(information)[:, 0]
-        result.sigma_deg[ok] = np.degrees(1.0 / np.sqrt(np.maximum(smallest, 1e-12)))
-        result.joints_used[ok] = np.bitwise_count(np.bitwise_or.reduce(np.where(use, joint_bits, 0), axis=1))
-        result.frames_used[ok] = use.sum(-1)
+        sigma_deg = np.degrees(1.0 / np.sqrt(np.maximum(smallest, 1e-12)))
+        joints_used = np.bitwise_count(np.bitwise_or.reduce(np.where(use, joint_bits, 0), axis=1)).astype(np.intp)
+        frames_used = use.sum(-1)
+        if all_ok:
+            return _Solve(r_est, t_est, 1000.0 * rms_m, joints_used, frames_used, ok, sigma_deg)
+        result = _Solve(np.tile(np.eye(3), (n_pairs, 1, 1)), np.zeros((n_pairs, 3)), np.full(n_pairs, np.nan),
+                        np.zeros(n_pairs, np.intp), np.zeros(n_pairs, np.intp), ok, np.full(n_pairs, np.inf))
+        result.rotation[ok] = r_est
+        result.translation[ok] = t_est
+        result.residual_mm[ok] = 1000.0 * rms_m
+        result.sigma_deg[ok] = sigma_deg
+        result.joints_used[ok] = joints_used
+        result.frames_used[ok] = frames_used
         return result
 
     def _rotation_sigma_deg(

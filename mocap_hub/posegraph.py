@@ -108,19 +108,18 @@ def edge_moments(
     wt, ws = target_weight, source_weight
     # per source set and point (rows of N, so each is made by one contiguous operation): w, w x, w |x|^2,
     # w x x^T, w^2; per target set and point: w, w y, w |y|^2, w^2
-    x = source_m.transpose(0, 2, 1)  # (M, 3, N)
-    wx = ws[:, None, :] * x
+    x = np.ascontiguousarray(source_m.transpose(0, 2, 1))  # (M, 3, N)
     source_features = np.empty((n_sources, 15, n_points))
     source_features[:, 0] = ws
-    source_features[:, 1:4] = wx
-    source_features[:, 4] = (wx * x).sum(1)
-    source_features[:, 5:14] = (wx[:, :, None, :] * x[:, None, :, :]).reshape(n_sources, 9, n_points)
-    source_features[:, 14] = ws * ws
+    wx = np.multiply(ws[:, None, :], x, out=source_features[:, 1:4])
+    np.einsum("mcn,mcn->mn", wx, x, out=source_features[:, 4])
+    np.multiply(wx[:, :, None, :], x[:, None, :, :], out=source_features[:, 5:14].reshape(n_sources, 3, 3, n_points))
+    np.multiply(ws, ws, out=source_features[:, 14])
     target_features = np.empty((n_sets, n_points, 6))
     target_features[..., 0] = wt
-    target_features[..., 1:4] = wt[..., None] * target_m
-    target_features[..., 4] = wt * (target_m * target_m).sum(-1)
-    target_features[..., 5] = wt * wt
+    wy = np.multiply(wt[..., None], target_m, out=target_features[..., 1:4])
+    np.einsum("snc,snc->sn", wy, target_m, out=target_features[..., 4])
+    np.multiply(wt, wt, out=target_features[..., 5])
     # every product of a source feature by a target feature, summed over the points: (E, 15, 6)
     sums = source_features[source] @ target_features[target]
     out = np.empty((len(target), MOMENT_SIZE))
@@ -193,6 +192,19 @@ def residual_ss_from_moments(moments: FloatArray, rotation: FloatArray, translat
         + 2.0 * (translation * (rotated_sum_x - moments[..., _SY])).sum(-1) - 2.0 * trace
     )
     return np.maximum(ss, 0.0)
+
+
+def residual_coefficients(rotation: FloatArray, translation: FloatArray) -> FloatArray:
+    """(B, MOMENT_SIZE) c such that moments . c is residual_ss_from_moments (before its clip at 0) under R (B, 3, 3),
+    t (B, 3): the residual is linear in the moments, so one product gives it for every frame of a window."""
+    out = np.zeros((len(rotation), MOMENT_SIZE))
+    out[:, _W] = (translation * translation).sum(-1)
+    out[:, _SX] = 2.0 * (np.swapaxes(rotation, -1, -2) @ translation[:, :, None])[..., 0]  # t.(R sx) = (R^T t).sx
+    out[:, _SY] = -2.0 * translation
+    out[:, _SXY] = -2.0 * np.swapaxes(rotation, -1, -2).reshape(-1, 9)  # tr(R C) = sum R_dc C_cd
+    out[:, _SYY] = 1.0
+    out[:, _SXX_TRACE] = 1.0
+    return out
 
 
 def rotation_information_from_moments(moments: FloatArray, correlation_factor: float = 1.0) -> FloatArray:

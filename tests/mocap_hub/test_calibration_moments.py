@@ -16,6 +16,7 @@ from mocap_hub.posegraph import (
     kabsch,
     kabsch_from_moments,
     pair_moments,
+    residual_coefficients,
     residual_ss_from_moments,
     rotation_angle_rad,
     rotation_information_from_moments,
@@ -146,3 +147,13 @@ def test_edge_moments_are_pair_moments_picked_pair_by_pair(rng: np.random.Genera
     np.testing.assert_allclose(got[: len(i)], pair_moments(points, weight, points, weight)[j, i], rtol=1e-12, atol=1e-12)
     swapped = pair_moments(points, weight, points[:, swap], weight[:, swap])[i, j]
     np.testing.assert_allclose(got[len(i):], swapped, rtol=1e-12, atol=1e-12)
+
+
+def test_residual_coefficients_give_the_residual_of_any_transform(rng: np.random.Generator) -> None:
+    points = rng.normal(size=(2, 30, 3))
+    weight = rng.uniform(0.0, 1.0, size=(2, 30))
+    moments = pair_moments(points, weight, points, weight)[0, 1][None]
+    rotation = Rotation.from_rotvec(rng.normal(size=(4, 3))).as_matrix()
+    shift = rng.normal(size=(4, 3))
+    want = residual_ss_from_moments(np.repeat(moments, 4, axis=0), rotation, shift)
+    np.testing.assert_allclose((moments * residual_coefficients(rotation, shift)).sum(-1), want, rtol=1e-10)
