@@ -53,80 +53,115 @@ _PARENT_JOINT = BONE_PARENT[_LEVEL_ORDER]
 _CHILD_JOINT = BONE_CHILD[_LEVEL_ORDER]
 _GRANDPARENT_JOINT = np.maximum(BONE_GRANDPARENT[_LEVEL_ORDER], 0)
 _LEVEL_BOUNDS = np.cumsum([0] + [len(level) for level in BONE_LEVELS])
-# Per level: its slice of level-order positions, its bones' parent-bone positions, parent and child joints.
+
+
+def _parents_of(lo: int, hi: int) -> slice | IntArray:
+    """The parent positions of the level [lo, hi): a slice where they are consecutive (a view, no gather)."""
+    positions = _PARENT_POSITION[lo:hi]
+    if np.array_equal(positions, np.arange(positions[0], positions[0] + len(positions))):
+        return slice(int(positions[0]), int(positions[0]) + len(positions))
+    return positions
+
+
+# Per level: its slice of level-order positions, its bones' parent-bone positions (a slice where it can be), parent
+# and child joints.
 _LEVELS = tuple(
-    (slice(int(lo), int(hi)), _PARENT_POSITION[lo:hi], _PARENT_JOINT[lo:hi], _CHILD_JOINT[lo:hi])
+    (slice(int(lo), int(hi)), _parents_of(int(lo), int(hi)), _PARENT_JOINT[lo:hi], _CHILD_JOINT[lo:hi])
     for lo, hi in itertools.pairwise(_LEVEL_BOUNDS)
 )
 if not (_LEVELS[0][0] == slice(0, len(BONE_LEVELS[0])) and not _HAS_PARENT_BONE[_LEVELS[0][0]].any()):
     raise ImportError("alignment: the first tree level must hold exactly the root bones")
-# path[j, k]: the bone at level-order position k lies on the chain from the root to joint j (its own bone included).
+_LEVEL_OF_POSITION = np.repeat(np.arange(len(BONE_LEVELS)), [len(level) for level in BONE_LEVELS])
+# Directions are carried with the sign of their level, e = (-1)^level d: a bone's true direction is d = R a with
+# a = -d(parent bone), so e = R e(parent) and every level is a plain product with the bone's own rotation matrix.
+# The sign comes back where the directions are used: in the path matrix, and per level on the partial path.
+_LEVEL_SIGN = np.where(_LEVEL_OF_POSITION % 2 == 0, 1.0, -1.0)[:, None]  # (19, 1)
+_PARENT_LEVEL_SIGN = -_LEVEL_SIGN  # the sign of each bone's parent's level (root bones never use it)
+# path[j, k]: the bone at level-order position k lies on the chain from the root to joint j (its own bone included),
+# with that bone's level sign.
 _PATH = np.zeros((N_UNIFORM_JOINTS, N_BONES))
 for _k in range(N_BONES):
     _PATH[_CHILD_JOINT[_k], _k] = 1.0
     _PATH[_CHILD_JOINT[_k]] += _PATH[_PARENT_JOINT[_k]]  # parents come first in level order
-# Rodrigues' matrix entries (row-major, 9) from the rotation vector r: the cross-product matrix [r]x has entry e =
-# sign[e] * r[component[e]] (0 on the diagonal), the outer product r r^T has entries r[i] * r[j]. (Not a matrix
-# product: numpy's matmul broadcast over bones is far slower than a gather here.)
-_SKEW_COMPONENT = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
-_SKEW_SIGN = np.array([0.0, -1.0, 1.0, 1.0, 0.0, -1.0, -1.0, 1.0, 0.0])[:, None]
-_OUTER_I = np.repeat(np.arange(3), 3)
-_OUTER_J = np.tile(np.arange(3), 3)
-_EYE9 = np.eye(3).reshape(9, 1)
-_MINUS_ROOT_REFERENCE = -np.asarray(ROOT_REFERENCE, dtype=np.float64)[:, None]
+_SIGNED_PATH = _PATH * _LEVEL_SIGN[:, 0]
+_ROOT_REFERENCE = np.asarray(ROOT_REFERENCE, dtype=np.float64)
+# The root bones turn the fixed reference direction; a coordinate axis picks a column of their matrices.
+_REFERENCE_AXIS = int(np.argmax(_ROOT_REFERENCE)) if np.array_equal(np.sort(_ROOT_REFERENCE), [0.0, 0.0, 1.0]) else -1
+# What a body's packet block holds (see FrameAligner): the 19 rotation vectors then the root, in level order.
+_BLOCK_ORDER = np.append(_LEVEL_ORDER, N_BONES)
 
 
-def _minus_rotation_matrices(rotvec: FloatArray) -> FloatArray:
-    """Rotation vectors (K, 3, N) to minus their rotation matrices (K, 3, 3, N), by Rodrigues' formula in terms of
-    the vector itself, R = cos(t) I + sin(t)/t [r]x + (1 - cos(t))/t^2 r r^T, so no axis is divided out."""
-    theta = np.sqrt(np.einsum("kin,kin->kn", rotvec, rotvec))
+def _rotation_matrices(rotvec: FloatArray) -> FloatArray:
+    """Rotation vectors (3, K, N) to rotation matrices (3, 3, K, N), by Rodrigues' formula in terms of the vector
+    itself, R = cos(t) I + sin(t)/t [r]x + (1 - cos(t))/t^2 r r^T, so no axis is divided out. Components come
+    first, so that every operation runs along the K * N rotations at once."""
+    _, k, n = rotvec.shape
+    theta = np.sqrt(np.einsum("ikn,ikn->kn", rotvec, rotvec))
     safe = np.maximum(theta, 1e-150)  # theta = 0: the skew and outer terms vanish with r, any finite factor does
     cos = np.cos(theta)
-    minus = rotvec.take(_SKEW_COMPONENT, axis=1) * (_SKEW_SIGN * (-np.sin(safe) / safe)[:, None])
-    minus += rotvec.take(_OUTER_I, axis=1) * rotvec.take(_OUTER_J, axis=1) * ((cos - 1.0) / (safe * safe))[:, None]
-    minus -= _EYE9 * cos[:, None]
-    return minus.reshape(len(rotvec), 3, 3, -1)
+    matrices = rotvec[:, None] * rotvec[None, :]
+    matrices *= (1.0 - cos) / (safe * safe)
+    flat = matrices.reshape(9, k, n)
+    skew = rotvec * (np.sin(safe) / safe)  # [r]x sin(t)/t: six entries, added one by one (a gather of nine is slower)
+    flat[1] -= skew[2]
+    flat[2] += skew[1]
+    flat[3] += skew[2]
+    flat[5] -= skew[0]
+    flat[6] -= skew[1]
+    flat[7] += skew[0]
+    flat[::4] += cos  # the diagonal
+    return matrices
 
 
 def _forward_kinematics(
     root_m: FloatArray, rotvec: FloatArray, rebuilt: npt.NDArray[np.bool_], every_bone: bool,
-    bone_length_m: FloatArray, raw_joints_m: FloatArray | None,
+    bone_length_m: FloatArray, raw_joints_m: FloatArray | None, out: FloatArray | None = None,
 ) -> FloatArray:
-    """rebuild()'s joints, components before bodies so that the per-level work runs along the bodies (numpy is
-    slow on arrays whose innermost axis is a 3-vector): root_m (3, N); rotvec (19, 3, N), rebuilt (19, N) and
-    bone_length_m (19, N), all three in level order; every_bone: rebuilt.all(); raw_joints_m (N, 20, 3) as given,
-    needed only when not every_bone. Returns (20, 3, N)."""
+    """rebuild()'s joints, components first and bodies last so that the per-level work runs along the bones and
+    bodies (numpy is slow on arrays whose innermost axis is a 3-vector): root_m (3, N); rotvec (3, 19, N), rebuilt
+    (19, N) and bone_length_m (19, N), all three in level order; every_bone: rebuilt.all(); raw_joints_m
+    (N, 20, 3) as given (the root's row is not read), needed only when not every_bone. Returns (3, 20, N), into
+    out if given (any strides)."""
     n = root_m.shape[1]
-    # Directions are carried against minus the matrices: d = R a with a = -d(parent bone), so -R takes the parent's
-    # direction as it is.
-    minus_rotation = _minus_rotation_matrices(rotvec)
+    rotation = _rotation_matrices(rotvec)
     if not every_bone:
         if raw_joints_m is None:
             raise ValueError("_forward_kinematics: raw joints are needed where a bone is not rebuilt")
-        raw = raw_joints_m.transpose(1, 2, 0)
-        from_rebuilt = (_HAS_PARENT_BONE[:, None] & rebuilt[_PARENT_POSITION])[:, None]
-        # Minus the reference direction where the parent bone is not rebuilt: from the raw joints.
-        minus_reference = raw.take(_PARENT_JOINT, axis=0) - raw.take(_GRANDPARENT_JOINT, axis=0)
+        raw = raw_joints_m.transpose(2, 1, 0).copy()
+        raw[:, ROOT] = root_m
+        from_rebuilt = _HAS_PARENT_BONE[:, None] & rebuilt[_PARENT_POSITION]
+        # The parent's direction where the parent bone is not rebuilt: from the raw joints, with its level's sign.
+        raw_parent = raw.take(_PARENT_JOINT, axis=1) - raw.take(_GRANDPARENT_JOINT, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):  # a raw joint unknown or two on one spot
-            minus_reference /= np.sqrt(np.einsum("kin,kin->kn", minus_reference, minus_reference))[:, None]
-    directions = np.empty((N_BONES, 3, n))
+            raw_parent /= np.sqrt(np.einsum("ikn,ikn->kn", raw_parent, raw_parent))
+        raw_parent *= _PARENT_LEVEL_SIGN
+    directions = np.empty((3, N_BONES, n))
     for level, parent_position, _, _ in _LEVELS:
         if level.start == 0:  # the root bones turn the fixed reference direction
-            directions[level] = np.einsum("kijn,j->kin", minus_rotation[level], _MINUS_ROOT_REFERENCE[:, 0])
+            if _REFERENCE_AXIS >= 0:
+                directions[:, level] = rotation[:, _REFERENCE_AXIS, level]
+            else:
+                directions[:, level] = np.einsum("ijkn,j->ikn", rotation[:, :, level], _ROOT_REFERENCE)
             continue
-        a = directions.take(parent_position, axis=0)
+        if isinstance(parent_position, slice):
+            a = directions[:, parent_position]
+        else:
+            a = directions.take(parent_position, axis=1)
         if not every_bone:
-            a = np.where(from_rebuilt[level], a, minus_reference[level])
-        directions[level] = np.einsum("kijn,kjn->kin", minus_rotation[level], a)
-    offsets = bone_length_m[:, None] * directions
+            a = np.where(from_rebuilt[level], a, raw_parent[:, level])
+        np.einsum("ijkn,jkn->ikn", rotation[:, :, level], a, out=directions[:, level])
+    offsets = bone_length_m * directions
     if every_bone:
-        return (_PATH @ offsets.reshape(N_BONES, -1)).reshape(N_UNIFORM_JOINTS, 3, n) + root_m
-    joints = np.empty((N_UNIFORM_JOINTS, 3, n))
-    joints[ROOT] = root_m
-    raw_child = raw.take(_CHILD_JOINT, axis=0)
+        # One product for every component and body (a stacked product per component rounds differently).
+        joints = (_SIGNED_PATH @ offsets.transpose(1, 0, 2).reshape(N_BONES, -1)).reshape(N_UNIFORM_JOINTS, 3, n)
+        return np.add(joints.transpose(1, 0, 2), root_m[:, None], out=out)
+    offsets *= _LEVEL_SIGN
+    joints = np.empty((3, N_UNIFORM_JOINTS, n)) if out is None else out
+    joints[:, ROOT] = root_m
+    raw_child = raw.take(_CHILD_JOINT, axis=1)
     for level, _, parent, child in _LEVELS:
-        placed = joints.take(parent, axis=0) + offsets[level]
-        joints[child] = np.where(rebuilt[level, None], placed, raw_child[level])
+        placed = joints.take(parent, axis=1) + offsets[:, level]
+        joints[:, child] = np.where(rebuilt[level], placed, raw_child[:, level])
     return joints
 
 
@@ -165,9 +200,9 @@ def rebuild(
     rebuilt = valid.T.take(_LEVEL_ORDER, axis=0) & np.isfinite(lengths)
     every_bone = bool(rebuilt.all())
     joints = _forward_kinematics(
-        root_m.T, rotvec.transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0), rebuilt, every_bone, lengths, raw_joints_m
+        root_m.T, rotvec.transpose(2, 1, 0).take(_LEVEL_ORDER, axis=1), rebuilt, every_bone, lengths, raw_joints_m
     )
-    return np.ascontiguousarray(joints.transpose(2, 0, 1)), _status(raw_status, rebuilt, every_bone)
+    return np.ascontiguousarray(joints.transpose(2, 1, 0)), _status(raw_status, rebuilt, every_bone)
 
 
 class CaptureDejitter:
@@ -352,6 +387,7 @@ _EMPTY = -(2**62)
 
 # A stored frame's bodies as the ticks read them, one float64 row per body: the rebuilt joints (flattened), their
 # status, the bone lengths the packet carries, its alpha and beta. One row means one gather per bracketing frame.
+# Until the frame is rebuilt, the status columns hold the packet's own (raw) status.
 _JOINTS = slice(0, 3 * N_UNIFORM_JOINTS)
 _STATUS = slice(_JOINTS.stop, _JOINTS.stop + N_UNIFORM_JOINTS)
 _BONES = slice(_STATUS.stop, _STATUS.stop + N_BONES)
@@ -359,6 +395,12 @@ _ALPHA = _BONES.stop
 _BETA = _ALPHA + 1
 _ROW = _BETA + 1
 _AFTER_JOINTS = slice(_STATUS.start, _ROW)  # everything but the joints: taken from the nearer frame
+_BUILT = slice(0, _STATUS.stop)  # what the rebuild writes
+_STATUS_BONES = slice(_STATUS.start, _BONES.stop)  # what the rebuild reads
+# A stored frame's times, one int64 triple per ring slot: its hub time t, 1 - t and its seq. The bracket search
+# reads the first two as one array: the latest frame at or before the tick is the largest t - t_tick <= 0, the
+# earliest after it the largest (1 - t) + t_tick <= 0, so both sides are one maximum.
+_T, _T_AFTER, _SEQ = 0, 1, 2
 
 
 class FrameAligner:
@@ -373,6 +415,9 @@ class FrameAligner:
     frames a tick needs are rebuilt in one batch. With own_lengths the lookup is asked only for the bodies that
     have a rebuildable bone without a length of their own (a bone the node measured longer than the wire allows),
     since the lengths of bones that are not rebuilt do not matter.
+
+    Each sensor's ring has one more slot than its capacity, never written: an empty frame (no bodies, NaN rows)
+    that stands for "no frame" on a side of the tick, so that the gathers need no masks.
     """
 
     def __init__(
@@ -389,35 +434,38 @@ class FrameAligner:
         self.own_lengths = own_lengths
         self.sensor_ids: list[str] = []
         self._slot: dict[str, int] = {}
+        self._next: list[int] = []  # per sensor, the ring slot the next frame goes to
         self._alloc(0)
+        self._tick_pair = np.zeros((2, 1), dtype=np.int64)  # (t_tick, -t_tick): subtracted from a slot's (t, 1 - t)
+        self._window: tuple[int, npt.NDArray[np.int64]] | None = None  # (deadline, the lowest key that serves)
+        self._grids: dict[tuple[int, int], tuple[IntArray, IntArray, IntArray, IntArray]] = {}
         self.late_frames = 0
         self.dropped_bodies = 0
         self.last_tick_ns: int | None = None
 
     def _alloc(self, n: int) -> None:
-        c, b = self.capacity, self.max_bodies
-        self._t_hub = np.full((n, c), _EMPTY, dtype=np.int64)
-        self._seq = np.full((n, c), -1, dtype=np.int64)
-        self._next = np.zeros(n, dtype=np.intp)
-        self._body_id = np.full((n, c, b), -1, dtype=np.int64)
-        # The packets as sent, for the rebuild.
-        self._root = np.full((n, c, b, 3), np.nan)
-        self._rotvec = np.zeros((n, c, b, N_BONES, 3))
+        c, b = self.capacity + 1, self.max_bodies  # the last slot is the empty frame
+        self._meta = np.zeros((n, 3, c), dtype=np.int64)  # (sensor, what, slot): the bracket reduces along slots
+        self._meta[:, _T] = _EMPTY
+        self._meta[:, _T_AFTER] = -_EMPTY
+        self._meta[:, _SEQ] = -1
+        self._body_key = np.zeros((n, c, b), dtype=np.int64)  # body id + 1; 0: no body in that slot
+        # The packets as sent, for the rebuild: the rotation vectors then the root (row N_BONES), the valid flags,
+        # the raw joints (their root row unused: the root travels apart).
+        self._block = np.zeros((n, c, b, N_BONES + 1, 3))
         self._valid = np.zeros((n, c, b, N_BONES), dtype=bool)
         self._raw = np.full((n, c, b, N_UNIFORM_JOINTS, 3), np.nan)
-        self._status = np.zeros((n, c, b, N_UNIFORM_JOINTS), dtype=np.int8)
         # What the ticks read (see _ROW): bone lengths and angles from the packet, joints once rebuilt.
         self._rows = np.full((n, c, b, _ROW), np.nan)
-        self._built = np.zeros((n, c), dtype=bool)
-        self._sensor_rows = np.arange(n)
+        self._stale = np.zeros((n, c), dtype=bool)  # a frame pushed and not rebuilt yet
+        self._sensor_rows = np.arange(n)[:, None]
         self._used_bodies = 0  # the largest body count held, so ticks gather only that many
 
-    _ARRAYS = ("_t_hub", "_seq", "_next", "_body_id", "_root", "_rotvec", "_valid", "_raw", "_status", "_rows",
-               "_built")  # fmt: skip
+    _ARRAYS = ("_meta", "_body_key", "_block", "_valid", "_raw", "_rows", "_stale")
 
     def _grow(self) -> None:
         old = {name: getattr(self, name) for name in self._ARRAYS}
-        n = self._t_hub.shape[0]
+        n = self._meta.shape[0]
         used = self._used_bodies
         self._alloc(max(4, 2 * n))
         for name, prev in old.items():
@@ -427,10 +475,11 @@ class FrameAligner:
     def add_sensor(self, sensor_id: str) -> int:
         if sensor_id in self._slot:
             return self._slot[sensor_id]
-        if len(self.sensor_ids) >= self._t_hub.shape[0]:
+        if len(self.sensor_ids) >= self._meta.shape[0]:
             self._grow()
         index = len(self.sensor_ids)
         self.sensor_ids.append(sensor_id)
+        self._next.append(0)
         self._slot[sensor_id] = index
         self.clear(sensor_id)
         return index
@@ -445,174 +494,228 @@ class FrameAligner:
                 array = getattr(self, name)
                 array[index] = array[last]
             self.sensor_ids[index] = moved
+            self._next[index] = self._next[last]
             self._slot[moved] = index
         self.sensor_ids.pop()
+        self._next.pop()
 
     def slot(self, sensor_id: str) -> int:
         return self._slot[sensor_id]
 
     def clear(self, sensor_id: str) -> None:
         i = self._slot[sensor_id]
-        self._t_hub[i] = _EMPTY
-        self._seq[i] = -1
-        self._body_id[i] = -1
+        self._meta[i, _T] = _EMPTY
+        self._meta[i, _T_AFTER] = -_EMPTY
+        self._meta[i, _SEQ] = -1
+        self._body_key[i] = 0
+        self._stale[i] = False
         self._next[i] = 0
 
     def push(self, frame: Frame, t_hub_ns: int) -> bool:
         """Store a decoded frame whose capture time is t_hub_ns on the hub's clock. Returns False if it is late
         (its time is before the last tick already produced); it is stored anyway."""
         i = self._slot[frame.sensor_id]
-        c = int(self._next[i])
+        c = self._next[i]
         self._next[i] = (c + 1) % self.capacity
-        self._t_hub[i, c] = t_hub_ns
-        self._seq[i, c] = frame.seq
-        self._built[i, c] = False
+        t = int(t_hub_ns)
+        meta = self._meta[i]
+        meta[_T, c] = t
+        meta[_T_AFTER, c] = 1 - t
+        meta[_SEQ, c] = frame.seq
+        self._stale[i, c] = True
         bodies = frame.bodies[: self.max_bodies]
         self.dropped_bodies += len(frame.bodies) - len(bodies)
-        ids = self._body_id[i, c]
-        ids[:] = -1
+        keys = self._body_key[i, c]
+        keys[:] = 0
         if bodies:
-            root, rotvec, valid, raw = self._root[i, c], self._rotvec[i, c], self._valid[i, c], self._raw[i, c]
-            status, rows = self._status[i, c], self._rows[i, c]
+            block, valid, raw, rows = self._block[i, c], self._valid[i, c], self._raw[i, c], self._rows[i, c]
             for b, body in enumerate(bodies):
-                ids[b] = body.body_id
-                root[b] = body.root_m
-                rotvec[b] = body.rotvec
+                keys[b] = body.body_id + 1
+                block[b, :N_BONES] = body.rotvec
+                block[b, N_BONES] = body.root_m
                 valid[b] = body.valid
                 raw[b] = body.raw_joints_m
-                raw[b, ROOT] = body.root_m  # the root travels apart from the raw joints
-                status[b] = body.status
+                rows[b, _STATUS] = body.status
                 rows[b, _BONES] = body.bone_length_m
                 rows[b, _ALPHA] = body.alpha_deg
                 rows[b, _BETA] = body.beta_deg
             if len(bodies) > self._used_bodies:
                 self._used_bodies = len(bodies)
-        late = self.last_tick_ns is not None and t_hub_ns < self.last_tick_ns
+        late = self.last_tick_ns is not None and t < self.last_tick_ns
         if late:
             self.late_frames += 1
         return not late
 
-    def _build(self, sensor: IntArray, slot: IntArray, bone_length_of: BoneLengthLookup) -> None:
+    def _build(self, sensor: IntArray, slot: IntArray, n_bodies: int, bone_length_of: BoneLengthLookup) -> None:
         """Rebuild (forward kinematics) the frames (sensor, slot), (F,) each, all at once."""
-        ids = self._body_id[sensor, slot, : max(self._used_bodies, 1)]
-        fi, bi = np.nonzero(ids >= 0)
-        self._built[sensor, slot] = True
-        if not len(fi):
+        self._stale[sensor, slot] = False
+        keys = self._body_key[sensor, slot, :n_bodies]
+        n = np.count_nonzero(keys)
+        if not n:
             return
-        s_b, c_b = sensor[fi], slot[fi]
-        valid = self._valid[s_b, c_b, bi]
-        rows = self._rows[s_b, c_b, bi]  # a copy: filled, then put back
+        if n == keys.size:  # every frame full: the frames' first n_bodies slots, gathered without a search
+            at: tuple[IntArray, IntArray, IntArray] = (sensor[:, None], slot[:, None], np.arange(n_bodies))
+            body_keys = keys.reshape(-1)
+        else:
+            fi, bi = np.nonzero(keys)
+            at = (sensor[fi], slot[fi], bi)
+            body_keys = keys[fi, bi]
+        valid = self._valid[at].reshape(n, N_BONES)
+        packet = self._rows[(*at, _STATUS_BONES)].reshape(n, -1)
+        raw_status = packet[:, : N_UNIFORM_JOINTS]
+        lengths = packet[:, N_UNIFORM_JOINTS:]
         if self.own_lengths:
-            lengths = rows[:, _BONES]  # a view: the lookup's lengths go in where the packet has none
             rebuilt = valid & np.isfinite(lengths)
-            every_bone = bool(rebuilt.all())
+            every_bone = np.count_nonzero(rebuilt) == rebuilt.size
             if not every_bone:
                 missing = valid & ~rebuilt
                 ask = np.flatnonzero(missing.any(axis=1))
                 if len(ask):
-                    looked_up = bone_length_of(s_b[ask].astype(np.intp), ids[fi[ask], bi[ask]].astype(np.intp))
+                    s_b = np.broadcast_arrays(*at)[0].reshape(-1)
+                    looked_up = bone_length_of(s_b[ask].astype(np.intp), (body_keys[ask] - 1).astype(np.intp))
                     lengths = lengths.copy()  # the row keeps the packet's own lengths
                     lengths[ask] = np.where(missing[ask], looked_up, lengths[ask])
                     rebuilt = valid & np.isfinite(lengths)
                     every_bone = bool(rebuilt.all())
         else:
-            lengths = np.asarray(bone_length_of(s_b.astype(np.intp), ids[fi, bi].astype(np.intp)), dtype=np.float64)
+            s_b = np.broadcast_arrays(*at)[0].reshape(-1)
+            lengths = np.asarray(bone_length_of(s_b.astype(np.intp), (body_keys - 1).astype(np.intp)), dtype=np.float64)
             rebuilt = valid & np.isfinite(lengths)
-            every_bone = bool(rebuilt.all())
+            every_bone = np.count_nonzero(rebuilt) == rebuilt.size
+        # The packet block in level order, components before bodies (see _forward_kinematics): one gather.
+        block = self._block[at].reshape(n, N_BONES + 1, 3).transpose(2, 1, 0).take(_BLOCK_ORDER, axis=1)
         level_rebuilt = rebuilt.T.take(_LEVEL_ORDER, axis=0)
-        joints = _forward_kinematics(
-            self._root[s_b, c_b, bi].T, self._rotvec[s_b, c_b, bi].transpose(1, 2, 0).take(_LEVEL_ORDER, axis=0),
-            level_rebuilt, every_bone, lengths.T.take(_LEVEL_ORDER, axis=0),
-            None if every_bone else self._raw[s_b, c_b, bi],
+        built = np.empty((n, _BUILT.stop))
+        _forward_kinematics(
+            block[:, N_BONES], block[:, :N_BONES], level_rebuilt, every_bone, lengths.T.take(_LEVEL_ORDER, axis=0),
+            None if every_bone else self._raw[at].reshape(n, N_UNIFORM_JOINTS, 3),
+            out=built[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3).transpose(2, 1, 0),
         )  # fmt: skip
-        rows[:, _JOINTS] = joints.transpose(2, 0, 1).reshape(len(fi), -1)
         if every_bone:
-            rows[:, _STATUS] = JointStatus.TRACKED
-            rows[:, _STATUS.start + ROOT] = self._status[s_b, c_b, bi, ROOT]
+            built[:, _STATUS] = JointStatus.TRACKED
+            built[:, _STATUS.start + ROOT] = raw_status[:, ROOT]
         else:
-            rows[:, _STATUS] = _status(self._status[s_b, c_b, bi], level_rebuilt, False)
-        self._rows[s_b, c_b, bi] = rows
+            built[:, _STATUS] = _status(raw_status.astype(np.int8), level_rebuilt, False)
+        self._rows[(*at, _BUILT)] = built.reshape(*keys.shape, -1) if n == keys.size else built
+
+    def _grid(self, n_sensors: int, n_bodies: int) -> tuple[IntArray, IntArray, IntArray, IntArray]:
+        """Index arrays of the (sensor, body slot) grid: sensors (S, 1, 1) and slots (1, B, 1) for a gather that
+        broadcasts against the bracket's (S, 1, 2) frames, and both flattened (S * B,)."""
+        grid = self._grids.get((n_sensors, n_bodies))
+        if grid is None:
+            sensors, slots = np.arange(n_sensors), np.arange(n_bodies)
+            grid = (sensors[:, None, None], slots[None, :, None], np.repeat(sensors, n_bodies), np.tile(slots, n_sensors))
+            self._grids[(n_sensors, n_bodies)] = grid
+        return grid
 
     def align(self, t_tick_ns: int, bone_length_of: BoneLengthLookup) -> AlignedBodies:
         """Every sensor's bodies at t_tick_ns (hub clock), rebuilt with bone_length_of's lengths."""
+        t_tick_ns = int(t_tick_ns)
         self.last_tick_ns = t_tick_ns if self.last_tick_ns is None else max(self.last_tick_ns, t_tick_ns)
         n_sensors = len(self.sensor_ids)
         n_bodies = max(self._used_bodies, 1)
+        empty = self.capacity  # the empty frame's slot
+        if self._window is None or self._window[0] != self.deadline_ns:
+            self._window = (self.deadline_ns, np.array([-self.deadline_ns, 1 - self.deadline_ns], dtype=np.int64))
+        pair = self._tick_pair
+        pair[0, 0] = t_tick_ns
+        pair[1, 0] = -t_tick_ns
+        # The bracketing frames, (S, 2): the latest at or before the tick and the earliest after it; each serves
+        # only within the deadline (when the nearest one on a side is beyond it, all on that side are), else the
+        # empty frame stands in. Empty slots: far in the past (and future), beyond any deadline.
+        key = self._meta[:n_sensors, :2] - pair
+        key = np.where(key <= 0, key, _EMPTY)
+        frames = np.where(np.maximum.reduce(key, axis=2) >= self._window[1], np.argmax(key, axis=2), empty)
         rows = self._sensor_rows[:n_sensors]
-        times = self._t_hub[:n_sensors]
-        dt = times - np.int64(t_tick_ns)  # empty slots: far in the past, beyond any deadline
-        deadline = self.deadline_ns
-        # The bracketing frames: the latest at or before the tick and the earliest after it; each serves only
-        # within the deadline (when the nearest one on a side is beyond it, all on that side are).
-        at_or_before = dt <= 0
-        dt_before = np.where(at_or_before, dt, _EMPTY)
-        dt_after = np.where(at_or_before, -_EMPTY, dt)
-        before = np.argmax(dt_before, axis=1)
-        after = np.argmin(dt_after, axis=1)
-        has_before = dt_before[rows, before] >= -deadline
-        has_after = dt_after[rows, after] <= deadline
-        both = np.concatenate([has_before, has_after])
-        frames = np.concatenate([before, after])
-        sensors = np.concatenate([rows, rows])
-        todo = both & ~self._built[sensors, frames]
-        if todo.any():
-            self._build(sensors[todo], frames[todo], bone_length_of)
-        t_b = np.where(has_before, times[rows, before], np.int64(t_tick_ns))
-        t_a = np.where(has_after, times[rows, after], t_b)
-        w_lerp = np.minimum(np.maximum((t_tick_ns - t_b) / np.maximum(t_a - t_b, 1), 0.0), 1.0)
-        id_before = np.where(has_before[:, None], self._body_id[rows, before, :n_bodies], -1)
-        id_after = np.where(has_after[:, None], self._body_id[rows, after, :n_bodies], -1)
-
-        if ((id_after == id_before) | (id_after < 0)).all():
+        todo = self._stale[rows, frames]
+        if np.count_nonzero(todo):
+            side, s = np.nonzero(todo.T)  # the earlier frames first, then the later ones
+            self._build(s, frames[s, side], n_bodies, bone_length_of)
+        sensor_grid, slot_grid, s_flat, b_flat = self._grid(n_sensors, n_bodies)
+        # Per (sensor, body slot): the body keys of the earlier frame and of the later one, (S * B, 2).
+        keys = self._body_key[sensor_grid, frames[:, None, :], slot_grid].reshape(-1, 2)
+        key_before, key_after = keys[:, 0], keys[:, 1]
+        meta = self._meta[rows, :, frames]  # (S, 2, 3): each side's hub time, 1 - time, seq
+        if not np.count_nonzero((key_after != key_before) & (key_after != 0)):
             # The usual tick: each body of a sensor's earlier frame sits in the same slot of its later frame (then it
             # is interpolated) or the later frame does not have it (held), and the later frame has no new bodies.
             # (A body found in another slot of the later frame would break this: its id is in no other slot there.)
-            s_idx, b_idx = np.nonzero(id_before >= 0)
-            pair = id_after[s_idx, b_idx] >= 0
-            seq = self._seq[:n_sensors]
-            # Per sensor, the earlier frame's slot, seq and hub time (rows 0-2), the later frame's (3-5); per body.
-            frame_of = np.concatenate([before, seq[rows, before], t_b, after, seq[rows, after], t_a])
-            frame_of = frame_of.reshape(6, n_sensors)[:, s_idx]
-            earlier = frame_of[:3]
-            later = np.where(pair, frame_of[3:], earlier)  # a held body: its earlier frame on both sides
-            first = self._rows[s_idx, earlier[0], b_idx]
-            second = self._rows[s_idx, later[0], b_idx]
-            ids = id_before[s_idx, b_idx]
-            w = np.where(pair, w_lerp[s_idx], 0.0)
-            weight_after = w
-            seq_b, t_first, t_second = earlier[1], earlier[2], later[2]
-            seq_a = np.where(pair, later[1], -1)
-        else:
-            # Bodies are matched across the two frames by body id (a body may sit in another slot in each frame):
-            # every body of the earlier frame (interpolated, or held), then the later frame's new ones (held).
-            match = (id_before[:, :, None] == id_after[:, None, :]) & (id_before >= 0)[:, :, None]
-            s_0, b_0 = np.nonzero(id_before >= 0)
-            s_1, b_1 = np.nonzero((id_after >= 0) & ~match.any(axis=1))
-            pair = match.any(axis=2)[s_0, b_0]
-            partner = np.argmax(match, axis=2)[s_0, b_0]
-            s_idx = np.concatenate([s_0, s_1])
-            first = self._rows[s_idx, np.concatenate([before[s_0], after[s_1]]), np.concatenate([b_0, b_1])]
-            c_pair = np.where(pair, after[s_0], before[s_0])
-            second = self._rows[
-                s_idx, np.concatenate([c_pair, after[s_1]]), np.concatenate([np.where(pair, partner, b_0), b_1])
-            ]
-            ids = np.concatenate([id_before[s_0, b_0], id_after[s_1, b_1]])
-            w = np.concatenate([np.where(pair, w_lerp[s_0], 0.0), np.zeros(len(s_1))])
-            weight_after = np.concatenate([w[: len(s_0)], np.ones(len(s_1))])
-            seq = self._seq[:n_sensors]
-            seq_b = np.concatenate([seq[s_0, before[s_0]], np.full(len(s_1), -1, dtype=np.int64)])
-            seq_a = np.concatenate([np.where(pair, seq[s_0, after[s_0]], -1), seq[s_1, after[s_1]]])
-            t_first = np.concatenate([t_b[s_0], t_a[s_1]])
-            t_second = np.concatenate([np.where(pair, t_a[s_0], t_b[s_0]), t_a[s_1]])
+            n = np.count_nonzero(key_before)
+            if n == len(key_before):  # every slot of the grid holds a body
+                s_idx, b_idx = s_flat, b_flat
+                body_rows = self._rows[sensor_grid, frames[:, None, :], slot_grid].reshape(n, 2, _ROW)
+            else:
+                present = np.flatnonzero(key_before)
+                s_idx, b_idx = s_flat[present], b_flat[present]
+                key_before, key_after = key_before[present], key_after[present]
+                body_rows = self._rows[s_idx[:, None], frames[s_idx], b_idx[:, None]]
+            first, second = body_rows[:, 0], body_rows[:, 1]
+            times = meta[s_idx]  # (N, 2, 3)
+            # A held body: its earlier frame's time on both sides, no later seq.
+            held = times[:, 0, :] * _HELD_SCALE + _HELD_SHIFT
+            paired = np.count_nonzero(key_after)
+            if not paired:  # every body held (no later frame, as when the tick follows the newest frames)
+                w = np.zeros(n)
+                later = held
+                joints = first[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
+                nearer = first[:, _AFTER_JOINTS]
+            else:
+                pair_of = key_after != 0
+                t_first, t_second = times[:, 0, _T], times[:, 1, _T]
+                w_lerp = np.minimum(np.maximum((t_tick_ns - t_first) / np.maximum(t_second - t_first, 1), 0.0), 1.0)
+                if paired == n:
+                    w = w_lerp
+                    later = times[:, 1]
+                    joints_second = second[:, _JOINTS]
+                else:
+                    w = np.where(pair_of, w_lerp, 0.0)
+                    later = np.where(pair_of[:, None], times[:, 1], held)
+                    joints_second = np.where(pair_of[:, None], second[:, _JOINTS], first[:, _JOINTS])
+                joints, nearer = _interpolate(first, second, joints_second, w)
+            return AlignedBodies(
+                sensor_index=s_idx.copy(),
+                body_id=(key_before - 1).astype(np.intp, copy=False),
+                joints_m=joints,
+                status=nearer[:, : N_UNIFORM_JOINTS].astype(np.int8),
+                bone_length_m=nearer[:, _BONES.start - _STATUS.start : _BONES.stop - _STATUS.start],
+                alpha_deg=nearer[:, _ALPHA - _STATUS.start],
+                beta_deg=nearer[:, _BETA - _STATUS.start],
+                weight_after=w,
+                seq_before=times[:, 0, _SEQ],
+                seq_after=later[:, _SEQ],
+                t_before_hub_ns=times[:, 0, _T],
+                t_after_hub_ns=later[:, _T],
+            )
 
-        n = len(s_idx)
-        joints_first = first[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
-        joints_second = second[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
-        joints = joints_first + w[:, None, None] * (joints_second - joints_first)
-        unknown = np.isnan(joints)
-        if unknown.any():  # a joint known in only one of the two frames is held from that frame
-            joints = np.where(unknown, np.where(np.isfinite(joints_first), joints_first, joints_second), joints)
-        nearer = np.where((w >= 0.5)[:, None], second[:, _AFTER_JOINTS], first[:, _AFTER_JOINTS])
+        # Bodies are matched across the two frames by body id (a body may sit in another slot in each frame):
+        # every body of the earlier frame (interpolated, or held), then the later frame's new ones (held).
+        has_before, has_after = frames[:, 0] != empty, frames[:, 1] != empty
+        before, after = frames[:, 0], frames[:, 1]
+        t_b = np.where(has_before, meta[:, 0, _T], np.int64(t_tick_ns))
+        t_a = np.where(has_after, meta[:, 1, _T], t_b)
+        w_lerp = np.minimum(np.maximum((t_tick_ns - t_b) / np.maximum(t_a - t_b, 1), 0.0), 1.0)
+        id_before = key_before.reshape(n_sensors, n_bodies) - 1
+        id_after = key_after.reshape(n_sensors, n_bodies) - 1
+        match = (id_before[:, :, None] == id_after[:, None, :]) & (id_before >= 0)[:, :, None]
+        s_0, b_0 = np.nonzero(id_before >= 0)
+        s_1, b_1 = np.nonzero((id_after >= 0) & ~match.any(axis=1))
+        pair_of = match.any(axis=2)[s_0, b_0]
+        partner = np.argmax(match, axis=2)[s_0, b_0]
+        s_idx = np.concatenate([s_0, s_1])
+        first = self._rows[s_idx, np.concatenate([before[s_0], after[s_1]]), np.concatenate([b_0, b_1])]
+        c_pair = np.where(pair_of, after[s_0], before[s_0])
+        second = self._rows[
+            s_idx, np.concatenate([c_pair, after[s_1]]), np.concatenate([np.where(pair_of, partner, b_0), b_1])
+        ]
+        ids = np.concatenate([id_before[s_0, b_0], id_after[s_1, b_1]])
+        w = np.concatenate([np.where(pair_of, w_lerp[s_0], 0.0), np.zeros(len(s_1))])
+        weight_after = np.concatenate([w[: len(s_0)], np.ones(len(s_1))])
+        seq = meta[:, :, _SEQ]
+        seq_b = np.concatenate([seq[s_0, 0], np.full(len(s_1), -1, dtype=np.int64)])
+        seq_a = np.concatenate([np.where(pair_of, seq[s_0, 1], -1), seq[s_1, 1]])
+        t_first = np.concatenate([t_b[s_0], t_a[s_1]])
+        t_second = np.concatenate([np.where(pair_of, t_a[s_0], t_b[s_0]), t_a[s_1]])
+        joints, nearer = _interpolate(first, second, second[:, _JOINTS], w)
         return AlignedBodies(
             sensor_index=s_idx.astype(np.intp, copy=False),
             body_id=ids.astype(np.intp),
@@ -627,3 +730,28 @@ class FrameAligner:
             t_before_hub_ns=t_first.astype(np.int64, copy=False),
             t_after_hub_ns=t_second.astype(np.int64, copy=False),
         )
+
+
+# A held body's later side from its earlier frame's (t, 1 - t, seq): the same time, no seq.
+_HELD_SCALE = np.array([1, 1, 0], dtype=np.int64)
+_HELD_SHIFT = np.array([0, 0, -1], dtype=np.int64)
+
+
+def _interpolate(first: FloatArray, second: FloatArray, joints_second: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Joints (N, 20, 3) between the rows first and second (N, _ROW) at weight w (N,) of the later, joints_second
+    (N, 60) the later side's joints (the earlier's where a body is held); and the rest of the nearer row."""
+    n = len(w)
+    joints_first = first[:, _JOINTS]
+    joints = joints_first + w[:, None] * (joints_second - joints_first)
+    unknown = np.isnan(joints)
+    if np.count_nonzero(unknown):  # a joint known in only one of the two frames is held from that frame
+        joints = np.where(unknown, np.where(np.isfinite(joints_first), joints_first, joints_second), joints)
+    near = w >= 0.5
+    n_near = np.count_nonzero(near)
+    if not n_near:
+        nearer = first[:, _AFTER_JOINTS]
+    elif n_near == n:
+        nearer = second[:, _AFTER_JOINTS]
+    else:
+        nearer = np.where(near[:, None], second[:, _AFTER_JOINTS], first[:, _AFTER_JOINTS])
+    return joints.reshape(n, N_UNIFORM_JOINTS, 3), nearer
