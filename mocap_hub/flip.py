@@ -57,6 +57,20 @@ _PAIR_RIGHT = UNIFORM.mirror[_PAIR_LEFT]
 _LABEL_FREE_A = np.concatenate([_CENTRAL, _PAIR_LEFT])
 _LABEL_FREE_B = np.concatenate([_CENTRAL, _PAIR_RIGHT])
 _N_LABEL_FREE = len(_LABEL_FREE_A)
+_N_LATERAL = len(_LATERAL)
+#: the columns of FlipRepair's per-view state
+_JITTER, _TICKS, _EVIDENCE = 0, 1, 2
+#: views' slots in FlipRepair's arrays: a slice when consecutive, else (N,) indices
+_Slots = slice | npt.NDArray[np.intp]
+#: the jitter's low quantile, the (count - 1) // 4-th smallest of a view's known points: with all of them known
+_QUANTILE_ALL_KNOWN = (_N_LABEL_FREE - 1) // 4
+#: decide's one gather: the reported joints at both labellings' lateral joints and at the label-free pairs
+#: (_GATHER_REPORTED), less the fused joints at the lateral joints twice and at the same pairs (_GATHER_FUSED):
+#: the fit offsets (N, 2L, 3) then joints - fused at _LABEL_FREE_A and _LABEL_FREE_B, in one take and subtraction
+_GATHER_REPORTED = np.concatenate([_BOTH_LABELLINGS.ravel(), _LABEL_FREE_A, _LABEL_FREE_B])
+_GATHER_FUSED = np.concatenate([_LATERAL, _LATERAL, _LABEL_FREE_A, _LABEL_FREE_B])
+_FREE_A = slice(2 * _N_LATERAL, 2 * _N_LATERAL + _N_LABEL_FREE)
+_FREE_B = slice(2 * _N_LATERAL + _N_LABEL_FREE, None)
 
 
 def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatArray:
@@ -69,19 +83,13 @@ def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatA
     return _mean_known_distance(a - b)
 
 
-def _label_free(joints_m: FloatArray) -> FloatArray:
-    """(N, 12, 3) points of skeletons (N, 20, 3) that a left/right swap leaves alone: the central joints and the
-    midpoints of the left/right pairs."""
-    # (a central joint is its own partner: half of twice it is itself, exactly)
-    return 0.5 * (np.take(joints_m, _LABEL_FREE_A, axis=1) + np.take(joints_m, _LABEL_FREE_B, axis=1))
-
-
 def _mean_known_distance(offset: FloatArray) -> FloatArray:
     """(...,) the mean length of the finite vectors among offset (..., L, 3); NaN where none is."""
     distance = np.sqrt((offset * offset) @ _ONES3)  # a product with ones: the cheapest sum over 3-vectors
     known = np.isfinite(distance)
     if known.all():
-        return np.asarray(distance.mean(axis=-1))
+        # (np.mean is this sum and division, through a slower Python wrapper)
+        return np.asarray(np.add.reduce(distance, axis=-1) / distance.shape[-1])
     count = known.sum(axis=-1)
     total = np.where(known, distance, 0.0).sum(axis=-1)
     return np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0)
@@ -124,20 +132,19 @@ class FlipRepair:
         self.flips = 0
         self.kept_person_states = 0
         self.turned_persons = 0
-        # Per view key, a slot in the jitter arrays: last label-free residual (12, 3), averaged jitter (m),
-        # ticks averaged, evidence of its person's labels being the wrong way round.
+        # Per view key, a slot in the jitter arrays: last label-free residual (12, 3), and the view's state
+        # (_JITTER, _TICKS, _EVIDENCE): averaged jitter (m), ticks averaged (a whole number), evidence of its
+        # person's labels being the wrong way round. One array for the three: one gather and scatter a tick.
         self._slot: dict[Hashable, int] = {}
         self._next_slot = 0
         # the last key list and its slots: the engine passes the same list while its bodies stay the same
-        self._slots_cache: tuple[Sequence[Hashable] | None, npt.NDArray[np.intp]] = (None, np.zeros(0, np.intp))
+        self._slots_cache: tuple[Sequence[Hashable] | None, int, _Slots] = (None, 0, slice(0, 0))
         self._residual = np.full((0, _N_LABEL_FREE, 3), np.nan)
-        self._jitter = np.zeros(0)
-        self._jitter_ticks = np.zeros(0, dtype=np.intp)
-        self._evidence = np.zeros(0)
+        self._view_state = np.zeros((0, 3))
 
     def forget(self, predicate: object = None) -> None:
         """Forget all states (predicate None) or those whose key the callable predicate accepts."""
-        self._slots_cache = (None, self._slots_cache[1])
+        self._slots_cache = (None, 0, slice(0, 0))
         if predicate is None:
             self._mirrored.clear()
             self._slot.clear()
@@ -181,9 +188,10 @@ class FlipRepair:
                 f"{fused.shape}"
             )
         before = self.previous(keys)
-        # (N, 2): the fit as reported and with the left/right labels swapped
-        # (np.take: several times cheaper than fancy indexing over many bodies)
-        fit = _mean_known_distance(np.take(joints, _BOTH_LABELLINGS, axis=1) - np.take(fused, _LATERAL, axis=1)[:, None])
+        # (N, 2): the fit as reported and with the left/right labels swapped; the same gather gives the label-free
+        # residuals _turn_by_jitter measures (np.take: several times cheaper than fancy indexing over many bodies)
+        offset = np.take(joints, _GATHER_REPORTED, axis=1) - np.take(fused, _GATHER_FUSED, axis=1)
+        fit = _mean_known_distance(offset[:, : 2 * _N_LATERAL].reshape(n, 2, _N_LATERAL, 3))
         gain = fit[:, 0] - fit[:, 1]  # > 0: the swapped labels fit better
         by_fit = np.where(before, gain > -self.hysteresis_m, gain > self.hysteresis_m)
         have_fit = np.isfinite(gain)
@@ -192,7 +200,10 @@ class FlipRepair:
         if n > 1:
             group = self._groups(fused, person)
             decided = self._keep_mixed_states(keys, group, before, decided, have_fit, gain)
-            decided = self._turn_by_jitter(keys, group, joints, fused, decided, have_fit)
+            # The points of joints - fused that a left/right swap leaves alone: the central joints and the
+            # midpoints of the left/right pairs (a central joint is its own partner: half of twice it is itself).
+            label_free = 0.5 * (offset[:, _FREE_A] + offset[:, _FREE_B])
+            decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit)
         if consensus_forward is not None:
             hint = np.asarray(consensus_forward, dtype=np.float64)
             forward = forward_direction(joints)
@@ -218,12 +229,14 @@ class FlipRepair:
         self,
         keys: Sequence[Hashable],
         group: npt.NDArray[np.intp],
-        joints: FloatArray,
-        fused: FloatArray,
+        label_free: FloatArray,
         decided: BoolArray,
         have_fit: BoolArray,
     ) -> BoolArray:
         """decided, with every person turned over whose evidence of wrong labels passed TURN_EVIDENCE.
+
+        label_free: (N, 12, 3) each view's label-free points of joints - fused (see decide), NaN where either is
+        unknown.
 
         Fit to the fused skeleton cannot tell a person whose labels are right from one whose labels and every
         view's state are all the wrong way round (a person born from a mirrored view keeps it): each labelling
@@ -231,30 +244,42 @@ class FlipRepair:
         clean ones: if the cleanest view is one taken as mirrored, and clearly cleaner than every view taken as
         unmirrored, the labels are the wrong way round."""
         slots = self._slots_of(keys)
-        label_free = _label_free(joints - fused)  # (N, 12, 3), NaN where either is unknown
-        step = label_free - self._residual[slots]
+        # (with the slots a slice, the usual case, `residual` and `state` are views: updated in place)
+        residual = self._residual[slots]
+        step = label_free - residual
         moved = np.sqrt((step * step) @ _ONES3)  # (N, 12)
-        self._residual[slots] = label_free
+        residual[...] = label_free
+        state = self._view_state[slots]
+        jitter, ticks = state[:, _JITTER], state[:, _TICKS]
         # A low quantile over the points: occluded (inferred) joints jitter far more, and a view of the front
-        # loses some of them behind the other person.
-        known = np.isfinite(moved)
-        count = known.sum(axis=1)
-        ordered = np.sort(np.where(known, moved, np.inf), axis=1)
-        sample = ordered[np.arange(len(keys)), np.maximum(count - 1, 0) // 4]
-        fresh = (count >= 4) & have_fit
-        ticks = self._jitter_ticks[slots]
-        jitter = self._jitter[slots]
-        jitter = np.where(fresh, np.where(ticks > 0, jitter + JITTER_RATE * (sample - jitter), sample), jitter)
-        ticks = ticks + fresh
-        self._jitter[slots] = jitter
-        self._jitter_ticks[slots] = ticks
+        # loses some of them behind the other person. (moved >= 0: its sum is finite when every value is.)
+        if math.isfinite(np.add.reduce(moved, axis=None)) and bool(have_fit.all()) and ticks.min() > 0:
+            # Every point of every view known, and every view averaging already (the usual case): the quantile
+            # is the same element of every row, and every view's average moves.
+            sample = np.partition(moved, _QUANTILE_ALL_KNOWN, axis=1)[:, _QUANTILE_ALL_KNOWN]
+            jitter += JITTER_RATE * (sample - jitter)
+            ticks += 1.0
+        else:
+            known = np.isfinite(moved)
+            count = known.sum(axis=1)
+            ordered = np.sort(np.where(known, moved, np.inf), axis=1)
+            sample = ordered[np.arange(len(keys)), np.maximum(count - 1, 0) // 4]
+            fresh = (count >= 4) & have_fit
+            jitter[...] = np.where(fresh, np.where(ticks > 0, jitter + JITTER_RATE * (sample - jitter), sample), jitter)
+            ticks += fresh
+        if not isinstance(slots, slice):
+            self._residual[slots] = residual
+            self._view_state[slots] = state
+        previous_evidence = state[:, _EVIDENCE]
 
         if not decided.any():
             # No view taken as mirrored: no evidence this tick, the old evidence only leaks away; with none left
-            # (the usual case) no person can turn.
-            evidence = EVIDENCE_LEAK * self._evidence[slots]
+            # (the usual case) no person can turn, and the evidence stays 0.
+            if not previous_evidence.any():
+                return decided
+            evidence = EVIDENCE_LEAK * previous_evidence
             if not evidence.any():
-                self._evidence[slots] = evidence
+                self._view_state[slots, _EVIDENCE] = evidence
                 return decided
         settled = (ticks >= JITTER_SETTLE_TICKS) & have_fit
         n_groups = int(group.max()) + 1
@@ -265,7 +290,7 @@ class FlipRepair:
         both = np.isfinite(clean_kept) & np.isfinite(clean_mirrored) & (clean_mirrored > 0)
         tick_evidence = np.zeros(n_groups)
         tick_evidence[both] = np.log(clean_kept[both] / clean_mirrored[both])
-        evidence = EVIDENCE_LEAK * self._evidence[slots] + tick_evidence[group]
+        evidence = EVIDENCE_LEAK * previous_evidence + tick_evidence[group]
         views = np.maximum(np.bincount(group, minlength=n_groups), 1)
         person_evidence = np.bincount(group, weights=evidence, minlength=n_groups) / views
         turn = person_evidence > TURN_EVIDENCE
@@ -274,13 +299,14 @@ class FlipRepair:
             mine = turn[group]
             evidence = np.where(mine, 0.0, evidence)
             decided = np.where(mine & have_fit, ~decided, decided)
-        self._evidence[slots] = evidence
+        self._view_state[slots, _EVIDENCE] = evidence
         return decided
 
-    def _slots_of(self, keys: Sequence[Hashable]) -> npt.NDArray[np.intp]:
-        """(N,) each key's slot in the jitter arrays, new keys given fresh slots (the arrays grow by doubling)."""
-        cached_keys, cached_slots = self._slots_cache
-        if keys is cached_keys and len(cached_slots) == len(keys):
+    def _slots_of(self, keys: Sequence[Hashable]) -> _Slots:
+        """Each key's slot in the jitter arrays, new keys given fresh slots (the arrays grow by doubling): a slice
+        when they are consecutive (the usual case: slots are handed out in the order the keys come), else (N,)."""
+        cached_keys, cached_n, cached_slots = self._slots_cache
+        if keys is cached_keys and cached_n == len(keys):
             return cached_slots
         slot = self._slot
         if self._next_slot > 2 * len(slot) + 64:
@@ -292,21 +318,20 @@ class FlipRepair:
             start = self._next_slot
             free = start + len(missing)
             self._next_slot = free
-            if free > len(self._jitter):
+            if free > len(self._view_state):
                 size = max(16, 2 * free)
-                grow = size - len(self._jitter)
+                grow = size - len(self._view_state)
                 self._residual = np.concatenate([self._residual, np.full((grow, _N_LABEL_FREE, 3), np.nan)])
-                self._jitter = np.concatenate([self._jitter, np.zeros(grow)])
-                self._jitter_ticks = np.concatenate([self._jitter_ticks, np.zeros(grow, dtype=np.intp)])
-                self._evidence = np.concatenate([self._evidence, np.zeros(grow)])
+                self._view_state = np.concatenate([self._view_state, np.zeros((grow, 3))])
             for k, key in enumerate(missing, start=start):
                 slot[key] = k
                 self._residual[k] = np.nan
-                self._jitter[k] = 0.0
-                self._jitter_ticks[k] = 0
-                self._evidence[k] = 0.0
-        slots = np.fromiter(map(slot.__getitem__, keys), dtype=np.intp, count=len(keys))
-        self._slots_cache = (keys, slots)
+                self._view_state[k] = 0.0
+        index = [slot[k] for k in keys]
+        slots: _Slots = np.array(index, dtype=np.intp)
+        if index and index == list(range(index[0], index[0] + len(index))):
+            slots = slice(index[0], index[0] + len(index))
+        self._slots_cache = (keys, len(keys), slots)
         return slots
 
     def _compact_slots(self) -> None:
@@ -314,12 +339,10 @@ class FlipRepair:
         keys = list(self._slot)
         old = np.fromiter(self._slot.values(), dtype=np.intp, count=len(keys))
         self._residual = self._residual[old]
-        self._jitter = self._jitter[old]
-        self._jitter_ticks = self._jitter_ticks[old]
-        self._evidence = self._evidence[old]
+        self._view_state = self._view_state[old]
         self._slot = dict(zip(keys, range(len(keys)), strict=True))
         self._next_slot = len(keys)
-        self._slots_cache = (None, self._slots_cache[1])
+        self._slots_cache = (None, 0, slice(0, 0))
 
     def _keep_mixed_states(
         self,
