@@ -17,6 +17,7 @@ loops over joints or sensors in Python.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -37,6 +38,7 @@ from shared.topology import (
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
+_Scalar = TypeVar("_Scalar", bound=np.generic)
 
 #: (20,) True for the joints alpha governs (upper body), False for beta's (lower body); the Spine uses both.
 _UPPER = np.zeros(N_UNIFORM_JOINTS, dtype=bool)
@@ -231,50 +233,71 @@ def _check(joints_m: npt.ArrayLike, status: npt.ArrayLike, where: str) -> tuple[
 
 def _joint_major(joints: FloatArray) -> tuple[BoolArray | None, FloatArray]:
     """The views (P, S, 20, 3) joint-major for the weighted sums over sensors: (P, 20, S) which joints are
-    finite (None: all of them), and (P, 20, S, 4) the joints with the others set to 0 (so that a weighted sum
-    with zero weights there stays finite) and a fourth coordinate of 1, so that one product gives a weighted sum
-    and its total weight (_weighted_mean, _finish)."""
+    finite (None: all of them), and (P, 20, 4, S) per joint its coordinates over the sensors, 0 where unknown
+    (so that a weighted sum with zero weights there stays finite), and a fourth row of 1, so that one product
+    gives a weighted sum and its total weight (_weighted_mean, _finish). Sensors last: the arithmetic over
+    sensors runs along contiguous rows, which at 32 sensors costs a third less than 4-vectors."""
     n_persons, n_sensors = joints.shape[:2]
-    stacked = np.empty((n_persons, N_UNIFORM_JOINTS, n_sensors, 4))
-    xyz = stacked[..., :3]
-    xyz[...] = np.swapaxes(joints, 1, 2)
-    stacked[..., 3] = 1.0
+    stacked = np.empty((n_persons, N_UNIFORM_JOINTS, 4, n_sensors))
+    xyz = stacked[:, :, :3]
+    xyz[...] = joints.transpose(0, 2, 3, 1)
+    stacked[:, :, 3] = 1.0
     # One sum tells whether every coordinate is finite (an overflowing sum only takes the path below).
     if np.isfinite(joints.sum()):
         return None, stacked
     # A coordinate sum is NaN when any coordinate is: cheaper than a reduction over 3-vectors. A joint with one
     # unknown coordinate keeps the others, which its zero weight ignores.
-    total = stacked[..., 0] + stacked[..., 1]
-    total += stacked[..., 2]
+    total = stacked[:, :, 0] + stacked[:, :, 1]
+    total += stacked[:, :, 2]
     np.copyto(xyz, 0.0, where=~np.isfinite(xyz))
     return np.isfinite(total), stacked
 
 
 def _weighted_mean(stacked: FloatArray, weight: FloatArray) -> FloatArray:
-    """(P, 20, 1, 4) the weighted mean over sensors of stacked (P, 20, S, 4) with weight (P, 20, S) (fourth
-    coordinate 1 where the total weight is positive). Where the total is 0 every weight is 0 too: dividing by
-    at least _TINY instead of testing it gives 0 there."""
-    summed = weight[:, :, None, :] @ stacked  # the weighted sum of the joints, and in the fourth place the total
-    return summed / np.maximum(summed[..., 3:], _TINY)
+    """(P, 20, 4, 1) the weighted mean over sensors of stacked (P, 20, 4, S) with weight (P, 20, S) (fourth
+    row 1 where the total weight is positive). Where the total is 0 every weight is 0 too: dividing by at
+    least _TINY instead of testing it gives 0 there."""
+    summed = stacked @ weight[..., None]  # the weighted sum of the joints, and in the fourth row the total
+    return summed / np.maximum(summed[:, :, 3:], _TINY)
 
 
-def _finish(stacked: FloatArray, states: npt.NDArray[np.int8], weight: FloatArray, quality: FloatArray) -> MergeResult:
-    """The merge's result from the final weights, all joint-major: stacked (P, 20, S, 4) as from _joint_major
+def _finish(
+    stacked: FloatArray, states: npt.NDArray[np.int8], weight: FloatArray, quality: FloatArray
+) -> MergeResult:
+    """The merge's result from the final weights, all joint-major: stacked (P, 20, 4, S) as from _joint_major
     (zero weight where unknown); states, weight, quality: (P, 20, S)."""
-    summed = (weight[:, :, None, :] @ stacked)[:, :, 0]  # (P, 20, 4): the weighted sum, and the total weight
+    summed = (stacked @ weight[..., None])[..., 0]  # (P, 20, 4): the weighted sum, and the total weight
     total = summed[..., 3]
     # Dividing by at least _TINY instead of testing total > 0: where the total is 0 every weight is 0 too.
     divisor = np.maximum(total, _TINY)
-    mean = np.where(total[..., None] > 0, summed[..., :3] / divisor[..., None], np.nan)
+    mean = summed[..., :3] / divisor[..., None]
+    seen = total > 0
+    if not seen.all():
+        mean[~seen] = np.nan
     sources = weight / divisor[..., None] >= SOURCE_SHARE
-    fused_status = np.multiply(sources, states).max(axis=-1)  # int8: a non-source's status counts as 0
-    confidence = np.minimum(np.maximum(np.where(sources, quality, 0.0).max(axis=-1), 0.0), 1.0)
+    fused_status = _max_over_sensors(np.multiply(sources, states))  # int8: a non-source's status counts as 0
+    confidence = np.minimum(np.maximum(_max_over_sensors(np.where(sources, quality, 0.0)), 0.0), 1.0)
     return MergeResult(mean, fused_status, confidence, sources, np.swapaxes(weight, 1, 2))
+
+
+#: per (P, 20, S) shape, the flat index of each row's first element (_max_over_sensors)
+_ROW_START: dict[tuple[int, ...], npt.NDArray[np.intp]] = {}
+
+
+def _max_over_sensors(values: npt.NDArray[_Scalar]) -> npt.NDArray[_Scalar]:
+    """(P, 20) the maximum of values (P, 20, S) over the sensors (NaN if any is NaN), as the value at the argmax:
+    argmax runs vectorised along short rows, where max does not (about a third of the cost at 32 sensors)."""
+    start = _ROW_START.get(values.shape)
+    if start is None:
+        if len(_ROW_START) >= _GATHER_CACHE_SIZE:
+            _ROW_START.clear()
+        start = _ROW_START[values.shape] = np.arange(0, values.size, values.shape[-1]).reshape(values.shape[:-1])
+    return np.take(values, start + values.argmax(axis=-1))
 
 
 _TINY = 1e-300
 _ONES3 = np.ones(3)
-#: the squared length of a (x, y, z, 1) point's first three coordinates as one product (_joint_major's layout)
+#: the squared lengths of (x, y, z, 1) rows' first three coordinates as one product (_joint_major's layout)
 _XYZ = np.array([1.0, 1.0, 1.0, 0.0])
 
 
@@ -338,7 +361,7 @@ def merge_weighted(
         # Cauchy reweighting against the weighted mean. Where a joint's total weight is 0 so is every prior,
         # so the mean there (0) never matters; unknown joints have zero prior.
         off = stacked - _weighted_mean(stacked, weight)
-        weight = prior / (1.0 + ((off * off) @ _XYZ) * inverse_scale2)  # @: the cheapest sum of 3-vectors
+        weight = prior / (1.0 + (_XYZ @ (off * off)) * inverse_scale2)  # @: the cheapest sum over the rows
     return _finish(stacked, np.swapaxes(states, 1, 2), weight, quality)
 
 
