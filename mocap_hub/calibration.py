@@ -679,7 +679,8 @@ class RuntimeCalibrator:
         self._ring_x[:, slot] = 0.0
         self._ring_w[:, slot] = 0.0
         finite = np.all(np.isfinite(joints), axis=-1)
-        w = np.where(finite, np.clip(np.nan_to_num(weights, nan=0.0), 0.0, 1.0), 0.0)
+        # weights clipped to [0, 1], NaN as 0 (fmax ignores a NaN)
+        w = np.where(finite, np.fmin(np.fmax(weights, 0.0), 1.0), 0.0)
         x = np.where((w > 0)[..., None], joints, 0.0)
         self._ring_x[rows, slot, :persons] = x
         self._ring_w[rows, slot, :persons] = w
@@ -799,17 +800,21 @@ class RuntimeCalibrator:
         cfg = self.config
         pose = self._s.pose[rows]
         placed = np.isfinite(pose[:, 0, 0])
-        if placed.sum() < 2:
+        n_placed = int(placed.sum())
+        if n_placed < 2:
             return np.ones_like(weight)
-        pose = np.where(placed[:, None, None], pose, 0.0)
-        w = np.where(placed[:, None], weight, 0.0)
+        w = weight
+        if n_placed < len(placed):
+            pose = np.where(placed[:, None, None], pose, 0.0)
+            w = np.where(placed[:, None], weight, 0.0)
         world = points @ np.swapaxes(pose[:, :3, :3], 1, 2) + pose[:, None, :3, 3]  # (S, N, 3)
         total_w = w.sum(0)  # (N,)
-        total = (w[..., None] * world).sum(0)  # (N, 3)
+        weighted = w[..., None] * world
+        total = weighted.sum(0)  # (N, 3)
         others_w = total_w[None] - w
         has_others = (others_w > 1e-9) & (w > 0)
-        others = (total[None] - w[..., None] * world) / np.where(has_others, others_w, 1.0)[..., None]
-        distance = np.where(has_others, np.linalg.norm(world - others, axis=-1), 0.0)
+        offset = world - (total[None] - weighted) / np.where(has_others, others_w, 1.0)[..., None]
+        distance = np.where(has_others, np.sqrt((offset * offset).sum(-1)), 0.0)
         w_used = np.where(has_others, w, 0.0)
         scale = np.sqrt((w_used * distance**2).sum(-1) / np.maximum(w_used.sum(-1), 1e-12))
         scale = np.maximum(scale, cfg.residual_floor_mm / 1000.0)
@@ -1157,28 +1162,35 @@ class RuntimeCalibrator:
         if self.method == "paper":  # section 4.5 takes every window average as it comes
             limit = np.full(len(edge), np.inf)
         keep = solve.ok & (solve.sigma_deg <= limit)
-        edge, new_frames = edge[keep], new_frames[keep]
-        if len(edge) == 0:
-            return
-        r_new, t_new = solve.rotation[keep], solve.translation[keep]
-        frames = solve.frames_used[keep]
+        if keep.all():  # (the usual case: no copies)
+            r_new, t_new, frames, sigma_deg = solve.rotation, solve.translation, solve.frames_used, solve.sigma_deg
+            residual_mm, joints_used = solve.residual_mm, solve.joints_used
+        else:
+            edge, new_frames, current_deg = edge[keep], new_frames[keep], current_deg[keep]
+            if len(edge) == 0:
+                return
+            r_new, t_new, frames, sigma_deg = (
+                solve.rotation[keep], solve.translation[keep], solve.frames_used[keep], solve.sigma_deg[keep]
+            )
+            residual_mm, joints_used = solve.residual_mm[keep], solve.joints_used[keep]
         has = self._e.has[edge]
         r_old, t_old = self._e.rotation[edge], self._e.translation[edge]
         step = np.swapaxes(r_old, -1, -2) @ r_new
         deviation_deg = np.degrees(rotation_angle_rad(step))
-        deviation_mm = 1000.0 * np.linalg.norm(t_new - t_old, axis=-1)
-        credible = solve.sigma_deg[keep] <= cfg.reset_sigma_ratio * current_deg[keep]
+        shift = t_new - t_old
+        deviation_mm = 1000.0 * np.sqrt((shift * shift).sum(-1))
+        credible = sigma_deg <= cfg.reset_sigma_ratio * current_deg
         far = has & credible & ((deviation_deg > cfg.reset_deg) | (deviation_mm > cfg.reset_mm))
         self._e.disagree[edge] = np.where(far, self._e.disagree[edge] + 1, 0)
         restart = self._e.disagree[edge] >= cfg.reset_solves
         # While the window still holds everything seen since the (re)start, its solve is the estimate. Later, an
         # information filter with exponential forgetting (memory_s): each solve brings its information times the
         # share of its window that is new (the rest was counted before).
-        information = np.radians(solve.sigma_deg[keep]) ** -2
+        information = np.radians(sigma_deg) ** -2
         grown = self._e.accumulated[edge] + new_frames
         accumulating = has & ~restart & (grown > frames)
         elapsed_s = (t - self._e.last_accept_ns[edge]) / _NS_PER_S
-        kept = self._e.information[edge] * np.exp(-np.clip(elapsed_s, 0.0, None) / cfg.memory_s)
+        kept = self._e.information[edge] * np.exp(-np.maximum(elapsed_s, 0.0) / cfg.memory_s)
         fresh = information * new_frames / np.maximum(frames, 1)
         total_information = np.where(accumulating, kept + fresh, information)
         alpha = np.where(accumulating, fresh / np.maximum(total_information, 1e-12), 1.0)
@@ -1186,16 +1198,20 @@ class RuntimeCalibrator:
         self._e.information[edge] = total_information
         self._e.last_accept_ns[edge] = t
         # a fraction of the step (small once accumulating: far solves restart instead); all of it otherwise
-        partial = r_old @ matrix_from_rotvec(alpha[:, None] * rotvec_from_matrix(step))
-        r_blend = np.where((alpha < 1.0)[:, None, None], partial, r_new)
-        t_blend = t_old + alpha[:, None] * (t_new - t_old)
+        blended = alpha < 1.0
+        if blended.any():
+            partial = r_old @ matrix_from_rotvec(alpha[:, None] * rotvec_from_matrix(step))
+            r_blend = np.where(blended[:, None, None], partial, r_new)
+        else:
+            r_blend = r_new
+        t_blend = t_old + alpha[:, None] * shift
         self._e.accumulated[edge] = accumulated
         self._e.disagree[edge] = np.where(restart, 0, self._e.disagree[edge])
         self._e.rotation[edge] = r_blend
         self._e.translation[edge] = t_blend
         self._e.has[edge] = True
-        self._e.residual_mm[edge] = solve.residual_mm[keep]
-        self._e.joints[edge] = solve.joints_used[keep]
+        self._e.residual_mm[edge] = residual_mm
+        self._e.joints[edge] = joints_used
         self._e.frames[edge] = frames
 
         # lock: recent window solves (kept history_interval_s apart) agree with the estimate, enough data
@@ -1216,15 +1232,16 @@ class RuntimeCalibrator:
         # (E, K): how far each recent solve is from the estimate; unfilled rows do not count (full is False)
         spread = np.swapaxes(self._e.history_rotation[edge], -1, -2) @ r_blend[:, None]
         spread_deg = np.degrees(rotation_angle_rad(spread)).max(-1)
-        spread_mm = 1000.0 * np.linalg.norm(self._e.history_translation[edge] - t_blend[:, None, :], axis=-1).max(-1)
+        spread_m = self._e.history_translation[edge] - t_blend[:, None, :]
+        spread_mm = 1000.0 * np.sqrt((spread_m * spread_m).sum(-1)).max(-1)
         can_lock = (
             full
             & (np.degrees(total_information**-0.5) <= cfg.lock_sigma_deg)
             & (spread_deg <= cfg.lock_spread_deg)
             & (spread_mm <= cfg.lock_spread_mm)
             & (frames >= cfg.lock_frames)
-            & (solve.joints_used[keep] >= cfg.min_joints)
-            & (solve.residual_mm[keep] <= cfg.lock_residual_mm)
+            & (joints_used >= cfg.min_joints)
+            & (residual_mm <= cfg.lock_residual_mm)
         )
         self._e.locked[edge] = (self._e.locked[edge] & ~restart) | can_lock
         self._version += 1
