@@ -1,6 +1,6 @@
 """The hub's own CPU per message and per tick, outside the fusion engine, in one process without sockets.
 
-    .venv/bin/python benchmarks/bench_hub_overhead.py [--ticks 300] [--repeat 5]
+    .venv/bin/python benchmarks/bench_hub_overhead.py [--ticks 300] [--repeat 5] [--live-seconds 6]
 
 bench_latency measures the whole hub through its sockets on a machine that others share; this measures the
 hub's own code paths alone, in CPU time (time.process_time), best of --repeat passes, so the figures hold on a
@@ -9,11 +9,20 @@ timed apart; per tick, the skeleton message (tick_message) and its JSON and msgp
 to 1, 10 and 100 clients' latest-wins slots. Not included: the socket and event-loop work (receiving, the
 WebSocket sends), which bench_latency's hub CPU covers. The frames are bench_latency's standing body, one per
 sensor per tick; the engine (real, fed on an injected clock) is only the source of realistic ticks here.
+
+Live (--live-seconds > 0): a HubService (ingest, engine, tick loop; no HTTP) in this process, fed over loopback
+ZeroMQ by bench_latency's simulated nodes (a child process) at 32 sensors x 30 Hz, once per ingest batching gap
+(mocap_hub.ingest.MIN_DRAIN_GAP_NS; 0 is a drain per wake-up, as before batching). Per received frame, in this
+thread's CPU time: the ingest's drains, and everything the event loop thread did outside the engine's tick
+(wake-ups, the loop itself, housekeeping); per tick, the engine's. CPU time, so a loaded machine slows these
+figures less than bench_latency's, though a busy CPU's cold caches still cost some.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import multiprocessing as mp
 import sys
 import time
 from collections.abc import Callable
@@ -25,14 +34,17 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+import mocap_hub.ingest  # noqa: E402
+from mocap_hub.config import HubConfig  # noqa: E402
 from mocap_hub.engine import FusionEngine  # noqa: E402
 from mocap_hub.ingest import Ingest  # noqa: E402
+from mocap_hub.service import HubService  # noqa: E402
 from mocap_hub.ws import SkeletonBroadcaster, encode, tick_message  # noqa: E402
 from shared import protocol  # noqa: E402
 from shared.packets import pack_body  # noqa: E402
 
 sys.path.insert(0, str(REPO / "benchmarks"))
-from bench_latency import STANDING_M  # noqa: E402
+from bench_latency import STANDING_M, _senders_main  # noqa: E402
 
 PERIOD_NS = 33_333_333
 
@@ -127,13 +139,74 @@ def scenario(n_sensors: int, n_ticks: int, repeat: int) -> None:
           f"(plus receiving and the event loop, see bench_latency)")
 
 
+async def live_scenario(n_sensors: int, rate_hz: float, seconds: float, warmup_s: float,
+                        gap_ns: int) -> dict[str, float]:
+    """HubService fed by simulated nodes over loopback; CPU per frame and per tick over `seconds`."""
+    mocap_hub.ingest.MIN_DRAIN_GAP_NS = gap_ns
+    hub = HubService(HubConfig(zmq_endpoint="tcp://127.0.0.1:0", lost_after_s=5.0))
+    await hub.start()
+    stop, sent = mp.Event(), mp.Value("q", 0)
+    senders = mp.Process(target=_senders_main, args=(hub.ingest.endpoint, n_sensors, rate_hz, "v", stop, sent))
+    senders.start()
+    wakeups = [0]
+    on_readable = hub.ingest._on_readable
+
+    def counted() -> None:
+        wakeups[0] += 1
+        on_readable()
+
+    hub.ingest._on_readable = counted  # type: ignore[method-assign]
+    try:
+        await asyncio.sleep(warmup_s)
+        if hub.ingest._watching:  # the callback registered before the counter was in place
+            hub.ingest._watch(False)
+            hub.ingest._watch(True)
+        before = (time.thread_time_ns(), hub.ingest.cpu_ns, hub.engine_cpu_ns, hub.fanout_cpu_ns,
+                  hub.ingest.messages, hub.seq, wakeups[0])
+        await asyncio.sleep(seconds)
+        after = (time.thread_time_ns(), hub.ingest.cpu_ns, hub.engine_cpu_ns, hub.fanout_cpu_ns,
+                 hub.ingest.messages, hub.seq, wakeups[0])
+    finally:
+        stop.set()
+        await asyncio.to_thread(senders.join, 20)
+        await hub.stop()
+    thread_ns, ingest_ns, engine_ns, fanout_ns, messages, ticks, wakes = (b - a for a, b in zip(before, after, strict=True))
+    messages, ticks = max(messages, 1), max(ticks, 1)
+    return {
+        "gap_ms": gap_ns / 1e6, "messages": messages, "ticks": ticks, "wakeups": wakes,
+        "ingest_us_per_message": ingest_ns / messages / 1e3,
+        "loop_outside_engine_us_per_message": (thread_ns - engine_ns - fanout_ns) / messages / 1e3,
+        "engine_us_per_tick": engine_ns / ticks / 1e3,
+        "thread_cpu_percent": 100.0 * thread_ns / (seconds * 1e9),
+        "outside_engine_percent": 100.0 * (thread_ns - engine_ns) / (seconds * 1e9),
+    }
+
+
+def live(seconds: float, gaps_ms: list[float]) -> None:
+    print(f"live: HubService fed by 32 simulated sensors x 30 Hz over loopback, {seconds:g} s per batching gap "
+          "(thread CPU time of the hub's event loop)")
+    for gap_ms in gaps_ms:
+        row = asyncio.run(live_scenario(32, 30.0, seconds, 3.0, round(gap_ms * 1e6)))
+        print(f"  gap {row['gap_ms']:3.1f} ms: {row['messages']} messages, {row['wakeups']} wake-ups, "
+              f"{row['ticks']} ticks; per message: ingest drains {row['ingest_us_per_message']:6.1f} us, "
+              f"all the loop did outside the engine's tick and fan-out {row['loop_outside_engine_us_per_message']:6.1f} "
+              f"us; engine tick {row['engine_us_per_tick']:6.0f} us; thread CPU {row['thread_cpu_percent']:5.1f} % "
+              f"of a core, outside the engine's tick {row['outside_engine_percent']:5.1f} %")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--ticks", type=int, default=150, help="ticks of frames per timed pass (default 150)")
     parser.add_argument("--repeat", type=int, default=5, help="timed passes, best kept (default 5)")
+    parser.add_argument("--live-seconds", type=float, default=6.0,
+                        help="seconds per live run through real sockets (0: skip the live runs)")
+    parser.add_argument("--gaps-ms", type=float, nargs="+", default=[0.0, mocap_hub.ingest.MIN_DRAIN_GAP_NS / 1e6],
+                        help="ingest batching gaps to run live (0: a drain per wake-up)")
     args = parser.parse_args()
     for n_sensors in (3, 32):
         scenario(n_sensors, args.ticks, args.repeat)
+    if args.live_seconds > 0:
+        live(args.live_seconds, args.gaps_ms)
     return 0
 
 

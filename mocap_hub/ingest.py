@@ -1,9 +1,12 @@
 """ZeroMQ ingest: the hub's ROUTER socket, per-sensor state, clock pings and commands to nodes.
 
 Nodes connect DEALER sockets whose identity is their sensor id; the ROUTER sees [identity, type, body]. Every
-wake-up drains all queued messages without awaiting between them (one await per message caps an asyncio loop
-near 60k msg/s; draining reaches several hundred thousand). Decoding is shared.protocol's; bad input is dropped
-and counted by reason, with a rate-limited warning.
+drain takes all queued messages without awaiting between them (one await per message caps an asyncio loop near
+60k msg/s; draining reaches several hundred thousand). Drains come in batches: a message arriving within
+MIN_DRAIN_GAP_NS of the last drain waits for the next one (at 32 sensors x 30 Hz nearly every frame was a
+wake-up of its own, and a wake-up cost several times the frame's handling), the tick loop drains right before
+each tick, and while clock pongs are due every arrival is drained at once, so no round trip is stretched.
+Decoding is shared.protocol's; bad input is dropped and counted by reason, with a rate-limited warning.
 
 `Ingest.handle()` is the whole per-message logic and needs no socket, so a recording replays through it offline.
 
@@ -43,6 +46,14 @@ HOUSEKEEPING_PERIOD_NS = 20_000_000
 #: that are slow to validate must not stall the ticks)
 MAX_DRAIN_BATCH = 4096
 MAX_DRAIN_NS = 5_000_000
+#: a drain due sooner than this after the last one ended waits for it: messages that arrive close together are
+#: taken in one wake-up. A frame's receive stamp (its hub arrival time, which the clock model's arrival
+#: envelope reads as per-second minima) is late by at most this; the engine's tick already holds arrivals back by
+#: its own cost (3-10 ms), and the tick loop drains right before each tick, so no frame misses a tick by it.
+MIN_DRAIN_GAP_NS = 2_000_000
+#: after clock pings go out, arrivals are drained at once (no gap) until every pong is back or this has passed:
+#: a pong's receive stamp is the end of its round trip, and a stretched round trip is a worse clock sample
+PONG_WAIT_NS = 50_000_000
 #: ZeroMQ drops a connection that sends a message larger than this, before it is buffered whole (the protocol's
 #: own limits are far below: shared.protocol.MAX_BODY_BYTES)
 MAX_ZMQ_MESSAGE_BYTES = 1 << 16
@@ -187,7 +198,15 @@ class Ingest:
         self._socket: zmq.asyncio.Socket | None = None
         self._raw: zmq.Socket[bytes] | None = None
         self._peer_keys = False
+        #: the drain to come: a deferred batch (MIN_DRAIN_GAP_NS) or the rest of one that ran out of budget
         self._drain_again: asyncio.Handle | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._fd: int | None = None  # the socket's descriptor while run() watches it
+        self._watching = False  # the reader callback is registered on _fd
+        self._draining = False
+        self._last_drain_ns: int | None = None
+        self._pongs_due = 0
+        self._pongs_due_until_ns = 0
 
     # --- the socket -----------------------------------------------------------------------------------------
     def bind(self, ctx: zmq.asyncio.Context, endpoint: str,
@@ -237,17 +256,17 @@ class Ingest:
             self._raw = None
 
     async def run(self) -> None:
-        """Receive until cancelled: drain the socket whenever it becomes readable, and keep house every 20 ms.
+        """Receive until cancelled: drain the socket when it becomes readable, and keep house every 20 ms.
 
-        The draining runs in a reader callback on the socket's file descriptor, not in an awaited poll: at 32
-        sensors x 30 Hz nearly every message is a wake-up of its own, and a poll future plus a task switch per
-        wake-up cost more than decoding the message. This task owns the callback: it adds it and removes it.
+        The draining runs in a reader callback on the socket's file descriptor, not in an awaited poll: a poll
+        future plus a task switch per wake-up cost more than decoding the message. This task owns the callback:
+        it adds it and removes it (the callback is off while a drain is scheduled, see _on_readable).
         """
         if self._socket is None or self._raw is None:
             raise RuntimeError("Ingest.run() before bind()")
-        loop = asyncio.get_running_loop()
-        fd = int(self._raw.getsockopt(zmq.FD))
-        loop.add_reader(fd, self._drain)
+        self._loop = asyncio.get_running_loop()
+        self._fd = int(self._raw.getsockopt(zmq.FD))
+        self._watch(True)
         try:
             self._drain()  # what was queued before the callback was in place
             while True:
@@ -255,19 +274,66 @@ class Ingest:
                 self.housekeeping(self._now_ns())
                 # ZeroMQ's descriptor signals edges: a send (the pings above) may have taken in messages whose
                 # edge no callback will see, so look again.
-                self._drain()
+                self._look_again()
         finally:
             if self._drain_again is not None:
                 self._drain_again.cancel()
                 self._drain_again = None
-            loop.remove_reader(fd)
+            self._watch(False)
+            self._fd = None
+            self._loop = None
+
+    def drain_now(self) -> None:
+        """Receive and handle what has arrived, now (the tick loop calls it right before each tick, so a frame that
+        came in before the tick is fused in it, whatever batch it was waiting for)."""
+        if not self._draining:
+            self._drain()
+
+    def _watch(self, on: bool) -> None:
+        """Add or remove the reader callback on the socket's descriptor (only while run() owns it)."""
+        if self._fd is None or self._loop is None or on == self._watching:
+            return
+        if on:
+            self._loop.add_reader(self._fd, self._on_readable)
+        else:
+            self._loop.remove_reader(self._fd)
+        self._watching = on
+
+    def _on_readable(self) -> None:
+        """The descriptor signalled: drain now, or once MIN_DRAIN_GAP_NS has passed since the last drain.
+
+        While a drain is scheduled the callback is off: the descriptor stays readable until the socket is read,
+        so a callback left on would fire on every loop pass until then.
+        """
+        if self._drain_again is not None:  # pragma: no cover - the callback is off while a drain is scheduled
+            return
+        now_ns = self._now_ns()
+        wait_ns = 0 if self._last_drain_ns is None else self._last_drain_ns + MIN_DRAIN_GAP_NS - now_ns
+        if wait_ns <= 0 or (self._pongs_due > 0 and now_ns < self._pongs_due_until_ns):
+            self._drain()
+            return
+        loop = self._loop if self._loop is not None else asyncio.get_running_loop()
+        self._watch(False)
+        self._drain_again = loop.call_later(wait_ns / 1e9, self._drain)
+
+    def _look_again(self) -> None:
+        """After a send from outside a drain: the send may have taken in the descriptor's signal of messages that
+        arrived, which no callback would then see, so ask the socket itself and drain if something waits."""
+        raw = self._raw
+        if raw is None or self._draining or self._drain_again is not None:
+            return  # the drain in progress, or the one scheduled, reads on until the socket is empty
+        if self._loop is None:  # not running (offline use): nothing waits on the descriptor
+            return
+        if int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+            self._on_readable()
 
     def _drain(self) -> None:
         """Receive and handle every queued message, up to MAX_DRAIN_BATCH messages or MAX_DRAIN_NS.
 
         When the budget runs out with messages left, the rest is drained from a callback scheduled behind what
         is ready now (the tick loop among them), so a flood never stalls the ticks. The descriptor is
-        edge-triggered, so a drain always ends on zmq.Again or with that callback scheduled.
+        edge-triggered, so a drain always ends on zmq.Again (and the reader callback on) or with that callback
+        scheduled (and the reader callback off: one chain of drains, never several side by side).
         """
         if self._drain_again is not None:  # called by the reader or the housekeeping while one was scheduled:
             self._drain_again.cancel()  # one drain at a time, or they would multiply and starve the ticks
@@ -279,6 +345,7 @@ class Ingest:
         now_ns = self._now_ns
         drain_until_ns = now_ns() + MAX_DRAIN_NS
         receive = self.receive
+        self._draining = True
         try:
             for count in range(MAX_DRAIN_BATCH):
                 try:
@@ -289,6 +356,8 @@ class Ingest:
                     else:
                         receive(raw.recv_multipart(zmq.NOBLOCK), now_ns())
                 except zmq.Again:
+                    self._last_drain_ns = now_ns()
+                    self._watch(True)
                     return
                 except zmq.ZMQError:
                     raise
@@ -298,8 +367,11 @@ class Ingest:
                         log.exception("ingest failed on a message (counted as 'internal')")
                 if count % 16 == 15 and now_ns() >= drain_until_ns:
                     break
+            self._last_drain_ns = now_ns()
+            self._watch(False)
             self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
         finally:
+            self._draining = False
             self.cpu_ns += time.thread_time_ns() - cpu0_ns
 
     def _send(self, identity: bytes, message: protocol.Message) -> bool:
@@ -439,6 +511,8 @@ class Ingest:
             return
         sensor.pongs += 1
         sensor.last_round_trip_ns = round_trip_ns
+        if self._pongs_due > 0:
+            self._pongs_due -= 1
 
     def _unknown_peer(self, identity: bytes, t_ns: int) -> None:
         """A peer we have no HELLO from (the hub restarted): ask it to introduce itself again."""
@@ -451,6 +525,8 @@ class Ingest:
     # --- time-driven ------------------------------------------------------------------------------------------
     def housekeeping(self, now_ns: int) -> None:
         """Mark silent sensors lost, send due clock pings, update rate estimates."""
+        if now_ns >= self._pongs_due_until_ns:
+            self._pongs_due = 0  # the pongs still out are lost or stale
         for sensor in self.sensors.values():
             if sensor.state == "connected" and now_ns - sensor.last_seen_ns > self._lost_after_ns:
                 sensor.state = "lost"
@@ -466,6 +542,9 @@ class Ingest:
                 t_send_ns = self._now_ns()
                 if self._send(sensor.sensor_id.encode(), protocol.ClockPing(self._ping_id, t_send_ns)):
                     sensor.pings_sent += 1
+                    # Until its pong is back, arrivals are drained at once: no batching gap in its round trip.
+                    self._pongs_due += 1
+                    self._pongs_due_until_ns = t_send_ns + PONG_WAIT_NS
                 fast = now_ns - sensor.first_seen_ns < PING_FAST_FOR_NS
                 sensor.next_ping_ns = now_ns + (PING_FAST_PERIOD_NS if fast else PING_PERIOD_NS)
 
@@ -474,12 +553,16 @@ class Ingest:
         """Send a COMMAND to one node; KeyError for an unknown sensor; False if it could not be queued."""
         if sensor_id not in self.sensors:
             raise KeyError(sensor_id)
-        return self._send(sensor_id.encode(), protocol.Command(name, value))
+        sent = self._send(sensor_id.encode(), protocol.Command(name, value))
+        self._look_again()
+        return sent
 
     def send_config(self, sensor_id: str, settings: dict[str, float | int | str | bool]) -> bool:
         if sensor_id not in self.sensors:
             raise KeyError(sensor_id)
-        return self._send(sensor_id.encode(), protocol.Config(settings=settings))
+        sent = self._send(sensor_id.encode(), protocol.Config(settings=settings))
+        self._look_again()
+        return sent
 
     # --- reporting ----------------------------------------------------------------------------------------------
     def summary(self) -> list[dict[str, Any]]:

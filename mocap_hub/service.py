@@ -234,8 +234,10 @@ class HubService:
                     self.tick_overruns += late_ns // period_ns
                     next_ns += (late_ns // period_ns) * period_ns
                 await asyncio.sleep(0)  # let the clients' senders take the last tick before the next replaces it
-            # The tick's time is when it runs (the loop wakes up to ~1 ms after the grid point).
+            # The tick's time is when it runs (the loop wakes up to ~1 ms after the grid point), after every frame
+            # that arrived before it is in: ingest drains in batches, and one may be waiting.
             try:
+                self.ingest.drain_now()
                 self.tick_once(self._now_ns())
             except Exception as exc:  # one bad tick must not stop ingest or the stream; counted, logged sparsely
                 self.tick_errors += 1
