@@ -29,6 +29,9 @@ FloatArray = npt.NDArray[np.float64]
 
 #: A body unseen for this long loses its filter state, so a body id reused later starts afresh.
 BODY_FORGET_NS = 500_000_000
+_UNKNOWN = np.int8(JointStatus.UNKNOWN)  # numpy numbers: an enum member costs a lookup at every use
+_INFERRED = np.int8(JointStatus.INFERRED)
+_TRACKED = np.int8(JointStatus.TRACKED)
 
 
 class JointSmoother(Protocol):
@@ -88,11 +91,10 @@ def settle_status(
     joints_m: (..., 20, 3) sensor frame, metres; status: (..., 20). Returns copies: joints NaN where UNKNOWN,
     status with out-of-range values clipped to UNKNOWN.
     """
-    finite = np.all(np.isfinite(joints_m), axis=-1)
-    in_front = np.where(finite, joints_m[..., 2], -1.0) > 0.0  # +Z is out of the sensor toward the scene
-    known_code = (status >= JointStatus.INFERRED) & (status <= JointStatus.TRACKED)
-    usable = finite & in_front & known_code
-    settled = np.where(usable, status, np.int8(JointStatus.UNKNOWN)).astype(np.int8)
+    # +Z is out of the sensor toward the scene (NaN compares False); a ufunc's reduce costs less than .all()
+    usable = np.logical_and.reduce(np.isfinite(joints_m), axis=-1) & (joints_m[..., 2] > 0.0)
+    usable &= (status >= _INFERRED) & (status <= _TRACKED)
+    settled = np.where(usable, status, _UNKNOWN).astype(np.int8, copy=False)
     joints = np.where(usable[..., None], joints_m, np.nan)
     return joints, settled
 
@@ -130,6 +132,8 @@ class SensorPipeline:
         return smoother(t_capture_ns, joints_m)
 
     def _forget_absent(self, t_capture_ns: int) -> None:
+        if not self._smoothers:
+            return
         stale = [b for b, (_, t_seen) in self._smoothers.items() if t_capture_ns - t_seen > BODY_FORGET_NS]
         for body_id in stale:
             del self._smoothers[body_id]
@@ -153,9 +157,11 @@ class SensorPipeline:
         A body whose Spine (the angle set's root) is unknown is not sent: the tracker has lost it. At most
         protocol.MAX_BODIES bodies are sent, the first the source reported.
         """
-        bodies = [b for b in self.uniform_bodies(frame) if b[2][ROOT] != JointStatus.UNKNOWN][:MAX_BODIES]
+        bodies = [b for b in self.uniform_bodies(frame) if b[2][ROOT] != _UNKNOWN][:MAX_BODIES]
         packets: tuple[protocol.BodyPacket, ...] = ()
-        if bodies:
+        if len(bodies) == 1:  # the usual frame: views, not np.stack's copies
+            packets = pack_bodies([bodies[0][0]], bodies[0][1][None], bodies[0][2][None])
+        elif bodies:
             packets = pack_bodies(
                 [b[0] for b in bodies], np.stack([b[1] for b in bodies]), np.stack([b[2] for b in bodies])
             )

@@ -923,6 +923,21 @@ def _frame_envelope(f: _Fields) -> tuple[str, int, int, tuple[float, float] | No
     )
 
 
+def _usual_frame_envelope(wire: dict[str, Any]) -> bool:
+    """Whether a FRAME's wire map passes _frame_envelope, for the usual types (str, int, a pair of floats); False
+    does not mean it fails: _frame_envelope decides (a node encodes 30 frames a second: this costs a fifth)."""
+    sensor_id, seq, t_capture_ns, tilt = wire["sensor_id"], wire["seq"], wire["t_capture_ns"], wire.get("tilt_deg")
+    return (
+        type(sensor_id) is str and sensor_id.isprintable() and 0 < len(sensor_id.encode("utf-8")) <= MAX_ID_BYTES
+        and type(seq) is int and 0 <= seq <= INT64_MAX
+        and type(t_capture_ns) is int and INT64_MIN <= t_capture_ns <= INT64_MAX
+        and (tilt is None or (
+            type(tilt) is list and len(tilt) == 2 and type(tilt[0]) is float and type(tilt[1]) is float
+            and -MAX_TILT_DEG[0] <= tilt[0] <= MAX_TILT_DEG[0] and -MAX_TILT_DEG[1] <= tilt[1] <= MAX_TILT_DEG[1]
+        ))  # NaN fails the comparisons; an infinity lies outside the limits
+    )  # fmt: skip
+
+
 @dataclass(frozen=True)
 class Heartbeat:
     """Node to hub at 1 Hz, with the node's counters."""
@@ -1162,7 +1177,8 @@ def encode(msg: Message) -> list[bytes]:
         _reject("type", f"cannot encode {type(msg).__name__}: not a protocol message")
     wire = {"v": list(PROTOCOL_VERSION), **msg.to_wire()}
     if isinstance(msg, Frame):
-        _checked(kind.name, lambda: _frame_envelope(_Fields(wire, "FRAME")))
+        if not _usual_frame_envelope(wire):
+            _checked(kind.name, lambda: _frame_envelope(_Fields(wire, "FRAME")))
     else:
         _checked(kind.name, lambda: type(msg).from_wire(wire))
     try:

@@ -156,3 +156,30 @@ def test_both_paths_agree_on_several_bodies() -> None:
         assert _assert_paths_agree(bodies) == "rejected"
         bodies[-1] = replace(bodies[-1], body_id=99, alpha_deg=200.0)  # a bad body after good ones
         assert _assert_paths_agree(bodies) == "rejected"
+
+
+def _envelope_passes(wire: dict[str, Any]) -> bool:
+    try:
+        protocol._checked("FRAME", lambda: protocol._frame_envelope(protocol._Fields(wire, "FRAME")))
+    except ProtocolError:
+        return False
+    return True
+
+
+def test_the_usual_envelope_passes_only_what_the_checked_envelope_passes() -> None:
+    ids: list[Any] = ["kinect-1", "", "x" * 64, "x" * 65, "é" * 32, "é" * 33, "tab\there", "\ud800", 7, None]
+    ints: list[Any] = [0, -1, 2**63 - 1, 2**63, -(2**63), -(2**63) - 1, True, 1.0, np.int64(3)]
+    tilts: list[Any] = [None, [0.0, 0.0], [90.0, -180.0], [90.5, 0.0], [0.0, 180.5], [math.nan, 0.0],
+                        [math.inf, 0.0], [1, 2.0], [1.0], [1.0, 2.0, 3.0], (1.0, 2.0), "ab"]
+    usual = 0
+    for sensor_id in ids:
+        for seq in ints:
+            for t_capture_ns in ints:
+                for tilt in tilts:
+                    wire = {"sensor_id": sensor_id, "seq": seq, "t_capture_ns": t_capture_ns}
+                    if tilt is not None:
+                        wire["tilt_deg"] = tilt
+                    if protocol._usual_frame_envelope(wire):
+                        usual += 1
+                        assert _envelope_passes(wire), wire
+    assert usual == 3 * 2 * 4 * 3  # every combination of usual values
