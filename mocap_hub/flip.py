@@ -32,8 +32,9 @@ _BOTH_LABELLINGS = np.stack([_LATERAL, UNIFORM.mirror[_LATERAL]])
 _SPINE = UNIFORM.index("Spine")
 _SHOULDER_L, _SHOULDER_R = UNIFORM.index("ShoulderLeft"), UNIFORM.index("ShoulderRight")
 _HIP_L, _HIP_R = UNIFORM.index("HipLeft"), UNIFORM.index("HipRight")
-_RIGHT_UPPER_LOWER = np.array([_SHOULDER_R, _HIP_R])
-_LEFT_UPPER_LOWER = np.array([_SHOULDER_L, _HIP_L])
+#: per (P, 20), forward_directions_upper_lower's rows of the (P * 20, 3) joints: the right shoulders then the
+#: right hips, and the same of the left
+_UPPER_LOWER_ROWS: dict[tuple[int, ...], tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]] = {}
 
 #: The swapped labelling must fit the fused skeleton this much better (mean lateral joint distance) to change a
 #: body's mirror state; a shoulder width is ~0.36 m, so a real flip changes the fit by far more.
@@ -376,11 +377,21 @@ class FlipRepair:
 def forward_directions_upper_lower(joints_m: FloatArray) -> FloatArray:
     """(2P, 3) forward_direction(joints_m, "upper") then forward_direction(joints_m, "lower") of skeletons
     (P, 20, 3), in one pass (the same arithmetic)."""
-    right = np.take(joints_m, _RIGHT_UPPER_LOWER, axis=1) - np.take(joints_m, _LEFT_UPPER_LOWER, axis=1)  # (P, 2, 3)
-    right = np.swapaxes(right, 0, 1).reshape(-1, 3)
+    # rows 0..P-1 the shoulders, P..2P-1 the hips: gathered in that order from the (P * 20, 3) joints
+    joints = np.asarray(joints_m, dtype=np.float64)
+    shape = joints.shape[:2]
+    rows = _UPPER_LOWER_ROWS.get(shape)
+    if rows is None:
+        base = np.arange(shape[0]) * shape[1]
+        rows = _UPPER_LOWER_ROWS[shape] = (
+            np.concatenate([base + _SHOULDER_R, base + _HIP_R]),
+            np.concatenate([base + _SHOULDER_L, base + _HIP_L]),
+        )
+    flat = joints.reshape(-1, 3)
+    right = np.take(flat, rows[0], axis=0) - np.take(flat, rows[1], axis=0)  # (2P, 3)
     forward = np.zeros(right.shape)
     forward[:, 0] = right[:, 2]
-    forward[:, 2] = -right[:, 0]
+    np.negative(right[:, 0], out=forward[:, 2])
     norm = np.hypot(right[:, 0], right[:, 2])[:, None]
     return np.divide(forward, norm, out=np.full(forward.shape, np.nan), where=norm > 0)
 

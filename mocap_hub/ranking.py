@@ -46,8 +46,8 @@ def lead_sensors(
     (both halves of the body count); ties go to the smallest |alpha|, then to the lower sensor index.
     Returns (P,) sensor indices.
     """
-    ru = np.asarray(rank_upper, dtype=np.float64)
-    rl = np.asarray(rank_lower, dtype=np.float64)
+    ru = np.asarray(rank_upper)
+    rl = np.asarray(rank_lower)
     alpha = np.abs(np.asarray(alpha_deg, dtype=np.float64))
     ok = np.asarray(eligible, dtype=bool)
     if not (ru.shape == rl.shape == alpha.shape == ok.shape) or ru.ndim != 2:
@@ -55,13 +55,15 @@ def lead_sensors(
             f"lead_sensors: rank_upper, rank_lower, alpha_deg and eligible must all be (P, S); got "
             f"{ru.shape}, {rl.shape}, {alpha.shape}, {ok.shape}"
         )
-    # Rank first; |alpha| (at most 180, NaN treated as 180) breaks ties within a rank.
-    score = (ru + rl) * 1000.0 + np.where(np.isfinite(alpha), alpha, 180.0)
+    # Rank first; |alpha| (at most 180, NaN treated as 180) breaks ties within a rank. (The ranks summed as
+    # float64 in one call.)
+    score = np.add(ru, rl, dtype=np.float64) * 1000.0 + np.where(np.isfinite(alpha), alpha, 180.0)
     score = np.where(ok, score, np.inf)
     if score.shape[1] == 0:
         return np.full(score.shape[0], -1, dtype=np.intp)
     best = np.argmin(score, axis=1)
-    return np.where(np.isfinite(score[np.arange(len(best)), best]), best, -1).astype(np.intp)
+    # (the row minimum is the score at best, NaN included: argmin and min both stop at the first NaN)
+    return np.where(np.isfinite(score.min(axis=1)), best, -1).astype(np.intp, copy=False)
 
 
 def locality_order(world_from_sensor: npt.ArrayLike, centre_m: npt.ArrayLike | None = None) -> IntArray:

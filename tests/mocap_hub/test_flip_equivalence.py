@@ -15,7 +15,7 @@ import pytest
 from skeletons import standing_skeleton
 
 from mocap_hub import flip
-from mocap_hub.flip import JITTER_RATE, FlipRepair
+from mocap_hub.flip import JITTER_RATE, FlipRepair, forward_direction, forward_directions_upper_lower
 from shared.topology import UNIFORM
 
 _LATERAL = np.flatnonzero(UNIFORM.mirror != np.arange(UNIFORM.n_joints))
@@ -108,3 +108,19 @@ def _wrap_fit(function: object, into: list[np.ndarray]) -> object:
         return result
 
     return recording
+
+
+@pytest.mark.parametrize("n_persons", [1, 2, 4])
+def test_upper_and_lower_forward_directions_in_one_pass_equal_forward_direction(n_persons: int) -> None:
+    """forward_directions_upper_lower is forward_direction's "upper" then "lower", bit for bit, unknown and
+    degenerate (shoulders on top of each other: NaN) skeletons included."""
+    rng = np.random.default_rng(n_persons)
+    for trial in range(20):
+        joints = standing_skeleton(yaw_deg=float(rng.uniform(-180, 180))) + rng.normal(0, 0.05, (n_persons, 20, 3))
+        if trial % 4 == 1:
+            joints[0, UNIFORM.index("ShoulderRight")] = joints[0, UNIFORM.index("ShoulderLeft")]
+        if trial % 4 == 2:
+            joints[-1, UNIFORM.index("HipLeft")] = np.nan
+        want = np.concatenate([forward_direction(joints, "upper"), forward_direction(joints, "lower")])
+        got = forward_directions_upper_lower(joints)
+        assert got.tobytes() == want.tobytes()

@@ -80,3 +80,23 @@ def test_reference_switches_when_the_actor_turns_away() -> None:
     assert selector.update(ids, [130.0, 20.0, 65.0, 175.0], usable, 1, place) is None
     with pytest.raises(ValueError, match="switch_angle_deg"):
         ReferenceSelector(switch_angle_deg=0.0)
+
+
+def test_lead_sensors_matches_the_formula_it_replaced(rng: np.random.Generator) -> None:
+    """The float64 sum in one call and the row minimum for "any eligible" give the old formula's leads: random
+    Table 1 ranks, angles with unknowns, sometimes nobody eligible."""
+    for _ in range(200):
+        n_persons, n_sensors = int(rng.integers(1, 5)), int(rng.integers(1, 9))
+        ru = rng.integers(1, 5, (n_persons, n_sensors)).astype(np.int8)
+        rl = rng.integers(1, 5, (n_persons, n_sensors)).astype(np.int8)
+        alpha = np.where(rng.random(ru.shape) < 0.2, np.nan, rng.choice([-30.0, 5.0, 12.5, 90.0], ru.shape))
+        eligible = rng.random(ru.shape) < 0.6
+        score = (ru.astype(np.float64) + rl.astype(np.float64)) * 1000.0 + np.where(
+            np.isfinite(np.abs(alpha)), np.abs(alpha), 180.0
+        )
+        score = np.where(eligible, score, np.inf)
+        best = np.argmin(score, axis=1)
+        want = np.where(np.isfinite(score[np.arange(len(best)), best]), best, -1).astype(np.intp)
+        got = lead_sensors(ru, rl, alpha, eligible)
+        assert got.dtype == np.intp
+        np.testing.assert_array_equal(got, want)
