@@ -84,11 +84,13 @@ for _k in range(N_BONES):
     _PATH[_CHILD_JOINT[_k], _k] = 1.0
     _PATH[_CHILD_JOINT[_k]] += _PATH[_PARENT_JOINT[_k]]  # parents come first in level order
 _SIGNED_PATH = _PATH * _LEVEL_SIGN[:, 0]
+# The cross-product matrix [r]x has entry e = sign[e] * r[component[e]] (row-major, 0 on the diagonal).
+_SKEW_COMPONENT = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
+_SKEW_SIGN = np.array([0.0, -1.0, 1.0, 1.0, 0.0, -1.0, -1.0, 1.0, 0.0])[:, None, None]
+_SKEW_GATHER_MAX = 400  # rotations (bones times bodies) up to which the gather of nine entries is the faster
 _ROOT_REFERENCE = np.asarray(ROOT_REFERENCE, dtype=np.float64)
 # The root bones turn the fixed reference direction; a coordinate axis picks a column of their matrices.
 _REFERENCE_AXIS = int(np.argmax(_ROOT_REFERENCE)) if np.array_equal(np.sort(_ROOT_REFERENCE), [0.0, 0.0, 1.0]) else -1
-# What a body's packet block holds (see FrameAligner): the 19 rotation vectors then the root, in level order.
-_BLOCK_ORDER = np.append(_LEVEL_ORDER, N_BONES)
 
 
 def _rotation_matrices(rotvec: FloatArray) -> FloatArray:
@@ -96,19 +98,22 @@ def _rotation_matrices(rotvec: FloatArray) -> FloatArray:
     itself, R = cos(t) I + sin(t)/t [r]x + (1 - cos(t))/t^2 r r^T, so no axis is divided out. Components come
     first, so that every operation runs along the K * N rotations at once."""
     _, k, n = rotvec.shape
-    theta = np.sqrt(np.einsum("ikn,ikn->kn", rotvec, rotvec))
+    theta = np.sqrt(np.add.reduce(rotvec * rotvec, axis=0))
     safe = np.maximum(theta, 1e-150)  # theta = 0: the skew and outer terms vanish with r, any finite factor does
     cos = np.cos(theta)
     matrices = rotvec[:, None] * rotvec[None, :]
     matrices *= (1.0 - cos) / (safe * safe)
     flat = matrices.reshape(9, k, n)
-    skew = rotvec * (np.sin(safe) / safe)  # [r]x sin(t)/t: six entries, added one by one (a gather of nine is slower)
-    flat[1] -= skew[2]
-    flat[2] += skew[1]
-    flat[3] += skew[2]
-    flat[5] -= skew[0]
-    flat[6] -= skew[1]
-    flat[7] += skew[0]
+    skew = rotvec * (np.sin(safe) / safe)  # [r]x sin(t)/t
+    if k * n <= _SKEW_GATHER_MAX:  # few rotations: one gather of the nine entries (fewer calls)
+        flat += skew.take(_SKEW_COMPONENT, axis=0) * _SKEW_SIGN
+    else:  # many: the six off-diagonal entries one by one (less memory traffic than nine)
+        flat[1] -= skew[2]
+        flat[2] += skew[1]
+        flat[3] += skew[2]
+        flat[5] -= skew[0]
+        flat[6] -= skew[1]
+        flat[7] += skew[0]
     flat[::4] += cos  # the diagonal
     return matrices
 
@@ -135,7 +140,9 @@ def _forward_kinematics(
         with np.errstate(invalid="ignore", divide="ignore"):  # a raw joint unknown or two on one spot
             raw_parent /= np.sqrt(np.einsum("ikn,ikn->kn", raw_parent, raw_parent))
         raw_parent *= _PARENT_LEVEL_SIGN
-    directions = np.empty((3, N_BONES, n))
+    # Stored bones first, so that the offsets go to the path product without a copy; worked on as (3, 19, N).
+    directions_by_bone = np.empty((N_BONES, 3, n))
+    directions = directions_by_bone.transpose(1, 0, 2)
     for level, parent_position, _, _ in _LEVELS:
         if level.start == 0:  # the root bones turn the fixed reference direction
             if _REFERENCE_AXIS >= 0:
@@ -150,12 +157,12 @@ def _forward_kinematics(
         if not every_bone:
             a = np.where(from_rebuilt[level], a, raw_parent[:, level])
         np.einsum("ijkn,jkn->ikn", rotation[:, :, level], a, out=directions[:, level])
-    offsets = bone_length_m * directions
+    offsets_by_bone = bone_length_m[:, None] * directions_by_bone
     if every_bone:
-        # One product for every component and body (a stacked product per component rounds differently).
-        joints = (_SIGNED_PATH @ offsets.transpose(1, 0, 2).reshape(N_BONES, -1)).reshape(N_UNIFORM_JOINTS, 3, n)
+        joints = (_SIGNED_PATH @ offsets_by_bone.reshape(N_BONES, -1)).reshape(N_UNIFORM_JOINTS, 3, n)
         return np.add(joints.transpose(1, 0, 2), root_m[:, None], out=out)
-    offsets *= _LEVEL_SIGN
+    offsets_by_bone *= _LEVEL_SIGN[:, :, None]
+    offsets = offsets_by_bone.transpose(1, 0, 2)
     joints = np.empty((3, N_UNIFORM_JOINTS, n)) if out is None else out
     joints[:, ROOT] = root_m
     raw_child = raw.take(_CHILD_JOINT, axis=1)
@@ -384,6 +391,8 @@ BoneLengthLookup = Callable[[IntArray, IntArray], FloatArray]
 #: The hub time of an empty ring slot: so far in the past that it is beyond every deadline, yet subtracting a
 #: tick's time from it cannot overflow int64.
 _EMPTY = -(2**62)
+#: The ring slot of the empty frame that stands in for a missing side (see FrameAligner).
+_NO_FRAME = 0
 
 # A stored frame's bodies as the ticks read them, one float64 row per body: the rebuilt joints (flattened), their
 # status, the bone lengths the packet carries, its alpha and beta. One row means one gather per bracketing frame.
@@ -395,11 +404,20 @@ _ALPHA = _BONES.stop
 _BETA = _ALPHA + 1
 _ROW = _BETA + 1
 _AFTER_JOINTS = slice(_STATUS.start, _ROW)  # everything but the joints: taken from the nearer frame
-_BUILT = slice(0, _STATUS.stop)  # what the rebuild writes
-_STATUS_BONES = slice(_STATUS.start, _BONES.stop)  # what the rebuild reads
+_BUILT = slice(0, _BONES.stop)  # what the rebuild writes (the bone lengths as the packet has them)
+# A stored frame's bodies as the rebuild reads them, one float64 row per body (one gather): the packet's rotation
+# vectors (19 x 3), root, valid flags (1.0 or 0.0), bone lengths and status.
+_P_ROTVEC = slice(0, 3 * N_BONES)
+_P_ROOT = slice(_P_ROTVEC.stop, _P_ROTVEC.stop + 3)
+_P_VALID = slice(_P_ROOT.stop, _P_ROOT.stop + N_BONES)
+_P_BONES = slice(_P_VALID.stop, _P_VALID.stop + N_BONES)
+_P_STATUS = slice(_P_BONES.stop, _P_BONES.stop + N_UNIFORM_JOINTS)
+_PACKET = _P_STATUS.stop
 # A stored frame's times, one int64 triple per ring slot: its hub time t, 1 - t and its seq. The bracket search
-# reads the first two as one array: the latest frame at or before the tick is the largest t - t_tick <= 0, the
-# earliest after it the largest (1 - t) + t_tick <= 0, so both sides are one maximum.
+# reads the first two as one array: u = t_tick - t is in [0, deadline] for a frame that may serve as the earlier
+# one, the nearest with the smallest u; u = -t_tick - (1 - t) = t - t_tick - 1 is in [0, deadline - 1] for one that
+# may serve as the later. Taken as unsigned, u of a frame on the wrong side is huge, so both sides are one argmin;
+# the empty frame's u is set to just beyond the deadline at each tick, so that it wins where no frame serves.
 _T, _T_AFTER, _SEQ = 0, 1, 2
 
 
@@ -416,8 +434,8 @@ class FrameAligner:
     have a rebuildable bone without a length of their own (a bone the node measured longer than the wire allows),
     since the lengths of bones that are not rebuilt do not matter.
 
-    Each sensor's ring has one more slot than its capacity, never written: an empty frame (no bodies, NaN rows)
-    that stands for "no frame" on a side of the tick, so that the gathers need no masks.
+    Each sensor's ring has one more slot than its capacity, slot 0, never pushed to: an empty frame (no bodies,
+    NaN rows) that stands for "no frame" on a side of the tick, so that the gathers need no masks.
     """
 
     def __init__(
@@ -430,6 +448,7 @@ class FrameAligner:
             )
         self.capacity = capacity
         self.max_bodies = max_bodies
+        self._body_slots = np.arange(max_bodies)
         self.deadline_ns = int(deadline_ns)
         self.own_lengths = own_lengths
         self.sensor_ids: list[str] = []
@@ -437,23 +456,21 @@ class FrameAligner:
         self._next: list[int] = []  # per sensor, the ring slot the next frame goes to
         self._alloc(0)
         self._tick_pair = np.zeros((2, 1), dtype=np.int64)  # (t_tick, -t_tick): subtracted from a slot's (t, 1 - t)
-        self._window: tuple[int, npt.NDArray[np.int64]] | None = None  # (deadline, the lowest key that serves)
         self._grids: dict[tuple[int, int], tuple[IntArray, IntArray, IntArray, IntArray]] = {}
         self.late_frames = 0
         self.dropped_bodies = 0
         self.last_tick_ns: int | None = None
 
     def _alloc(self, n: int) -> None:
-        c, b = self.capacity + 1, self.max_bodies  # the last slot is the empty frame
+        c, b = self.capacity + 1, self.max_bodies  # slot 0 is the empty frame
         self._meta = np.zeros((n, 3, c), dtype=np.int64)  # (sensor, what, slot): the bracket reduces along slots
         self._meta[:, _T] = _EMPTY
         self._meta[:, _T_AFTER] = -_EMPTY
         self._meta[:, _SEQ] = -1
         self._body_key = np.zeros((n, c, b), dtype=np.int64)  # body id + 1; 0: no body in that slot
-        # The packets as sent, for the rebuild: the rotation vectors then the root (row N_BONES), the valid flags,
-        # the raw joints (their root row unused: the root travels apart).
-        self._block = np.zeros((n, c, b, N_BONES + 1, 3))
-        self._valid = np.zeros((n, c, b, N_BONES), dtype=bool)
+        # The packets as sent, for the rebuild (see _PACKET), and their raw joints (the root's row unused: the
+        # root travels apart), read only where a bone is not rebuilt.
+        self._packet = np.zeros((n, c, b, _PACKET))
         self._raw = np.full((n, c, b, N_UNIFORM_JOINTS, 3), np.nan)
         # What the ticks read (see _ROW): bone lengths and angles from the packet, joints once rebuilt.
         self._rows = np.full((n, c, b, _ROW), np.nan)
@@ -461,7 +478,7 @@ class FrameAligner:
         self._sensor_rows = np.arange(n)[:, None]
         self._used_bodies = 0  # the largest body count held, so ticks gather only that many
 
-    _ARRAYS = ("_meta", "_body_key", "_block", "_valid", "_raw", "_rows", "_stale")
+    _ARRAYS = ("_meta", "_body_key", "_packet", "_raw", "_rows", "_stale")
 
     def _grow(self) -> None:
         old = {name: getattr(self, name) for name in self._ARRAYS}
@@ -479,7 +496,7 @@ class FrameAligner:
             self._grow()
         index = len(self.sensor_ids)
         self.sensor_ids.append(sensor_id)
-        self._next.append(0)
+        self._next.append(1)
         self._slot[sensor_id] = index
         self.clear(sensor_id)
         return index
@@ -509,14 +526,14 @@ class FrameAligner:
         self._meta[i, _SEQ] = -1
         self._body_key[i] = 0
         self._stale[i] = False
-        self._next[i] = 0
+        self._next[i] = 1
 
     def push(self, frame: Frame, t_hub_ns: int) -> bool:
         """Store a decoded frame whose capture time is t_hub_ns on the hub's clock. Returns False if it is late
         (its time is before the last tick already produced); it is stored anyway."""
         i = self._slot[frame.sensor_id]
         c = self._next[i]
-        self._next[i] = (c + 1) % self.capacity
+        self._next[i] = c % self.capacity + 1  # slots 1 to capacity
         t = int(t_hub_ns)
         meta = self._meta[i]
         meta[_T, c] = t
@@ -528,15 +545,16 @@ class FrameAligner:
         keys = self._body_key[i, c]
         keys[:] = 0
         if bodies:
-            block, valid, raw, rows = self._block[i, c], self._valid[i, c], self._raw[i, c], self._rows[i, c]
+            packet, raw, rows = self._packet[i, c], self._raw[i, c], self._rows[i, c]
+            rotvec = packet[:, _P_ROTVEC].reshape(-1, N_BONES, 3)
             for b, body in enumerate(bodies):
                 keys[b] = body.body_id + 1
-                block[b, :N_BONES] = body.rotvec
-                block[b, N_BONES] = body.root_m
-                valid[b] = body.valid
+                rotvec[b] = body.rotvec
+                packet[b, _P_ROOT] = body.root_m
+                packet[b, _P_VALID] = body.valid
+                packet[b, _P_BONES] = body.bone_length_m
+                packet[b, _P_STATUS] = body.status
                 raw[b] = body.raw_joints_m
-                rows[b, _STATUS] = body.status
-                rows[b, _BONES] = body.bone_length_m
                 rows[b, _ALPHA] = body.alpha_deg
                 rows[b, _BETA] = body.beta_deg
             if len(bodies) > self._used_bodies:
@@ -554,16 +572,16 @@ class FrameAligner:
         if not n:
             return
         if n == keys.size:  # every frame full: the frames' first n_bodies slots, gathered without a search
-            at: tuple[IntArray, IntArray, IntArray] = (sensor[:, None], slot[:, None], np.arange(n_bodies))
+            at: tuple[IntArray, IntArray, IntArray] = (sensor[:, None], slot[:, None], self._body_slots[:n_bodies])
             body_keys = keys.reshape(-1)
         else:
             fi, bi = np.nonzero(keys)
             at = (sensor[fi], slot[fi], bi)
             body_keys = keys[fi, bi]
-        valid = self._valid[at].reshape(n, N_BONES)
-        packet = self._rows[(*at, _STATUS_BONES)].reshape(n, -1)
-        raw_status = packet[:, : N_UNIFORM_JOINTS]
-        lengths = packet[:, N_UNIFORM_JOINTS:]
+        packet = self._packet[at].reshape(n, _PACKET)
+        valid = packet[:, _P_VALID] != 0.0
+        raw_status = packet[:, _P_STATUS]
+        lengths = packet[:, _P_BONES]
         if self.own_lengths:
             rebuilt = valid & np.isfinite(lengths)
             every_bone = np.count_nonzero(rebuilt) == rebuilt.size
@@ -582,15 +600,16 @@ class FrameAligner:
             lengths = np.asarray(bone_length_of(s_b.astype(np.intp), (body_keys - 1).astype(np.intp)), dtype=np.float64)
             rebuilt = valid & np.isfinite(lengths)
             every_bone = np.count_nonzero(rebuilt) == rebuilt.size
-        # The packet block in level order, components before bodies (see _forward_kinematics): one gather.
-        block = self._block[at].reshape(n, N_BONES + 1, 3).transpose(2, 1, 0).take(_BLOCK_ORDER, axis=1)
-        level_rebuilt = rebuilt.T.take(_LEVEL_ORDER, axis=0)
+        # Rotation vectors in level order, components before bodies (see _forward_kinematics).
+        rotvec = packet[:, _P_ROTVEC].reshape(n, N_BONES, 3).transpose(2, 1, 0).take(_LEVEL_ORDER, axis=1)
+        level_rebuilt = rebuilt if every_bone else rebuilt.T.take(_LEVEL_ORDER, axis=0)  # read only if not every_bone
         built = np.empty((n, _BUILT.stop))
         _forward_kinematics(
-            block[:, N_BONES], block[:, :N_BONES], level_rebuilt, every_bone, lengths.T.take(_LEVEL_ORDER, axis=0),
+            packet[:, _P_ROOT].T, rotvec, level_rebuilt, every_bone, lengths.T.take(_LEVEL_ORDER, axis=0),
             None if every_bone else self._raw[at].reshape(n, N_UNIFORM_JOINTS, 3),
             out=built[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3).transpose(2, 1, 0),
         )  # fmt: skip
+        built[:, _BONES] = packet[:, _P_BONES]
         if every_bone:
             built[:, _STATUS] = JointStatus.TRACKED
             built[:, _STATUS.start + ROOT] = raw_status[:, ROOT]
@@ -614,18 +633,17 @@ class FrameAligner:
         self.last_tick_ns = t_tick_ns if self.last_tick_ns is None else max(self.last_tick_ns, t_tick_ns)
         n_sensors = len(self.sensor_ids)
         n_bodies = max(self._used_bodies, 1)
-        empty = self.capacity  # the empty frame's slot
-        if self._window is None or self._window[0] != self.deadline_ns:
-            self._window = (self.deadline_ns, np.array([-self.deadline_ns, 1 - self.deadline_ns], dtype=np.int64))
+        deadline = self.deadline_ns
         pair = self._tick_pair
         pair[0, 0] = t_tick_ns
         pair[1, 0] = -t_tick_ns
         # The bracketing frames, (S, 2): the latest at or before the tick and the earliest after it; each serves
         # only within the deadline (when the nearest one on a side is beyond it, all on that side are), else the
-        # empty frame stands in. Empty slots: far in the past (and future), beyond any deadline.
-        key = self._meta[:n_sensors, :2] - pair
-        key = np.where(key <= 0, key, _EMPTY)
-        frames = np.where(np.maximum.reduce(key, axis=2) >= self._window[1], np.argmax(key, axis=2), empty)
+        # empty frame stands in (see _T). Empty slots: far in the past (and future), beyond any deadline.
+        meta = self._meta[:n_sensors]
+        meta[:, _T, _NO_FRAME] = t_tick_ns - deadline - 1
+        meta[:, _T_AFTER, _NO_FRAME] = -t_tick_ns - deadline
+        frames = np.argmin((pair - meta[:, :2]).view(np.uint64), axis=2)
         rows = self._sensor_rows[:n_sensors]
         todo = self._stale[rows, frames]
         if np.count_nonzero(todo):
@@ -636,7 +654,14 @@ class FrameAligner:
         keys = self._body_key[sensor_grid, frames[:, None, :], slot_grid].reshape(-1, 2)
         key_before, key_after = keys[:, 0], keys[:, 1]
         meta = self._meta[rows, :, frames]  # (S, 2, 3): each side's hub time, 1 - time, seq
-        if not np.count_nonzero((key_after != key_before) & (key_after != 0)):
+        paired = np.count_nonzero(key_after)
+        if not paired:
+            usual = True
+        elif paired == len(key_after):
+            usual = not np.count_nonzero(key_after != key_before)
+        else:
+            usual = not np.count_nonzero((key_after != key_before) & (key_after != 0))
+        if usual:
             # The usual tick: each body of a sensor's earlier frame sits in the same slot of its later frame (then it
             # is interpolated) or the later frame does not have it (held), and the later frame has no new bodies.
             # (A body found in another slot of the later frame would break this: its id is in no other slot there.)
@@ -650,13 +675,10 @@ class FrameAligner:
                 key_before, key_after = key_before[present], key_after[present]
                 body_rows = self._rows[s_idx[:, None], frames[s_idx], b_idx[:, None]]
             first, second = body_rows[:, 0], body_rows[:, 1]
-            times = meta[s_idx]  # (N, 2, 3)
-            # A held body: its earlier frame's time on both sides, no later seq.
-            held = times[:, 0, :] * _HELD_SCALE + _HELD_SHIFT
-            paired = np.count_nonzero(key_after)
+            times = meta if n_bodies == 1 and n == n_sensors else meta[s_idx]  # (N, 2, 3)
             if not paired:  # every body held (no later frame, as when the tick follows the newest frames)
                 w = np.zeros(n)
-                later = held
+                t_after, seq_after = times[:, 0, _T], np.full(n, -1, dtype=np.int64)
                 joints = first[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
                 nearer = first[:, _AFTER_JOINTS]
             else:
@@ -669,8 +691,10 @@ class FrameAligner:
                     joints_second = second[:, _JOINTS]
                 else:
                     w = np.where(pair_of, w_lerp, 0.0)
-                    later = np.where(pair_of[:, None], times[:, 1], held)
+                    # A held body: its earlier frame's time on both sides, no later seq.
+                    later = np.where(pair_of[:, None], times[:, 1], times[:, 0] * _HELD_SCALE + _HELD_SHIFT)
                     joints_second = np.where(pair_of[:, None], second[:, _JOINTS], first[:, _JOINTS])
+                t_after, seq_after = later[:, _T], later[:, _SEQ]
                 joints, nearer = _interpolate(first, second, joints_second, w)
             return AlignedBodies(
                 sensor_index=s_idx.copy(),
@@ -682,14 +706,14 @@ class FrameAligner:
                 beta_deg=nearer[:, _BETA - _STATUS.start],
                 weight_after=w,
                 seq_before=times[:, 0, _SEQ],
-                seq_after=later[:, _SEQ],
+                seq_after=seq_after,
                 t_before_hub_ns=times[:, 0, _T],
-                t_after_hub_ns=later[:, _T],
+                t_after_hub_ns=t_after,
             )
 
         # Bodies are matched across the two frames by body id (a body may sit in another slot in each frame):
         # every body of the earlier frame (interpolated, or held), then the later frame's new ones (held).
-        has_before, has_after = frames[:, 0] != empty, frames[:, 1] != empty
+        has_before, has_after = frames[:, 0] != _NO_FRAME, frames[:, 1] != _NO_FRAME
         before, after = frames[:, 0], frames[:, 1]
         t_b = np.where(has_before, meta[:, 0, _T], np.int64(t_tick_ns))
         t_a = np.where(has_after, meta[:, 1, _T], t_b)
