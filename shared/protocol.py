@@ -1172,6 +1172,12 @@ def encode(msg: Message) -> list[bytes]:
     (_bodies_to_wire and decode share _check_body_arrays) and its other fields as decode checks them; every other
     message's wire map goes through its from_wire. encode never decodes its own output.
     """
+    if type(msg) is Frame:  # a node sends 30 a second: the usual one skips the generic path's indirections
+        wire = _usual_frame_wire(msg)
+        if wire is not None:
+            body = msgpack.packb(wire, use_bin_type=True)
+            if len(body) <= _MAX_FRAME_BODY_BYTES:
+                return [_FRAME_TYPE_BYTES, body]
     kind = getattr(type(msg), "message_type", None)
     if kind not in _MESSAGE_CLASSES or not isinstance(msg, _MESSAGE_CLASSES[kind]):
         _reject("type", f"cannot encode {type(msg).__name__}: not a protocol message")
@@ -1189,6 +1195,41 @@ def encode(msg: Message) -> list[bytes]:
     if len(body) > limit:
         _reject("size", f"{kind.name}: body of {len(body)} bytes exceeds {limit}")
     return [kind.value, body]
+
+
+_FRAME_TYPE_BYTES = MessageType.FRAME.value
+_MAX_FRAME_BODY_BYTES = MAX_BODY_BYTES[MessageType.FRAME]
+
+
+def _usual_frame_wire(frame: Frame) -> dict[str, Any] | None:
+    """The wire map encode() would pack for a usual FRAME (a tuple of usual bodies, a str id, int seq and time, a
+    tuple of two float tilts or None), key for key, or None: then the generic path encodes it or says what is
+    wrong. Its checks are those of _usual_frame_envelope and _bodies_to_wire's fast path."""
+    bodies, tilt = frame.bodies, frame.tilt_deg
+    if type(bodies) is not tuple or len(bodies) > MAX_BODIES:
+        return None
+    wire: dict[str, Any] = {
+        "v": list(PROTOCOL_VERSION),
+        "sensor_id": frame.sensor_id,
+        "seq": frame.seq,
+        "t_capture_ns": frame.t_capture_ns,
+        "bodies": [],
+    }
+    if tilt is not None:
+        if type(tilt) is not tuple:
+            return None
+        wire["tilt_deg"] = list(tilt)
+    if not _usual_frame_envelope(wire):
+        return None
+    maps = wire["bodies"]
+    for body in bodies:
+        body_map = _wire_body_if_usual(body)
+        if body_map is None:
+            return None
+        maps.append(body_map)
+    if len(maps) > 1 and len({m["id"] for m in maps}) < len(maps):
+        return None
+    return wire
 
 
 _T = TypeVar("_T")

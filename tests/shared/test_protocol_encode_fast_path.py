@@ -14,7 +14,7 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
-from test_protocol import golden_body, random_body
+from test_protocol import golden_body, golden_messages, random_body, random_frame
 
 from shared import protocol
 from shared.errors import ProtocolError
@@ -24,6 +24,7 @@ from shared.protocol import (
     MAX_RAW_OFFSET_M,
     MAX_ROTVEC_RAD,
     BodyPacket,
+    Frame,
     required_raw_joints,
 )
 from shared.topology import N_BONES, N_UNIFORM_JOINTS, ROOT
@@ -31,7 +32,7 @@ from shared.topology import N_BONES, N_UNIFORM_JOINTS, ROOT
 Outcome = tuple[str, Any]
 
 
-def _outcome(encoder: Any, bodies: list[BodyPacket]) -> Outcome:
+def _outcome(encoder: Any, bodies: Any) -> Outcome:
     try:
         return "ok", encoder(bodies)
     except ProtocolError as exc:
@@ -183,3 +184,40 @@ def test_the_usual_envelope_passes_only_what_the_checked_envelope_passes() -> No
                         usual += 1
                         assert _envelope_passes(wire), wire
     assert usual == 3 * 2 * 4 * 3  # every combination of usual values
+
+
+class _GenericFrame(Frame):
+    """A Frame that encode() takes through its generic path (the usual-frame path wants exactly a Frame)."""
+
+
+def _generic(frame: Frame) -> _GenericFrame:
+    return _GenericFrame(frame.sensor_id, frame.seq, frame.t_capture_ns, frame.bodies, frame.tilt_deg)
+
+
+def test_the_usual_frame_path_gives_the_generic_paths_bytes() -> None:
+    rng = np.random.default_rng(45)
+    frames = [golden_messages()["frame"], golden_messages()["frame_empty"]] + [random_frame(rng) for _ in range(60)]
+    for frame in frames:
+        assert isinstance(frame, Frame)
+        assert protocol._usual_frame_wire(frame) is not None
+        assert protocol.encode(frame) == protocol.encode(_generic(frame))
+
+
+def test_an_unusual_frame_goes_the_generic_way() -> None:
+    rng = np.random.default_rng(46)
+    frame = random_frame(rng)
+    body = random_body(rng, 1)
+    unusual = [
+        replace(frame, tilt_deg=[1.0, 2.0]),  # type: ignore[arg-type]
+        replace(frame, tilt_deg=(np.float64(1.0), 2.0)),
+        replace(frame, tilt_deg=(1, 2.0)),
+        replace(frame, seq=np.int64(5)),  # type: ignore[arg-type]
+        replace(frame, bodies=[body]),  # type: ignore[arg-type]
+        replace(frame, bodies=(body, body)),  # duplicate ids: rejected
+        replace(frame, bodies=(replace(body, alpha_deg=np.float64(3.0)),)),
+        replace(frame, sensor_id=""),  # rejected
+        replace(frame, tilt_deg=(math.nan, 0.0)),  # rejected
+    ]
+    for message in unusual:
+        assert protocol._usual_frame_wire(message) is None
+        assert _outcome(protocol.encode, message) == _outcome(protocol.encode, _generic(message))
