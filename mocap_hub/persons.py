@@ -170,6 +170,8 @@ class PersonTracker:
         self._next_id = 0
         self._pairing: dict[tuple[str, int], int] = {}  # (sensor_id, body_id) -> person_id
         self._keys: tuple[list[str], bytes, list[tuple[str, int]]] = ([], b"", [])
+        # _update_sizes_at_once's arrays for the last assignment of bodies to persons
+        self._sizes_plan: tuple[tuple[int, bytes], FloatArray, npt.NDArray[np.bool_], FloatArray, list[int]] | None = None
 
     def body_keys(self, sensor_ids: Sequence[str], body_sensor: IntArray, body_ids: IntArray) -> list[tuple[str, int]]:
         """(sensor_id, body_id) of each of N bodies (body_sensor: (N,) index into sensor_ids). The same bodies
@@ -306,15 +308,29 @@ class PersonTracker:
         body order; sizes: (M,) finite, positive): after m bodies the mean is 0.9^m of the old one plus each
         body's 0.1 x 0.9^(bodies after it); a person without a mean takes its first body's size whole."""
         persons = self.persons
-        count = np.bincount(who, minlength=len(persons))
-        order = np.argsort(who, kind="stable")
-        position = np.empty(len(who), dtype=np.intp)
-        position[order] = np.arange(len(who)) - np.repeat(np.cumsum(count) - count, count)
+        # What depends only on who is who (the same tick after tick while the bodies stay with their persons) is
+        # kept: each body's 0.9 power, which body is its person's first, 0.9^m per person, the persons with bodies.
+        signature = (len(persons), who.tobytes())
+        plan = self._sizes_plan
+        if plan is None or plan[0] != signature:
+            count = np.bincount(who, minlength=len(persons))
+            order = np.argsort(who, kind="stable")
+            position = np.empty(len(who), dtype=np.intp)
+            position[order] = np.arange(len(who)) - np.repeat(np.cumsum(count) - count, count)
+            power = np.asarray(0.9 ** (count[who] - 1 - position), dtype=np.float64)
+            decay = np.asarray(0.9**count, dtype=np.float64)
+            plan = self._sizes_plan = (signature, power, position == 0, decay, np.flatnonzero(count).tolist())
+        _, power, first, decay, with_bodies = plan
         current = np.array([p.size_m for p in persons])
         fresh = np.isnan(current)
-        share = np.where((position == 0) & fresh[who], 1.0, 0.1) * 0.9 ** (count[who] - 1 - position)
-        mean = np.where(fresh, 0.0, current * 0.9**count) + np.bincount(who, weights=share * sizes, minlength=len(persons))
-        for k in np.flatnonzero(count).tolist():
+        if fresh.any():
+            share = np.where(first & fresh[who], 1.0, 0.1) * power
+            mean = np.where(fresh, 0.0, current * decay)
+        else:  # (the same products as above with no person fresh)
+            share = 0.1 * power
+            mean = current * decay
+        mean = mean + np.bincount(who, weights=share * sizes, minlength=len(persons))
+        for k in with_bodies:
             persons[k].size_m = float(mean[k])
 
     def _match_few(

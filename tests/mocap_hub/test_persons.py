@@ -191,3 +191,33 @@ def test_the_few_bodies_match_in_python_floats_equals_the_numpy_match(seed: int,
             got.append((index.tolist(), [p.person_id for p in tracker.persons], dict(tracker._pairing),
                         [p.size_m for p in tracker.persons]))  # fmt: skip
         assert repr(got[0]) == repr(got[1])  # (repr: NaN sizes compare equal)
+
+
+def _sizes_in_closed_form(current: np.ndarray, who: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """PersonTracker._update_sizes_at_once's running means as first written, every array worked out each call."""
+    count = np.bincount(who, minlength=len(current))
+    order = np.argsort(who, kind="stable")
+    position = np.empty(len(who), dtype=np.intp)
+    position[order] = np.arange(len(who)) - np.repeat(np.cumsum(count) - count, count)
+    fresh = np.isnan(current)
+    share = np.where((position == 0) & fresh[who], 1.0, 0.1) * 0.9 ** (count[who] - 1 - position)
+    mean = np.where(fresh, 0.0, current * 0.9**count) + np.bincount(who, weights=share * sizes, minlength=len(current))
+    return np.where(count > 0, mean, current)
+
+
+def test_the_running_sizes_of_many_bodies_keep_the_closed_form(rng: np.random.Generator) -> None:
+    """The closed form's arrays kept while the same bodies go to the same persons give the sizes worked out
+    afresh, bit for bit: the same assignment tick after tick, a new one, persons without a size yet."""
+    tracker = PersonTracker()
+    for k in range(4):
+        tracker.persons.append(Person(k, np.zeros(3), np.zeros(3), 0, 0))
+    who = rng.integers(0, 3, 40)
+    for tick in range(12):
+        if tick == 6:
+            who = rng.integers(0, 4, 40)
+        if tick == 8:
+            tracker.persons[3].size_m = math.nan
+        sizes = rng.uniform(2.0, 4.0, len(who))
+        want = _sizes_in_closed_form(np.array([p.size_m for p in tracker.persons]), who, sizes)
+        tracker._update_sizes_at_once(who, sizes)
+        assert np.array([p.size_m for p in tracker.persons]).tobytes() == want.tobytes()
