@@ -102,12 +102,16 @@ for _bone in range(N_BONES):  # import-time only, over the tree's 19 bones
         _PATH[BONE_CHILD[_bone], _up] = 1.0
         _up = int(PARENT_BONE[_up])
 #: (19, 19) how one round's corrections change the bone vectors (the bone map of _JOINT_FROM_FIX): the rounds
-#: of `project_bone_lengths` run on the bone vectors alone, one product a round instead of two ...
+#: of `project_bone_lengths` run on the bone vectors alone. A round takes bones d to d + K ((half / |d| - 1/2) d)
+#: = [I - K/2 | K] [d; (half / |d|) d]: one product a round (_ROUND_FROM_STACKED, see _bone_rounds) ...
 _BONE_COUPLING = _BONE_FROM_JOINT @ _JOINT_FROM_FIX
-#: ... and (20, 19) the joints' total move from the bone vectors' total change (the coupling, a tree's edge
-#: Laplacian, is invertible: condition number about 60), and its root row (19,) for the walk that follows.
+_ROUND_FROM_STACKED = np.hstack([np.eye(N_BONES) - 0.5 * _BONE_COUPLING, _BONE_COUPLING])
+#: ... then (20, 19) the joints' total move from the bone vectors' total change (the coupling, a tree's edge
+#: Laplacian, is invertible: condition number about 60), and (20, 38) the walk of impose_bone_lengths from the
+#: root moved so (its row of that map, every joint) along the scaled bones (_PATH): [root move | walk] applied
+#: to [bones - start; scaled bones].
 _JOINT_FROM_BONE_CHANGE = _JOINT_FROM_FIX @ np.linalg.inv(_BONE_COUPLING)
-_ROOT_FROM_BONE_CHANGE = np.ascontiguousarray(_JOINT_FROM_BONE_CHANGE[ROOT])
+_WALK_FROM_STACKED = np.hstack([np.tile(_JOINT_FROM_BONE_CHANGE[ROOT], (N_UNIFORM_JOINTS, 1)), _PATH])
 
 
 @dataclass(frozen=True, eq=False)
@@ -468,7 +472,7 @@ def project_bone_lengths(
         acting = joint_known[..., BONE_CHILD] & joint_known[..., BONE_PARENT] & np.isfinite(lengths) & (lengths > 0)
         lengths = np.where(acting, lengths, 0.0)
     half = 0.5 * lengths
-    if everything and rounds > 0:
+    if everything and rounds > 0 and (half.ndim == 1 or half.shape[:-1] == out.shape[:-2]):
         fast = _project_known(out, half, rounds)
         if fast is not None:
             return fast
@@ -483,51 +487,82 @@ def project_bone_lengths(
     return out if everything else np.where(known, out, joints)
 
 
-def _bone_rounds(d: FloatArray, half: FloatArray, rounds: int, norms: FloatArray) -> FloatArray:
-    """`rounds` of project_bone_lengths' Jacobi rounds for skeletons with every joint and length known, run on
-    their bone vectors d (..., 19, 3) (half: (..., 19) or (19,), half the target lengths): a round moves the
-    bones by _BONE_COUPLING times its corrections, so it needs one product, not one to the bones and one back
-    to the joints (the engine runs 12 rounds a tick, each numpy call costing about a microsecond). Each round's
-    bone lengths go into norms[k] (norms: (>= rounds, ..., 19)) for the caller's test that no bone came near
-    zero length; none is tested inside the loop. Returns the bone vectors after the rounds."""
+def _bone_rounds(start: FloatArray, half: FloatArray, rounds: int, norms: FloatArray) -> FloatArray:
+    """`rounds` > 0 of project_bone_lengths' Jacobi rounds for N skeletons with every joint and length known, run
+    on their bone vectors, bone-major: start (19, N, 3); half (19, N), half the target lengths. Each round's bone
+    lengths go into norms[k] (norms: (>= rounds, 19, N)) for the caller's test that no bone came near zero
+    length; none is tested inside the loop. Returns (38, N, 3): the bone vectors after the rounds, then 19 rows
+    free for the caller.
+
+    A round is five numpy calls (the engine runs 12 rounds a tick, each call costing about a microsecond): the
+    lengths, the bones scaled to their half lengths beside the bones themselves in one (38, N, 3) buffer, and one
+    product with _ROUND_FROM_STACKED over every skeleton at once into the other buffer's bones."""
+    n_skeletons = start.shape[1]
+    # Two buffers in turn, with their views made once: [bones, scaled bones, the whole as a matrix, its bones].
+    views = []
+    for _ in range(2):
+        buffer = np.empty((2 * N_BONES, n_skeletons, 3))
+        matrix = buffer.reshape(2 * N_BONES, 3 * n_skeletons)
+        views.append((buffer, buffer[:N_BONES], buffer[N_BONES:], matrix, matrix[:N_BONES]))
+    views[0][1][...] = start
     with np.errstate(divide="ignore", invalid="ignore"):
         for k in range(rounds):
-            norm = np.sqrt(np.vecdot(d, d), out=norms[k])
-            d = d + _BONE_COUPLING @ ((half / norm - 0.5)[..., None] * d)
-    return d
+            _, bones, scaled, matrix, _ = views[k & 1]
+            norm = np.sqrt(np.vecdot(bones, bones), out=norms[k])
+            np.multiply((half / norm)[..., None], bones, out=scaled)
+            np.matmul(_ROUND_FROM_STACKED, matrix, out=views[(k + 1) & 1][4])
+    return views[rounds & 1][0]
 
 
 def _project_known(joints: FloatArray, half: FloatArray, rounds: int) -> FloatArray | None:
-    """project_bone_lengths' rounds for skeletons with every joint and length known (_bone_rounds), the joints
-    moved by the bone vectors' total change; None when a bone came near zero length in some round (the caller
-    then runs the rounds that leave such a bone out)."""
+    """project_bone_lengths' rounds (> 0) for skeletons (..., 20, 3) with every joint and length known
+    (_bone_rounds; half: (..., 19) or (19,)), the joints moved by the bone vectors' total change; None when a
+    bone came near zero length in some round (the caller then runs the rounds that leave such a bone out)."""
     if joints.size == 0:
         return joints
-    start = _BONE_FROM_JOINT @ joints
-    norms = np.empty((rounds, *start.shape[:-1]))
-    bones = _bone_rounds(start, half, rounds, norms)
-    return joints + _JOINT_FROM_BONE_CHANGE @ (bones - start) if norms.min() > 1e-9 else None
+    skeletons = joints.reshape(-1, N_UNIFORM_JOINTS, 3)
+    n_skeletons = skeletons.shape[0]
+    start = (_BONE_FROM_JOINT @ skeletons).transpose(1, 0, 2)
+    half_bones = half[:, None] if half.ndim == 1 else half.reshape(n_skeletons, N_BONES).T
+    norms = np.empty((rounds, N_BONES, n_skeletons))
+    stacked = _bone_rounds(start, half_bones, rounds, norms)
+    if not norms.min() > 1e-9:
+        return None
+    change = (stacked[:N_BONES] - start).reshape(N_BONES, 3 * n_skeletons)
+    moved = (_JOINT_FROM_BONE_CHANGE @ change).reshape(N_UNIFORM_JOINTS, n_skeletons, 3).transpose(1, 0, 2)
+    return joints + moved.reshape(joints.shape)
 
 
 def _impose_known(joints: FloatArray, lengths: FloatArray, rounds: int) -> FloatArray | None:
-    """impose_bone_lengths for skeletons with every joint and length known (lengths > 0), `rounds` > 0 and
-    lengths (19,) or one row per skeleton: the rounds on the bone vectors (_bone_rounds), then the walk from the
-    root with them, without going back to the joints in between (only the root's move is needed). None when
-    that does not apply or a bone came near zero length (the caller then takes the general path)."""
+    """impose_bone_lengths for skeletons (..., 20, 3) with every joint and length known (lengths > 0),
+    `rounds` > 0 and lengths (19,) or one row per skeleton: the rounds on the bone vectors (_bone_rounds), then
+    the walk from the root with them, without going back to the joints in between (only the root's move is
+    needed). None when that does not apply or a bone came near zero length (the caller then takes the general
+    path)."""
     if joints.size == 0 or (lengths.ndim > 1 and lengths.shape[:-1] != joints.shape[:-2]):
         return None
     # Sums instead of np.isfinite(...).all(): fewer calls; the lengths are positive, so their sum is finite
     # exactly when they are (an overflowing sum only sends the call down the general path).
     if not ((lengths > 0).all() and np.isfinite(joints.sum() + lengths.sum())):
         return None
-    start = _BONE_FROM_JOINT @ joints
-    norms = np.empty((rounds + 1, *start.shape[:-1]))
-    bones = _bone_rounds(start, 0.5 * lengths, rounds, norms)
+    skeletons = joints.reshape(-1, N_UNIFORM_JOINTS, 3)
+    n_skeletons = skeletons.shape[0]
+    start = (_BONE_FROM_JOINT @ skeletons).transpose(1, 0, 2)
+    lengths_bones = lengths[:, None] if lengths.ndim == 1 else lengths.reshape(n_skeletons, N_BONES).T
+    norms = np.empty((rounds + 1, N_BONES, n_skeletons))
+    stacked = _bone_rounds(start, 0.5 * lengths_bones, rounds, norms)
+    bones = stacked[:N_BONES]
     norm = np.sqrt(np.vecdot(bones, bones), out=norms[rounds])
     if not norms.min() > 1e-9:
         return None
-    root = joints[..., ROOT, :] + _ROOT_FROM_BONE_CHANGE @ (bones - start)
-    return root[..., None, :] + _PATH @ (bones * (lengths / norm)[..., None])
+    # The buffer becomes [bones - start; bones scaled to their lengths] for one product with the walk.
+    np.multiply((lengths_bones / norm)[..., None], bones, out=stacked[N_BONES:])
+    np.subtract(bones, start, out=bones)
+    walked = (_WALK_FROM_STACKED @ stacked.reshape(2 * N_BONES, 3 * n_skeletons)).reshape(
+        N_UNIFORM_JOINTS, n_skeletons, 3
+    )
+    walked += skeletons[:, ROOT]
+    return np.ascontiguousarray(walked.transpose(1, 0, 2)).reshape(joints.shape)
 
 
 def impose_bone_lengths(
