@@ -23,7 +23,7 @@ from shared import protocol
 from shared.filters import JointAveragingFilter, OneEuroFilter
 from shared.packets import pack_bodies
 from shared.protocol import MAX_BODIES
-from shared.topology import ROOT, JointStatus, Topology, to_uniform
+from shared.topology import N_UNIFORM_JOINTS, ROOT, JointStatus, Topology, to_uniform
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -108,6 +108,8 @@ class SensorPipeline:
     def __init__(self, sensor_id: str, topology: Topology, smoothing: Smoothing | None = None) -> None:
         self.sensor_id = sensor_id
         self.topology = topology
+        # A Kinect v1 (and the simulator) reports joints in the uniform order: no mapping to do.
+        self._in_uniform_order = np.array_equal(topology.uniform_index, np.arange(N_UNIFORM_JOINTS))
         self._seq = 0
         self._smoothers: dict[int, tuple[JointSmoother, int]] = {}
         self._make_smoother: Callable[[], JointSmoother] | None = None
@@ -138,12 +140,28 @@ class SensorPipeline:
         for body_id in stale:
             del self._smoothers[body_id]
 
+    def _to_uniform(
+        self, joints_m: FloatArray, status: npt.NDArray[np.int8]
+    ) -> tuple[FloatArray, npt.NDArray[np.int8]]:
+        """to_uniform, without its copies where the source's arrays are uniform already (settle_status copies)."""
+        if (
+            self._in_uniform_order
+            and type(joints_m) is np.ndarray
+            and joints_m.dtype == np.float64
+            and joints_m.shape == (N_UNIFORM_JOINTS, 3)
+            and type(status) is np.ndarray
+            and status.dtype == np.int8
+            and status.shape == (N_UNIFORM_JOINTS,)
+        ):
+            return joints_m, status
+        return to_uniform(joints_m, status, self.topology)
+
     def uniform_bodies(self, frame: SensorFrame) -> list[tuple[int, FloatArray, npt.NDArray[np.int8]]]:
         """The frame's bodies on the uniform skeleton, statuses settled and smoothed: (body_id, (20,3), (20,))."""
         self._forget_absent(frame.t_capture_ns)
         bodies = []
         for body in frame.bodies:
-            joints, status = to_uniform(body.joints_m, body.status, self.topology)
+            joints, status = self._to_uniform(body.joints_m, body.status)
             joints, status = settle_status(joints, status)
             joints = self._smooth(body.body_id, frame.t_capture_ns, joints)
             # Smoothing keeps NaN where the joint is unknown; a joint known now but NaN after the average
