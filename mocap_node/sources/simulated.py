@@ -96,7 +96,7 @@ class SimulatedSource:
         now_ns: Callable[[], int] = time.time_ns,
         sleep: Callable[[float], Awaitable[object]] = asyncio.sleep,
         max_lag_s: float = 1.0,
-        batch_s: float = 1.0,
+        batch_s: float = 2.0,
         call_later: CallLater | None = None,
     ) -> None:
         self.room = room
@@ -217,8 +217,9 @@ class SimulatedSource:
             await self._stop(batches)
 
     # --- the live session, a batch at a time -----------------------------------------------------------------
-    # The room is simulated a batch ahead (about a second of frames, vectorised over frames, in a worker thread),
-    # so the event loop only paces: one frame at a time costs ~30 times as much CPU per frame.
+    # The room is simulated a batch ahead (two seconds of frames, vectorised over frames, in a worker thread),
+    # so the event loop only paces: one frame at a time costs ~30 times as much CPU per frame, and a batch of two
+    # seconds costs a quarter less per frame than one of a second (arc3: 63 against 88 us a frame).
     def _simulate_batch(self, k0: int) -> list[_Simulated]:
         """Frames k0 .. k0 + batch - 1 of the live session (run in a worker thread; the lock keeps batches of
         one source from running at once, as they advance the session's body ids)."""
