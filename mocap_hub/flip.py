@@ -14,6 +14,7 @@ consensus of the other views is mirrored. Everything is vectorised over the sens
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Hashable, Sequence
 from itertools import repeat
 
@@ -59,6 +60,9 @@ _LABEL_FREE_A = np.concatenate([_CENTRAL, _PAIR_LEFT])
 _LABEL_FREE_B = np.concatenate([_CENTRAL, _PAIR_RIGHT])
 _N_LABEL_FREE = len(_LABEL_FREE_A)
 _N_LATERAL = len(_LATERAL)
+#: up to this many views a tick, FlipRepair.decide's per-view decisions are made in Python floats (cheaper than
+#: numpy calls on so few)
+_VIEWS_IN_PYTHON = 16
 #: the columns of FlipRepair's per-view state
 _JITTER, _TICKS, _EVIDENCE = 0, 1, 2
 #: views' slots in FlipRepair's arrays: a slice when consecutive, else (N,) indices
@@ -188,23 +192,44 @@ class FlipRepair:
                 f"FlipRepair.decide: joints_world_m and fused_world_m must be ({n}, 20, 3); got {joints.shape}, "
                 f"{fused.shape}"
             )
-        before = self.previous(keys)
+        before_list = list(map(self._mirrored.get, keys, repeat(False)))
         # (N, 2): the fit as reported and with the left/right labels swapped; the same gather gives the label-free
         # residuals _turn_by_jitter measures (np.take: several times cheaper than fancy indexing over many bodies)
         offset = np.take(joints, _GATHER_REPORTED, axis=1) - np.take(fused, _GATHER_FUSED, axis=1)
         fit = _mean_known_distance(offset[:, : 2 * _N_LATERAL].reshape(n, 2, _N_LATERAL, 3))
-        gain = fit[:, 0] - fit[:, 1]  # > 0: the swapped labels fit better
-        by_fit = np.where(before, gain > -self.hysteresis_m, gain > self.hysteresis_m)
-        have_fit = np.isfinite(gain)
-
-        decided = np.where(have_fit, by_fit, before)
+        # gain > 0: the swapped labels fit better; a view's state changes only past the hysteresis
+        hysteresis = self.hysteresis_m
+        decided_list: list[bool] | None = None
+        if n <= _VIEWS_IN_PYTHON:
+            # Few views (the usual case): the per-view decisions in Python floats, the same comparisons.
+            gain_list = [as_reported - swapped for as_reported, swapped in fit.tolist()]
+            fit_list = [math.isfinite(g) for g in gain_list]
+            decided_list = [
+                ((g > -hysteresis) if was else (g > hysteresis)) if known else was
+                for g, was, known in zip(gain_list, before_list, fit_list, strict=True)
+            ]
+            before = np.array(before_list, dtype=bool)
+            have_fit = np.array(fit_list, dtype=bool)
+            decided = np.array(decided_list, dtype=bool)
+            all_fit, changed = all(fit_list), decided_list != before_list
+        else:
+            before = np.array(before_list, dtype=bool)
+            gain = fit[:, 0] - fit[:, 1]
+            by_fit = np.where(before, gain > -hysteresis, gain > hysteresis)
+            have_fit = np.isfinite(gain)
+            decided = np.where(have_fit, by_fit, before)
+            all_fit, changed = bool(have_fit.all()), bool((decided != before).any())
+        unchanged = decided
         if n > 1:
             group = self._groups(fused, person)
-            decided = self._keep_mixed_states(keys, group, before, decided, have_fit, gain)
+            if changed:
+                if decided_list is not None:
+                    gain = np.array(gain_list)
+                decided = self._keep_mixed_states(keys, group, before, decided, have_fit, gain)
             # The points of joints - fused that a left/right swap leaves alone: the central joints and the
             # midpoints of the left/right pairs (a central joint is its own partner: half of twice it is itself).
             label_free = 0.5 * (offset[:, _FREE_A] + offset[:, _FREE_B])
-            decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit)
+            decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit, all_fit)
         if consensus_forward is not None:
             hint = np.asarray(consensus_forward, dtype=np.float64)
             forward = forward_direction(joints)
@@ -212,8 +237,10 @@ class FlipRepair:
             by_facing = cos < self.cos_limit
             use_facing = ~have_fit & np.isfinite(cos)
             decided = np.where(use_facing, by_facing, decided)
-        self.flips += int(np.count_nonzero(decided != before))
-        self._mirrored.update(zip(keys, decided.tolist(), strict=True))
+        if decided is not unchanged or decided_list is None:
+            decided_list = decided.tolist()
+        self.flips += sum(map(operator.ne, decided_list, before_list))
+        self._mirrored.update(zip(keys, decided_list, strict=True))
         return decided
 
     @staticmethod
@@ -233,11 +260,12 @@ class FlipRepair:
         label_free: FloatArray,
         decided: BoolArray,
         have_fit: BoolArray,
+        all_fit: bool,
     ) -> BoolArray:
         """decided, with every person turned over whose evidence of wrong labels passed TURN_EVIDENCE.
 
         label_free: (N, 12, 3) each view's label-free points of joints - fused (see decide), NaN where either is
-        unknown.
+        unknown; all_fit: have_fit.all().
 
         Fit to the fused skeleton cannot tell a person whose labels are right from one whose labels and every
         view's state are all the wrong way round (a person born from a mirrored view keeps it): each labelling
@@ -254,7 +282,7 @@ class FlipRepair:
         jitter, ticks = state[:, _JITTER], state[:, _TICKS]
         # A low quantile over the points: occluded (inferred) joints jitter far more, and a view of the front
         # loses some of them behind the other person. (moved >= 0: its sum is finite when every value is.)
-        if math.isfinite(np.add.reduce(moved, axis=None)) and bool(have_fit.all()) and ticks.min() > 0:
+        if all_fit and math.isfinite(np.add.reduce(moved, axis=None)) and ticks.min() > 0:
             # Every point of every view known, and every view averaging already (the usual case): the quantile
             # is the same element of every row, and every view's average moves.
             sample = np.partition(moved, _QUANTILE_ALL_KNOWN, axis=1)[:, _QUANTILE_ALL_KNOWN]

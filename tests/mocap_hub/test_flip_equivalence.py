@@ -124,3 +124,38 @@ def test_upper_and_lower_forward_directions_in_one_pass_equal_forward_direction(
         want = np.concatenate([forward_direction(joints, "upper"), forward_direction(joints, "lower")])
         got = forward_directions_upper_lower(joints)
         assert got.tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_few_views_decide_in_python_as_many_views_do_in_numpy(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """decide's per-view decisions in Python floats (few views) and in numpy (many) agree tick by tick: views
+    mirrored and not, some flipping mid-way (hysteresis), ambiguous ones, unknown joints and fused skeletons."""
+    rng = np.random.default_rng(seed)
+    truth = np.stack([standing_skeleton(yaw_deg=-20.0), standing_skeleton(yaw_deg=150.0) + np.array([0.9, 0.0, 0.2])])
+    keys = [(f"s{k}", 0) for k in range(6)]
+    person = np.array([0, 0, 0, 1, 1, 1])
+    repairs = []
+    for limit in (100, 0):
+        monkeypatch.setattr(flip, "_VIEWS_IN_PYTHON", limit)
+        repairs.append(FlipRepair())
+    mirrored = np.array([False, True, False, True, False, False])
+    for tick in range(60):
+        if tick == 30:
+            mirrored[[0, 4]] = True  # two trackers change their minds
+        joints = truth[person] + rng.normal(0.0, 0.02 + 0.03 * mirrored[:, None, None], (6, 20, 3))
+        joints = np.where(mirrored[:, None, None], joints[:, UNIFORM.mirror], joints)
+        if tick % 9 == 4:
+            joints[2] = np.tile(truth[0, [UNIFORM.index("Spine")]], (20, 1))  # ambiguous: fits both ways
+        if tick % 11 == 5:
+            joints[rng.random((6, 20)) < 0.1] = np.nan
+        fused = truth[person] + rng.normal(0.0, 0.005, (6, 20, 3))
+        if tick < 3:
+            fused[3:] = np.nan  # person 1 has no fused skeleton yet: the facing hint decides
+        hint = np.tile([0.0, 0.0, -1.0], (6, 1))
+        got = []
+        for repair, limit in zip(repairs, (100, 0), strict=True):
+            monkeypatch.setattr(flip, "_VIEWS_IN_PYTHON", limit)
+            decided = repair.decide(keys, joints, fused, consensus_forward=hint, person=person)
+            got.append((decided.tolist(), repair.flips, repair.kept_person_states, repair.turned_persons,
+                        repair._view_state[:6].tobytes()))  # fmt: skip
+        assert got[0] == got[1]
