@@ -24,6 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+try:  # numpy's einsum without its Python wrapper (about 1.5 us a call, several calls a tick); same results
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
+
 from shared.kinematics import ROOT_REFERENCE
 from shared.protocol import Frame
 from shared.topology import (
@@ -138,7 +143,7 @@ def _forward_kinematics(
         # The parent's direction where the parent bone is not rebuilt: from the raw joints, with its level's sign.
         raw_parent = raw.take(_PARENT_JOINT, axis=1) - raw.take(_GRANDPARENT_JOINT, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):  # a raw joint unknown or two on one spot
-            raw_parent /= np.sqrt(np.einsum("ikn,ikn->kn", raw_parent, raw_parent))
+            raw_parent /= np.sqrt(_einsum("ikn,ikn->kn", raw_parent, raw_parent))
         raw_parent *= _PARENT_LEVEL_SIGN
     # Stored bones first, so that the offsets go to the path product without a copy; worked on as (3, 19, N).
     directions_by_bone = np.empty((N_BONES, 3, n))
@@ -148,7 +153,7 @@ def _forward_kinematics(
             if _REFERENCE_AXIS >= 0:
                 directions[:, level] = rotation[:, _REFERENCE_AXIS, level]
             else:
-                directions[:, level] = np.einsum("ijkn,j->ikn", rotation[:, :, level], _ROOT_REFERENCE)
+                directions[:, level] = _einsum("ijkn,j->ikn", rotation[:, :, level], _ROOT_REFERENCE)
             continue
         if isinstance(parent_position, slice):
             a = directions[:, parent_position]
@@ -156,7 +161,7 @@ def _forward_kinematics(
             a = directions.take(parent_position, axis=1)
         if not every_bone:
             a = np.where(from_rebuilt[level], a, raw_parent[:, level])
-        np.einsum("ijkn,jkn->ikn", rotation[:, :, level], a, out=directions[:, level])
+        _einsum("ijkn,jkn->ikn", rotation[:, :, level], a, out=directions[:, level])
     offsets_by_bone = bone_length_m[:, None] * directions_by_bone
     if every_bone:
         joints = (_SIGNED_PATH @ offsets_by_bone.reshape(N_BONES, -1)).reshape(N_UNIFORM_JOINTS, 3, n)
@@ -575,7 +580,7 @@ class FrameAligner:
             at: tuple[IntArray, IntArray, IntArray] = (sensor[:, None], slot[:, None], self._body_slots[:n_bodies])
             body_keys = keys.reshape(-1)
         else:
-            fi, bi = np.nonzero(keys)
+            fi, bi = keys.nonzero()
             at = (sensor[fi], slot[fi], bi)
             body_keys = keys[fi, bi]
         packet = self._packet[at].reshape(n, _PACKET)
@@ -643,11 +648,11 @@ class FrameAligner:
         meta = self._meta[:n_sensors]
         meta[:, _T, _NO_FRAME] = t_tick_ns - deadline - 1
         meta[:, _T_AFTER, _NO_FRAME] = -t_tick_ns - deadline
-        frames = np.argmin((pair - meta[:, :2]).view(np.uint64), axis=2)
+        frames = (pair - meta[:, :2]).view(np.uint64).argmin(axis=2)
         rows = self._sensor_rows[:n_sensors]
         todo = self._stale[rows, frames]
         if np.count_nonzero(todo):
-            side, s = np.nonzero(todo.T)  # the earlier frames first, then the later ones
+            side, s = todo.T.nonzero()  # the earlier frames first, then the later ones
             self._build(s, frames[s, side], n_bodies, bone_length_of)
         sensor_grid, slot_grid, s_flat, b_flat = self._grid(n_sensors, n_bodies)
         # Per (sensor, body slot): the body keys of the earlier frame and of the later one, (S * B, 2).
@@ -678,19 +683,20 @@ class FrameAligner:
             times = meta if n_bodies == 1 and n == n_sensors else meta[s_idx]  # (N, 2, 3)
             if not paired:  # every body held (no later frame, as when the tick follows the newest frames)
                 w = np.zeros(n)
-                t_after, seq_after = times[:, 0, _T], np.full(n, -1, dtype=np.int64)
+                t_after, seq_after = times[:, 0, _T], np.empty(n, dtype=np.int64)
+                seq_after.fill(-1)
                 joints = first[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
                 nearer = first[:, _AFTER_JOINTS]
             else:
                 pair_of = key_after != 0
                 t_first, t_second = times[:, 0, _T], times[:, 1, _T]
-                w_lerp = np.minimum(np.maximum((t_tick_ns - t_first) / np.maximum(t_second - t_first, 1), 0.0), 1.0)
                 if paired == n:
-                    w = w_lerp
+                    # Both frames there: t_first <= t_tick < t_second, so the weight needs no guard and no clip.
+                    w = (t_tick_ns - t_first) / (t_second - t_first)
                     later = times[:, 1]
                     joints_second = second[:, _JOINTS]
-                else:
-                    w = np.where(pair_of, w_lerp, 0.0)
+                else:  # (the later time of a held body is the empty frame's: guarded, then not used)
+                    w = np.where(pair_of, (t_tick_ns - t_first) / np.maximum(t_second - t_first, 1), 0.0)
                     # A held body: its earlier frame's time on both sides, no later seq.
                     later = np.where(pair_of[:, None], times[:, 1], times[:, 0] * _HELD_SCALE + _HELD_SHIFT)
                     joints_second = np.where(pair_of[:, None], second[:, _JOINTS], first[:, _JOINTS])
