@@ -164,38 +164,42 @@ _BEST_VARIANCE_MM2 = SIGMA_FACE_ON_MM * SIGMA_FACE_ON_MM + BIAS_MM * BIAS_MM
 #: every facing angle, since a tracked sigma never exceeds 3 x SIGMA_FACE_ON_MM or SIGMA_BACK_MM (test_merge_equivalence
 #: pins it; error_variance_mm2 keeps the general form).
 _INFERRED_WEIGHT = _BEST_VARIANCE_MM2 / (SIGMA_INFERRED_MM * SIGMA_INFERRED_MM + BIAS_MM * BIAS_MM)
-#: (3, 20) the column of a view's weight table (_view_variance_weight) that each joint takes, by status (rows:
+#: (3, 20) the column of a view's weight table (_view_weight_table) that each joint takes, by status (rows:
 #: unknown, inferred, tracked): 4 (zero), 3 (the inferred weight), or its governing angle's tracked weight.
 _VIEW_COLUMN = np.stack([np.full(N_UNIFORM_JOINTS, 4), np.full(N_UNIFORM_JOINTS, 3), _GOVERNING_ANGLE]).astype(np.intp)
-#: the gather indices of the last statuses seen per shape (_gather_index): a tick's statuses are nearly always
-#: the last tick's. Keyed on the statuses' bytes, so any caller may share it; one entry per (P, S, 20) shape.
-_GATHER_CACHE: dict[tuple[int, ...], tuple[bytes, npt.NDArray[np.intp]]] = {}
-_GATHER_CACHE_SIZE = 64
+#: the gather indices of the last statuses seen per use and shape (_status_index): a tick's statuses are nearly
+#: always the last tick's. Keyed on the statuses' bytes, so any caller may share it; one entry per use and shape.
+_INDEX_CACHE: dict[tuple[str, tuple[int, ...], str], tuple[bytes, npt.NDArray[np.intp]]] = {}
+_INDEX_CACHE_SIZE = 64
 
 
-def _gather_index(states: npt.NDArray[np.int8]) -> npt.NDArray[np.intp]:
-    """(P, 20, S) flat indices into a (P, S, 5) table of view weights (_view_variance_weight) for statuses
-    (P, S, 20): view (p, s), column by each joint's status (above 2 counts as tracked, below 0 as unknown) and
-    governing angle; joint-major, as the weighted merge works."""
+def _status_index(use: str, states: npt.NDArray[np.int8]) -> npt.NDArray[np.intp]:
+    """Flat indices into a table of per-view weights for statuses (..., 20) (a status above 2 counts as
+    tracked, below 0 as unknown), cached (_INDEX_CACHE). use "merge": (P, S, 20) statuses into the (P, S, 5)
+    _view_weight_table, the result joint-major (P, 20, S) as the weighted merge works; "tracked": (..., 20) into
+    a (..., 4) table (tracked_variance_weight: only TRACKED counts), the result (..., 20)."""
     key = states.tobytes()
-    cached = _GATHER_CACHE.get(states.shape)
+    where = (use, states.shape, states.dtype.str)
+    cached = _INDEX_CACHE.get(where)
     if cached is not None and cached[0] == key:
         return cached[1]
-    n_persons, n_sensors = states.shape[:2]
-    column = _VIEW_COLUMN[np.clip(states, 0, 2), np.arange(N_UNIFORM_JOINTS)]
-    view = np.arange(0, 5 * n_persons * n_sensors, 5).reshape(n_persons, n_sensors, 1)
-    index = np.ascontiguousarray(np.swapaxes(view + column, 1, 2))
-    if len(_GATHER_CACHE) >= _GATHER_CACHE_SIZE:
-        _GATHER_CACHE.clear()
-    _GATHER_CACHE[states.shape] = (key, index)
+    n_views = states.size // N_UNIFORM_JOINTS
+    if use == "merge":
+        column = _VIEW_COLUMN[np.clip(states, 0, 2), np.arange(N_UNIFORM_JOINTS)]
+        view = np.arange(0, 5 * n_views, 5).reshape(*states.shape[:-1], 1)
+        index = np.ascontiguousarray(np.swapaxes(view + column, 1, 2))
+    else:
+        column = np.where(states == JointStatus.TRACKED, _GOVERNING_ANGLE, 3)
+        index = np.arange(0, 4 * n_views, 4).reshape(*states.shape[:-1], 1) + column
+    if len(_INDEX_CACHE) >= _INDEX_CACHE_SIZE:
+        _INDEX_CACHE.clear()
+    _INDEX_CACHE[where] = (key, index)
     return index
 
 
-def _view_weight_table(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, health: FloatArray) -> FloatArray:
-    """(P, S, 5) each view's variance weights x health (S,), by column: tracked at each of its three governing
-    angles (|alpha|, |beta| and their mean: joint_angles_deg), inferred, unknown (0). alpha_deg, beta_deg: (P, S).
-    Gathered by _gather_index, it gives variance_weight(joint_angles_deg(alpha_deg, beta_deg), states) x health:
-    the formula runs per view, not per joint."""
+def _tracked_view_weights(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, out: FloatArray) -> None:
+    """Into out (..., 3): the variance weights of a tracked joint at each of a view's three governing angles
+    (|alpha|, |beta| and their mean, as joint_angles_deg); alpha_deg, beta_deg: (...)."""
     a = np.abs(np.asarray(alpha_deg, dtype=np.float64))
     b = np.abs(np.asarray(beta_deg, dtype=np.float64))
     angles = np.empty((*a.shape, 3))
@@ -203,11 +207,34 @@ def _view_weight_table(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, health
     angles[..., 1] = b
     angles[..., 2] = 0.5 * (np.fmax(a, b) + np.fmin(a, b))  # the mean, or whichever is known (fmax/fmin skip NaN)
     sigma = _tracked_sigma_mm(angles)
-    table = np.zeros((*a.shape, 5))
-    table[..., :3] = _BEST_VARIANCE_MM2 / (sigma * sigma + BIAS_MM * BIAS_MM)
+    out[...] = _BEST_VARIANCE_MM2 / (sigma * sigma + BIAS_MM * BIAS_MM)
+
+
+def _view_weight_table(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, health: FloatArray) -> FloatArray:
+    """(P, S, 5) each view's variance weights x health (S,), by column: tracked at each of its three governing
+    angles, inferred, unknown (0). alpha_deg, beta_deg: (P, S). Gathered by _status_index("merge", states), it
+    gives variance_weight(joint_angles_deg(alpha_deg, beta_deg), states) x health, joint-major: the formula runs
+    per view, not per joint."""
+    table = np.zeros((*np.shape(alpha_deg), 5))
+    _tracked_view_weights(alpha_deg, beta_deg, table[..., :3])
     table[..., 3] = _INFERRED_WEIGHT
     table *= health[:, None]
     return table
+
+
+def tracked_variance_weight(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, status: npt.ArrayLike) -> FloatArray:
+    """(..., 20) the variance weight of each tracked joint, 0 for the others: the same as
+    np.where(status == TRACKED, variance_weight(joint_angles_deg(alpha_deg, beta_deg), status), 0.0) (the
+    calibration's joint weights), worked out per view and gathered by status. alpha_deg, beta_deg: (...) each
+    view's facing angles; status: (..., 20)."""
+    states = np.asarray(status)
+    shape = np.shape(alpha_deg)
+    if np.shape(beta_deg) != shape or states.shape != (*shape, N_UNIFORM_JOINTS):  # shapes that only broadcast
+        angles = joint_angles_deg(alpha_deg, beta_deg)
+        return np.where(states == JointStatus.TRACKED, variance_weight(angles, states), 0.0)
+    table = np.zeros((*shape, 4))
+    _tracked_view_weights(alpha_deg, beta_deg, table[..., :3])
+    return np.take(table, _status_index("tracked", states))
 
 
 def error_variance_mm2(angle_deg: npt.ArrayLike, status: npt.ArrayLike) -> FloatArray:
@@ -293,7 +320,7 @@ def _max_over_sensors(values: npt.NDArray[_Scalar]) -> npt.NDArray[_Scalar]:
     argmax runs vectorised along short rows, where max does not (about a third of the cost at 32 sensors)."""
     start = _ROW_START.get(values.shape)
     if start is None:
-        if len(_ROW_START) >= _GATHER_CACHE_SIZE:
+        if len(_ROW_START) >= _INDEX_CACHE_SIZE:
             _ROW_START.clear()
         start = _ROW_START[values.shape] = np.arange(0, values.size, values.shape[-1]).reshape(values.shape[:-1])
     return np.take(values, start + values.argmax(axis=-1))
@@ -349,7 +376,7 @@ def merge_weighted(
     agree_ok = np.where(ok, agree, 0.0)
     if facing == "variance":
         table = _view_weight_table(alpha_deg, beta_deg, health)
-        index = _gather_index(states)
+        index = _status_index("merge", states)
         quality = np.take(table, index)
         prior = np.take(table * agree_ok[..., None], index)
     else:

@@ -376,6 +376,29 @@ def test_facing_weights_match_the_oracle() -> None:
     assert merge.variance_weight(30.0, 2) == pytest.approx(old_variance_weight(30.0, 2), rel=1e-14)
 
 
+def test_tracked_variance_weight_is_the_engines_calibration_weight() -> None:
+    """tracked_variance_weight against the expression it stands for (engine._calibration_weights), for views
+    (M,) and (P, S), statuses beyond 0..2, a status changing in place between calls, and shapes that only
+    broadcast."""
+    rng = np.random.default_rng(12)
+    for shape in [(1,), (7,), (3, 5), (0,)]:
+        alpha = rng.uniform(-200.0, 200.0, size=shape)
+        beta = rng.uniform(-200.0, 200.0, size=shape)
+        alpha[rng.random(shape) < 0.2] = np.nan
+        beta[rng.random(shape) < 0.2] = np.nan
+        status = rng.integers(-1, 4, size=(*shape, 20)).astype(np.int8)
+        for _ in range(3):
+            want = np.where(
+                status == JointStatus.TRACKED, old_variance_weight(old_joint_angles_deg(alpha, beta), status), 0.0
+            )
+            np.testing.assert_allclose(merge.tracked_variance_weight(alpha, beta, status), want, rtol=1e-14, atol=0)
+            status[rng.random(status.shape) < 0.3] = JointStatus.TRACKED
+    alpha, beta = rng.uniform(-90.0, 90.0, size=(2, 4))
+    status = np.full((3, 4, 20), JointStatus.TRACKED, dtype=np.int8)
+    want = np.where(status == 2, old_variance_weight(old_joint_angles_deg(alpha, beta), status), 0.0)
+    np.testing.assert_allclose(merge.tracked_variance_weight(alpha, beta, status), want, rtol=1e-14, atol=0)
+
+
 def _skeletons(rng: np.random.Generator, n: int, noise_m: float) -> tuple[np.ndarray, np.ndarray]:
     truth = standing_skeleton()
     joints = truth + rng.normal(0.0, 0.4, size=(n, 1, 3)) + rng.normal(0.0, noise_m, size=(n, 20, 3))
