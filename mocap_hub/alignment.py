@@ -103,7 +103,7 @@ def _rotation_matrices(rotvec: FloatArray) -> FloatArray:
     itself, R = cos(t) I + sin(t)/t [r]x + (1 - cos(t))/t^2 r r^T, so no axis is divided out. Components come
     first, so that every operation runs along the K * N rotations at once."""
     _, k, n = rotvec.shape
-    theta = np.sqrt(np.add.reduce(rotvec * rotvec, axis=0))
+    theta = np.sqrt(_einsum("ikn,ikn->kn", rotvec, rotvec))
     safe = np.maximum(theta, 1e-150)  # theta = 0: the skew and outer terms vanish with r, any finite factor does
     cos = np.cos(theta)
     matrices = rotvec[:, None] * rotvec[None, :]
@@ -418,12 +418,13 @@ _P_VALID = slice(_P_ROOT.stop, _P_ROOT.stop + N_BONES)
 _P_BONES = slice(_P_VALID.stop, _P_VALID.stop + N_BONES)
 _P_STATUS = slice(_P_BONES.stop, _P_BONES.stop + N_UNIFORM_JOINTS)
 _PACKET = _P_STATUS.stop
-# A stored frame's times, one int64 triple per ring slot: its hub time t, 1 - t and its seq. The bracket search
+# A stored frame's times, one int64 column per ring slot: its hub time t, 1 - t and its seq. The bracket search
 # reads the first two as one array: u = t_tick - t is in [0, deadline] for a frame that may serve as the earlier
 # one, the nearest with the smallest u; u = -t_tick - (1 - t) = t - t_tick - 1 is in [0, deadline - 1] for one that
 # may serve as the later. Taken as unsigned, u of a frame on the wrong side is huge, so both sides are one argmin;
 # the empty frame's u is set to just beyond the deadline at each tick, so that it wins where no frame serves.
-_T, _T_AFTER, _SEQ = 0, 1, 2
+# The fourth row flags a frame pushed and not rebuilt yet.
+_T, _T_AFTER, _SEQ, _STALE = 0, 1, 2, 3
 
 
 class FrameAligner:
@@ -468,7 +469,7 @@ class FrameAligner:
 
     def _alloc(self, n: int) -> None:
         c, b = self.capacity + 1, self.max_bodies  # slot 0 is the empty frame
-        self._meta = np.zeros((n, 3, c), dtype=np.int64)  # (sensor, what, slot): the bracket reduces along slots
+        self._meta = np.zeros((n, 4, c), dtype=np.int64)  # (sensor, what, slot): the bracket reduces along slots
         self._meta[:, _T] = _EMPTY
         self._meta[:, _T_AFTER] = -_EMPTY
         self._meta[:, _SEQ] = -1
@@ -479,11 +480,10 @@ class FrameAligner:
         self._raw = np.full((n, c, b, N_UNIFORM_JOINTS, 3), np.nan)
         # What the ticks read (see _ROW): bone lengths and angles from the packet, joints once rebuilt.
         self._rows = np.full((n, c, b, _ROW), np.nan)
-        self._stale = np.zeros((n, c), dtype=bool)  # a frame pushed and not rebuilt yet
         self._sensor_rows = np.arange(n)[:, None]
         self._used_bodies = 0  # the largest body count held, so ticks gather only that many
 
-    _ARRAYS = ("_meta", "_body_key", "_packet", "_raw", "_rows", "_stale")
+    _ARRAYS = ("_meta", "_body_key", "_packet", "_raw", "_rows")
 
     def _grow(self) -> None:
         old = {name: getattr(self, name) for name in self._ARRAYS}
@@ -529,8 +529,8 @@ class FrameAligner:
         self._meta[i, _T] = _EMPTY
         self._meta[i, _T_AFTER] = -_EMPTY
         self._meta[i, _SEQ] = -1
+        self._meta[i, _STALE] = 0
         self._body_key[i] = 0
-        self._stale[i] = False
         self._next[i] = 1
 
     def push(self, frame: Frame, t_hub_ns: int) -> bool:
@@ -544,7 +544,7 @@ class FrameAligner:
         meta[_T, c] = t
         meta[_T_AFTER, c] = 1 - t
         meta[_SEQ, c] = frame.seq
-        self._stale[i, c] = True
+        meta[_STALE, c] = 1
         bodies = frame.bodies[: self.max_bodies]
         self.dropped_bodies += len(frame.bodies) - len(bodies)
         keys = self._body_key[i, c]
@@ -571,7 +571,7 @@ class FrameAligner:
 
     def _build(self, sensor: IntArray, slot: IntArray, n_bodies: int, bone_length_of: BoneLengthLookup) -> None:
         """Rebuild (forward kinematics) the frames (sensor, slot), (F,) each, all at once."""
-        self._stale[sensor, slot] = False
+        self._meta[sensor, _STALE, slot] = 0
         keys = self._body_key[sensor, slot, :n_bodies]
         n = np.count_nonzero(keys)
         if not n:
@@ -650,7 +650,8 @@ class FrameAligner:
         meta[:, _T_AFTER, _NO_FRAME] = -t_tick_ns - deadline
         frames = (pair - meta[:, :2]).view(np.uint64).argmin(axis=2)
         rows = self._sensor_rows[:n_sensors]
-        todo = self._stale[rows, frames]
+        meta = self._meta[rows, :, frames]  # (S, 2, 4): each side's hub time, 1 - time, seq, stale
+        todo = meta[:, :, _STALE]
         if np.count_nonzero(todo):
             side, s = todo.T.nonzero()  # the earlier frames first, then the later ones
             self._build(s, frames[s, side], n_bodies, bone_length_of)
@@ -658,7 +659,6 @@ class FrameAligner:
         # Per (sensor, body slot): the body keys of the earlier frame and of the later one, (S * B, 2).
         keys = self._body_key[sensor_grid, frames[:, None, :], slot_grid].reshape(-1, 2)
         key_before, key_after = keys[:, 0], keys[:, 1]
-        meta = self._meta[rows, :, frames]  # (S, 2, 3): each side's hub time, 1 - time, seq
         paired = np.count_nonzero(key_after)
         if not paired:
             usual = True
@@ -680,7 +680,7 @@ class FrameAligner:
                 key_before, key_after = key_before[present], key_after[present]
                 body_rows = self._rows[s_idx[:, None], frames[s_idx], b_idx[:, None]]
             first, second = body_rows[:, 0], body_rows[:, 1]
-            times = meta if n_bodies == 1 and n == n_sensors else meta[s_idx]  # (N, 2, 3)
+            times = meta if n_bodies == 1 and n == n_sensors else meta[s_idx]  # (N, 2, 4)
             if not paired:  # every body held (no later frame, as when the tick follows the newest frames)
                 w = np.zeros(n)
                 t_after, seq_after = times[:, 0, _T], np.empty(n, dtype=np.int64)
@@ -763,8 +763,8 @@ class FrameAligner:
 
 
 # A held body's later side from its earlier frame's (t, 1 - t, seq): the same time, no seq.
-_HELD_SCALE = np.array([1, 1, 0], dtype=np.int64)
-_HELD_SHIFT = np.array([0, 0, -1], dtype=np.int64)
+_HELD_SCALE = np.array([1, 1, 0, 0], dtype=np.int64)
+_HELD_SHIFT = np.array([0, 0, -1, 0], dtype=np.int64)
 
 
 def _interpolate(first: FloatArray, second: FloatArray, joints_second: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
