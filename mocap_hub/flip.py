@@ -237,9 +237,11 @@ class FlipRepair:
             by_facing = cos < self.cos_limit
             use_facing = ~have_fit & np.isfinite(cos)
             decided = np.where(use_facing, by_facing, decided)
-        if decided is not unchanged or decided_list is None:
+        if decided is unchanged and decided_list is not None:
+            self.flips += sum(map(operator.ne, decided_list, before_list))
+        else:
+            self.flips += int(np.count_nonzero(decided != before))
             decided_list = decided.tolist()
-        self.flips += sum(map(operator.ne, decided_list, before_list))
         self._mirrored.update(zip(keys, decided_list, strict=True))
         return decided
 

@@ -170,6 +170,9 @@ class PersonTracker:
         self._next_id = 0
         self._pairing: dict[tuple[str, int], int] = {}  # (sensor_id, body_id) -> person_id
         self._keys: tuple[list[str], bytes, list[tuple[str, int]]] = ([], b"", [])
+        # the key list the last update paired every body of, and the person ids it wrote (None once anything
+        # else changed the pairings)
+        self._written: tuple[list[tuple[str, int]], list[int]] | None = None
         # _update_sizes_at_once's arrays for the last assignment of bodies to persons
         self._sizes_plan: tuple[tuple[int, bytes], FloatArray, npt.NDArray[np.bool_], FloatArray, list[int]] | None = None
 
@@ -217,24 +220,28 @@ class PersonTracker:
         if n == 0:
             return np.full(0, -1, dtype=np.intp)
         keys = self.body_keys(sensor_ids, body_sensor, body_ids)
-        get = self._pairing.get
+        # last tick's person id of each body: what the last update wrote when it was for these very keys
+        written = self._written
+        if written is not None and written[0] is keys:
+            previous_ids = written[1]
+        else:
+            previous_ids = list(map(self._pairing.get, keys, repeat(-1)))
         if n * len(self.persons) <= _MATCH_IN_PYTHON:
             # Few bodies and persons (the usual case): the first match in Python floats, where every body found
             # its person no numpy call at all.
             sizes = size_m.tolist()
             first = self._match_few(
-                t_ns, body_sensor.tolist(), list(map(get, keys, repeat(-1))), roots_world_m.tolist(), sizes,
-                calibrated.tolist(),
-            )  # fmt: skip
+                t_ns, body_sensor.tolist(), previous_ids, roots_world_m.tolist(), sizes, calibrated.tolist()
+            )
             if first is not None and -1 not in first:
                 person_ids = [p.person_id for p in self.persons]
-                self._pairing.update(zip(keys, [person_ids[i] for i in first], strict=True))
+                self._write_pairing(keys, [person_ids[i] for i in first], previous_ids)
                 self._update_sizes_few(first, sizes)
                 return np.array(first, dtype=np.intp)
-            previous = np.fromiter(map(get, keys, repeat(-1)), dtype=np.intp, count=n)  # last tick's person ids
+            previous = np.array(previous_ids, dtype=np.intp)
             assigned = np.array(first, dtype=np.intp) if first is not None else np.full(n, -1, dtype=np.intp)
         else:
-            previous = np.fromiter(map(get, keys, repeat(-1)), dtype=np.intp, count=n)  # last tick's person ids
+            previous = np.array(previous_ids, dtype=np.intp)
             assigned = np.full(n, -1, dtype=np.intp)
             self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, np.arange(n),
                         assigned)  # fmt: skip
@@ -268,14 +275,27 @@ class PersonTracker:
 
         person_ids = [p.person_id for p in self.persons]
         if assigned.min() >= 0:  # every body matched (the usual case)
-            self._pairing.update(zip(keys, map(person_ids.__getitem__, assigned.tolist()), strict=True))
+            self._write_pairing(keys, list(map(person_ids.__getitem__, assigned.tolist())), previous_ids)
         else:
             matched = np.flatnonzero(assigned >= 0)
             self._pairing.update(
                 zip([keys[k] for k in matched.tolist()], [person_ids[i] for i in assigned[matched].tolist()], strict=True)
             )
+            self._written = None
         self._update_sizes(assigned, size_m)
         return assigned
+
+    def _write_pairing(self, keys: list[tuple[str, int]], ids: list[int], previous_ids: list[int]) -> None:
+        """Pair every body (keys) with its person id (ids): nothing to write when these keys got the same ids last
+        tick (the usual case). previous_ids: each key's pairing before this tick."""
+        written = self._written
+        if written is None or written[0] is not keys:
+            # a new key list: pairing it again next tick needs the keys to be distinct
+            self._pairing.update(zip(keys, ids, strict=True))
+            self._written = (keys, ids) if len(set(keys)) == len(keys) else None
+        elif ids != previous_ids:
+            self._pairing.update(zip(keys, ids, strict=True))
+            self._written = (keys, ids)
 
     def _update_sizes_few(self, assigned: list[int], size_m: list[float]) -> None:
         """_update_sizes for every body matched, in Python lists (assigned: (N,) person index of each body)."""
@@ -549,6 +569,7 @@ class PersonTracker:
             for key, pid in self._pairing.items():
                 if pid == old_id:
                     self._pairing[key] = best.person_id
+            self._written = None
 
     def _retire(self, t_ns: int) -> None:
         keep: list[Person] = []
@@ -556,6 +577,7 @@ class PersonTracker:
             if t_ns - p.last_seen_ns > self.lost_after_ns:
                 self._lost.append(_Lost(p.person_id, p.bone_length_m.copy(), t_ns))
                 self._pairing = {k: v for k, v in self._pairing.items() if v != p.person_id}
+                self._written = None
             else:
                 keep.append(p)
         self.persons = keep
@@ -563,8 +585,10 @@ class PersonTracker:
 
     def forget_sensor(self, sensor_id: str) -> None:
         self._pairing = {k: v for k, v in self._pairing.items() if k[0] != sensor_id}
+        self._written = None
 
     def reset(self) -> None:
         self.persons.clear()
         self._lost.clear()
         self._pairing.clear()
+        self._written = None

@@ -221,3 +221,42 @@ def test_the_running_sizes_of_many_bodies_keep_the_closed_form(rng: np.random.Ge
         want = _sizes_in_closed_form(np.array([p.size_m for p in tracker.persons]), who, sizes)
         tracker._update_sizes_at_once(who, sizes)
         assert np.array([p.size_m for p in tracker.persons]).tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("n_actors", [1, 3])
+def test_pairings_kept_from_last_tick_equal_the_pairings_looked_up(n_actors: int) -> None:
+    """associate reads last tick's pairings from what it wrote when the bodies are the same; a tracker made to
+    look every pairing up gives the same persons and pairings tick by tick: actors moving, a body lost for a
+    while, sensors swapping body ids, a sensor forgotten, a person retired and a new one."""
+    rng = np.random.default_rng(n_actors)
+    trackers = [PersonTracker(lost_after_s=0.2), PersonTracker(lost_after_s=0.2)]
+    roots = np.stack([np.arange(n_actors) * 1.2, np.ones(n_actors), np.full(n_actors, 2.5)], axis=1)
+    for k in range(90):
+        roots += rng.normal(0.0, 0.01, roots.shape)
+        sensors = np.repeat(np.arange(3), n_actors)
+        body_ids = np.tile(np.arange(n_actors), 3) if k < 40 else np.tile(np.arange(n_actors)[::-1], 3)
+        observed = np.tile(roots, (3, 1)) + rng.normal(0.0, 0.01, (3 * n_actors, 3))
+        if k == 85 and n_actors > 1:
+            # For one tick the reference's first two bodies trade places and a body is out of every gate
+            # (a partial update), then all is as before.
+            observed[[0, 1]] = observed[[1, 0]]
+            observed[-1] += 3.0
+        keep = np.ones(len(sensors), bool)
+        if 20 <= k < 30:
+            keep[-1] = False  # a body lost for a while
+        if 60 <= k < 70:
+            keep[:] = False  # nobody: the persons retire
+        got = []
+        for which, tracker in enumerate(trackers):
+            if which == 1:
+                tracker._written = None  # look every pairing up
+            if k == 50:
+                tracker.forget_sensor("s1")
+            index = tracker.associate(k * TICK_NS, IDS, sensors[keep], body_ids[keep], observed[keep],
+                                      np.full(keep.sum(), 3.0), np.ones(3, bool), np.array([True, False, False]))  # fmt: skip
+            for p in set(index.tolist()) - {-1}:
+                mine = index == p
+                tracker.observe(k * TICK_NS, p, observed[keep][mine].mean(axis=0), np.full((20, 3), np.nan),
+                                np.full((1, 19), np.nan))  # fmt: skip
+            got.append(([tracker.persons[i].person_id for i in index.tolist()], dict(tracker._pairing)))
+        assert got[0] == got[1]
