@@ -66,16 +66,44 @@ class ClockConfig:
     ping_interval_s: float = 0.5
 
 
+_PAIRS: dict[int, npt.NDArray[np.intp]] = {}  # N -> flat indices of the pairs i < j in an (N, N) array
+
+
+def _pairs(n: int) -> npt.NDArray[np.intp]:
+    pairs = _PAIRS.get(n)
+    if pairs is None:
+        i, j = np.triu_indices(n, k=1)
+        pairs = _PAIRS[n] = i * n + j
+    return pairs
+
+
+def _median(values: npt.NDArray[np.float64]) -> float:
+    """np.median of finite values (the same number), by one partition: the lower middle of an even count is the
+    largest value left of the upper one. (np.median partitions at both middles, several times slower on the
+    arrivals' 44850 slopes.)"""
+    n = len(values)
+    if not n:
+        return float("nan")
+    k = n // 2
+    part = np.partition(values, k)
+    if n % 2:
+        return float(part[k])
+    return float((part[:k].max() + part[k]) / 2.0)
+
+
 def _theil_sen(x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> tuple[float, float, float]:
     """Robust line y = slope * x + intercept: the median of pairwise slopes, then the median intercept.
 
     x, y: (N,) with N >= 2 and x not all equal. Returns (slope, intercept, slope standard error), the error from
     the residuals' MAD scale over the spread of x, as for least squares.
     """
-    i, j = np.triu_indices(len(x), k=1)
-    dx = x[j] - x[i]
+    # Every pair's differences, x[j] - x[i] for i < j: one (N, N) subtraction then one gather (the arrivals' fit
+    # has up to 300 points, 44850 pairs, once a second per sensor).
+    pairs = _pairs(len(x))
+    dx = (x - x[:, None]).take(pairs)
+    dy = (y - y[:, None]).take(pairs)
     keep = dx != 0
-    slope = float(np.median((y[j] - y[i])[keep] / dx[keep]))
+    slope = _median(dy / dx if keep.all() else dy[keep] / dx[keep])
     intercept = float(np.median(y - slope * x))
     residual = y - slope * x - intercept
     scale = 1.4826 * float(np.median(np.abs(residual)))
@@ -95,6 +123,7 @@ class ClockModel:
         #: how many clock jumps were detected (each one reset the offset and re-synced)
         self.jumps = 0
         self._drift_prior = 0.0  # survives jumps: the crystal did not change
+        self._arrival_limits: tuple[ClockConfig | None, float, float, int] = (None, 0.0, 0.0, 1)
         self.reset()
 
     def reset(self) -> None:
@@ -114,6 +143,7 @@ class ClockModel:
         self._drift_from_pings: tuple[float, float] | None = None  # (slope, standard error)
         self._drift_from_arrivals: tuple[float, float] | None = None
         self._has_model = False
+        self._mapping: tuple[int, float, float] | None = None  # hub_from_node's constants, until the model changes
 
     # --- properties -------------------------------------------------------------------------------------------
     @property
@@ -173,20 +203,26 @@ class ClockModel:
     def add_arrival(self, t_capture_node_ns: int, t_hub_recv_ns: int) -> None:
         """A frame captured at t_capture_node_ns (node clock) received at t_hub_recv_ns (hub clock)."""
         t_cap, t_recv = int(t_capture_node_ns), int(t_hub_recv_ns)
+        limits = self._arrival_limits
+        if limits[0] is not self.config:  # per frame: the config's numbers in ns, worked out once
+            cfg = self.config
+            limits = self._arrival_limits = (
+                cfg, -cfg.jump_tolerance_ms * 1e6, cfg.max_latency_s * _NS_PER_S, int(cfg.arrival_bucket_s * _NS_PER_S)
+            )
+        _, min_latency_ns, max_latency_ns, bucket_ns = limits
         if self._has_model:
             latency_ns = t_recv - self.hub_from_node(t_cap)
-            tolerance_ns = self.config.jump_tolerance_ms * 1e6
-            if latency_ns < -tolerance_ns or latency_ns > self.config.max_latency_s * _NS_PER_S:
+            if latency_ns < min_latency_ns or latency_ns > max_latency_ns:
                 self._bad_arrivals += 1
                 if self._bad_arrivals >= self.config.jump_arrivals:
                     self._jump()
                 return
         self._bad_arrivals = 0
         lag = t_recv - t_cap
-        bucket_ns = int(self.config.arrival_bucket_s * _NS_PER_S)
-        if self._buckets and t_recv // bucket_ns == self._buckets[-1][0] // bucket_ns:
-            if lag < self._buckets[-1][1]:
-                self._buckets[-1] = (t_recv, lag)
+        buckets = self._buckets
+        if buckets and t_recv // bucket_ns == buckets[-1][0] // bucket_ns:
+            if lag < buckets[-1][1]:
+                buckets[-1] = (t_recv, lag)
             return
         # A bucket just closed: refit the envelope over the closed ones, then open the new bucket.
         self._fit_arrivals()
@@ -229,6 +265,7 @@ class ClockModel:
         self._offset_rel_ns = float(np.median(y - drift * x))
         self._t_ref_ns = int(newest)
         self._has_model = True
+        self._mapping = None
 
     def _fit_arrivals(self) -> None:
         if len(self._buckets) < 5:
@@ -244,6 +281,7 @@ class ClockModel:
         self._drift_from_arrivals = (-slope, max(slope_error, 1e-7))
         if self._has_model:
             self._drift = self._combined_drift()
+            self._mapping = None
 
     def _combined_drift(self) -> float:
         estimates = [e for e in (self._drift_from_pings, self._drift_from_arrivals) if e is not None]
@@ -264,14 +302,17 @@ class ClockModel:
 
         Raises ClockError before the first ping (there is no offset to apply yet).
         """
-        if not self._has_model:
-            raise ClockError("no clock samples yet: cannot map node time to hub time")
-        # node = hub + offset + drift * (hub - t_ref)  =>  hub - t_ref = (node - t_ref - offset) / (1 + drift)
-        whole = self._theta_base + math.floor(self._offset_rel_ns)
-        fraction = self._offset_rel_ns - math.floor(self._offset_rel_ns)
+        mapping = self._mapping
+        if mapping is None:
+            if not self._has_model:
+                raise ClockError("no clock samples yet: cannot map node time to hub time")
+            # node = hub + offset + drift * (hub - t_ref)  =>  hub - t_ref = (node - t_ref - offset) / (1 + drift)
+            whole = self._theta_base + math.floor(self._offset_rel_ns)
+            fraction = self._offset_rel_ns - math.floor(self._offset_rel_ns)
+            mapping = self._mapping = (self._t_ref_ns + whole, fraction, 1.0 + self._drift)
+        base, fraction, scale = mapping
         if isinstance(t_node_ns, int | np.integer):  # the per-frame path: plain Python integers, exact
-            d = int(t_node_ns) - (self._t_ref_ns + whole) - fraction
-            return self._t_ref_ns + round(d / (1.0 + self._drift))
+            return self._t_ref_ns + round((int(t_node_ns) - base - fraction) / scale)
         t = np.asarray(t_node_ns, dtype=np.int64)
-        d_array = (t - np.int64(self._t_ref_ns + whole)).astype(np.float64) - fraction
-        return np.int64(self._t_ref_ns) + np.rint(d_array / (1.0 + self._drift)).astype(np.int64)
+        d_array = (t - np.int64(base)).astype(np.float64) - fraction
+        return np.int64(self._t_ref_ns) + np.rint(d_array / scale).astype(np.int64)
