@@ -518,8 +518,8 @@ def _bone_rounds(start: FloatArray, half: FloatArray, rounds: int, norms: FloatA
     """`rounds` > 0 of project_bone_lengths' Jacobi rounds for N skeletons with every joint and length known, run
     on their bone vectors, bone-major: start (19, N, 3); half (19, N), half the target lengths. Each round's bone
     lengths go into norms[k] (norms: (>= rounds, 19, N)) for the caller's test that no bone came near zero
-    length; none is tested inside the loop. Returns (38, N, 3): the bone vectors after the rounds, then 19 rows
-    free for the caller.
+    length; none is tested inside the loop (the caller silences the warnings of such a bone). Returns
+    (38, N, 3): the bone vectors after the rounds, then 19 rows free for the caller.
 
     A round is five numpy calls (the engine runs 12 rounds a tick, each call costing about a microsecond): the
     lengths, the bones scaled to their half lengths beside the bones themselves in one (38, N, 3) buffer, and one
@@ -532,12 +532,11 @@ def _bone_rounds(start: FloatArray, half: FloatArray, rounds: int, norms: FloatA
         matrix = buffer.reshape(2 * N_BONES, 3 * n_skeletons)
         views.append((buffer, buffer[:N_BONES], buffer[N_BONES:], matrix, matrix[:N_BONES]))
     views[0][1][...] = start
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(rounds):
-            _, bones, scaled, matrix, _ = views[k & 1]
-            norm = np.sqrt(np.vecdot(bones, bones), out=norms[k])
-            np.multiply((half / norm)[..., None], bones, out=scaled)
-            np.matmul(_ROUND_FROM_STACKED, matrix, out=views[(k + 1) & 1][4])
+    for k in range(rounds):
+        _, bones, scaled, matrix, _ = views[k & 1]
+        norm = np.sqrt(np.vecdot(bones, bones), out=norms[k])
+        np.multiply((half / norm)[..., None], bones, out=scaled)
+        np.matmul(_ROUND_FROM_STACKED, matrix, out=views[(k + 1) & 1][4])
     return views[rounds & 1][0]
 
 
@@ -552,7 +551,8 @@ def _project_known(joints: FloatArray, half: FloatArray, rounds: int) -> FloatAr
     start = (_BONE_FROM_JOINT @ skeletons).transpose(1, 0, 2)
     half_bones = half[:, None] if half.ndim == 1 else half.reshape(n_skeletons, N_BONES).T
     norms = np.empty((rounds, N_BONES, n_skeletons))
-    stacked = _bone_rounds(start, half_bones, rounds, norms)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        stacked = _bone_rounds(start, half_bones, rounds, norms)
     if not norms.min() > 1e-9:
         return None
     change = (stacked[:N_BONES] - start).reshape(N_BONES, 3 * n_skeletons)
@@ -561,26 +561,28 @@ def _project_known(joints: FloatArray, half: FloatArray, rounds: int) -> FloatAr
 
 
 def _impose_known(joints: FloatArray, lengths: FloatArray, rounds: int) -> FloatArray | None:
-    """impose_bone_lengths for skeletons (..., 20, 3) with every joint and length known (lengths > 0),
+    """impose_bone_lengths for skeletons (..., 20, 3) with every joint and length known (lengths above 1e-9 m),
     `rounds` > 0 and lengths (19,) or one row per skeleton: the rounds on the bone vectors (_bone_rounds), then
     the walk from the root with them, without going back to the joints in between (only the root's move is
     needed). None when that does not apply or a bone came near zero length (the caller then takes the general
     path)."""
     if joints.size == 0 or (lengths.ndim > 1 and lengths.shape[:-1] != joints.shape[:-2]):
         return None
-    # Sums instead of np.isfinite(...).all(): fewer calls; the lengths are positive, so their sum is finite
-    # exactly when they are (an overflowing sum only sends the call down the general path).
-    if not ((lengths > 0).all() and np.isfinite(joints.sum() + lengths.sum())):
-        return None
     skeletons = joints.reshape(-1, N_UNIFORM_JOINTS, 3)
     n_skeletons = skeletons.shape[0]
-    start = (_BONE_FROM_JOINT @ skeletons).transpose(1, 0, 2)
     lengths_bones = lengths[:, None] if lengths.ndim == 1 else lengths.reshape(n_skeletons, N_BONES).T
-    norms = np.empty((rounds + 1, N_BONES, n_skeletons))
-    stacked = _bone_rounds(start, 0.5 * lengths_bones, rounds, norms)
-    bones = stacked[:N_BONES]
-    norm = np.sqrt(np.vecdot(bones, bones), out=norms[rounds])
-    if not norms.min() > 1e-9:
+    # checks: every round's bone lengths, the final ones and the target lengths, tested at once after the
+    # rounds (fewer calls than testing the inputs first): an unknown joint makes its bones' lengths NaN, an
+    # infinite one infinite or NaN, and a bad target length (unknown, infinite, 0 or below) fails too. The
+    # rounds run on regardless, without warnings; the general path then redoes the call.
+    checks = np.empty((rounds + 2, N_BONES, n_skeletons))
+    checks[rounds + 1] = lengths_bones
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        start = (_BONE_FROM_JOINT @ skeletons).transpose(1, 0, 2)
+        stacked = _bone_rounds(start, 0.5 * lengths_bones, rounds, checks)
+        bones = stacked[:N_BONES]
+        norm = np.sqrt(np.vecdot(bones, bones), out=checks[rounds])
+    if not (checks.min() > 1e-9 and checks.max() < np.inf):
         return None
     # The buffer becomes [bones - start; bones scaled to their lengths] for one product with the walk.
     np.multiply((lengths_bones / norm)[..., None], bones, out=stacked[N_BONES:])

@@ -431,7 +431,7 @@ def test_bone_projection_and_walk_match_the_oracle_with_unknowns_and_collapsed_b
     and only after them), and one skeleton (no batch axis)."""
     rng = np.random.default_rng(9)
     wrist, hand = UNIFORM.index("WristLeft"), UNIFORM.index("HandLeft")
-    for case in range(6):
+    for case in range(10):
         joints, lengths = _skeletons(rng, 3, 0.02)
         if case == 0:
             joints[1, hand] = np.nan
@@ -444,6 +444,14 @@ def test_bone_projection_and_walk_match_the_oracle_with_unknowns_and_collapsed_b
         elif case == 4:
             joints[0, hand] = joints[0, wrist] + 1e-12
             lengths[0, BONE_CHILD.tolist().index(hand)] = 0.0  # stays collapsed through the rounds
+        elif case == 5:
+            joints[2, hand, 1] = np.inf  # the fast paths' tests run after the rounds: no warning on the way
+        elif case == 6:
+            lengths[1, 7] = np.inf
+        elif case == 7:
+            lengths[0, 2] = -0.1
+        elif case == 8:
+            lengths[2, 9] = 1e-12  # kept by the rounds, too short for the fast walk's test
         else:
             joints, lengths = joints[0], lengths[0]
         for rounds in (0, 12):
