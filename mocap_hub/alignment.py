@@ -551,14 +551,12 @@ class FrameAligner:
         keys[:] = 0
         if bodies:
             packet, raw, rows = self._packet[i, c], self._raw[i, c], self._rows[i, c]
-            rotvec = packet[:, _P_ROTVEC].reshape(-1, N_BONES, 3)
             for b, body in enumerate(bodies):
                 keys[b] = body.body_id + 1
-                rotvec[b] = body.rotvec
-                packet[b, _P_ROOT] = body.root_m
-                packet[b, _P_VALID] = body.valid
-                packet[b, _P_BONES] = body.bone_length_m
-                packet[b, _P_STATUS] = body.status
+                # The packet row in one call, in _PACKET's order (valid and status cast to float).
+                np.concatenate(
+                    (body.rotvec.reshape(-1), body.root_m, body.valid, body.bone_length_m, body.status), out=packet[b]
+                )
                 raw[b] = body.raw_joints_m
                 rows[b, _ALPHA] = body.alpha_deg
                 rows[b, _BETA] = body.beta_deg
