@@ -1,13 +1,14 @@
 """Runtime calibration: cost per update call, and (with --accuracy) the issue 7 accuracy table on the simulator.
 
-    .venv/bin/python benchmarks/bench_calibration.py [--seconds 20] [--accuracy]
+    .venv/bin/python benchmarks/bench_calibration.py [--seconds 20] [--sensors 3,8,32] [--accuracy]
 
 Cost: RuntimeCalibrator("robust").update() timed call by call (wall: time.perf_counter_ns; cpu: process time,
 which a busy machine inflates less) at 30 Hz ticks for 3, 8 and
-32 sensors on a ring and 1 or 4 people, every sensor seeing everyone (the worst case: every pair co-observes),
+32 sensors (--sensors: 128 too) on a ring and 1 or 4 people, every sensor seeing everyone (the worst case: every pair co-observes),
 after a 3 s warm-up. Mean, p50, p99 and max in ms, and p99 as a fraction of the 33 ms frame period. Each call
-does one piece of work (mocap_hub.calibration's module docstring): store a frame (15 Hz) and check it for jumps,
-or re-solve up to 8 due pairs from their moments, or the pose graph.
+does one piece of work (mocap_hub.calibration's module docstring): store a frame (15 Hz: every pair's moments up
+to 10 sensors, past that a budget of them) and check it for jumps, or re-solve up to 8 due pairs from their
+moments, or the pose graph.
 
 Accuracy: the simulator's arc3 and ring4 re-posed (pitched up to 20 deg, aimed off centre), actor appearing at
 t = 0, presets ideal and typical, robust and paper: rotation (deg) and translation (mm) errors of
@@ -82,12 +83,12 @@ def bench_cost(n_sensors: int, n_persons: int, seconds: float, warmup_s: float =
     return np.array(wall) / 1e6, np.array(cpu) / 1e6
 
 
-def report_cost(seconds: float) -> None:
+def report_cost(seconds: float, sensors: tuple[int, ...] = (3, 8, 32)) -> None:
     load = os.getloadavg()[0]
     print(f"RuntimeCalibrator.update cost, {seconds:.0f} s at 30 Hz after a 3 s warm-up (ms per call); "
           f"load average {load:.1f} on {os.cpu_count()} cores")
     print(f"{'sensors':>7} {'people':>6} {'mean':>7} {'p50':>7} {'p99':>7} {'max':>7}  p99/frame  cpu mean  cpu p99")
-    for n_sensors in (3, 8, 32):
+    for n_sensors in sensors:
         for n_persons in (1, 4):
             ms, cpu = bench_cost(n_sensors, n_persons, seconds)
             p99 = np.percentile(ms, 99)
@@ -172,8 +173,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=20.0, help="timed seconds per cost case")
     parser.add_argument("--accuracy", action="store_true", help="also print the accuracy table (about a minute)")
+    parser.add_argument("--sensors", default="3,8,32", help="sensor counts of the cost table (128 takes minutes)")
     args = parser.parse_args()
-    report_cost(args.seconds)
+    report_cost(args.seconds, tuple(int(v) for v in args.sensors.split(",")))
     if args.accuracy:
         report_accuracy()
 

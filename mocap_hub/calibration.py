@@ -36,9 +36,9 @@ Both feed the same machinery:
 Cadence and cost: frames are stored at most at sample_hz. A stored frame's correspondence moments per sensor pair
 (posegraph.edge_moments: 28 numbers per pair, as labelled and with the source's left and right swapped; a joint
 counts at the geometric mean of the two sensors' weights, times each sensor's Tukey agreement with the other placed
-sensors) are kept for every pair up to max_pairs_per_store pairs (14 sensors), and past that for the pairs that
-place a sensor in the pose graph and those next in the re-solve queue (the solves cannot take more pairs than that
-anyway), so the work per frame follows the sensors, not the pairs. A window solve sums per-frame moments and costs
+sensors) are kept for every pair up to max_pairs_per_store pairs (10 sensors), and past that for the pairs with
+the anchor, the pose graph's tree edges and those next in the re-solve queue (which takes those pairs first, and
+could not take more pairs than that anyway), so the work per frame follows the sensors, not the pairs. A window solve sums per-frame moments and costs
 the same whatever the joints, frames and people under it; frames that do not fit are dropped by their moments. Each update call does one piece of work: a call that stores a frame
 checks it for jumps; a call between two stores re-solves up to max_pairs_per_solve due pairs (converging ones
 first, then the longest unsolved; converging pairs at solve_hz, locked ones at locked_solve_hz), or else the pose
@@ -143,9 +143,13 @@ class CalibratorConfig:
     solve_hz: float = 3.0
     locked_solve_hz: float = 1.0
     max_pairs_per_solve: int = 8
-    #: a stored frame keeps the moments of at most this many sensor pairs (all of them up to 14 sensors): past
-    #: that, the pairs placing a sensor in the pose graph and the next ones to re-solve (see _pairs_to_store)
-    max_pairs_per_store: int = 96
+    #: a stored frame keeps the moments of at most this many sensor pairs (all of them up to 10 sensors): past
+    #: that, the pairs with the anchor and the pose graph's tree edges, then the next ones to re-solve, and the
+    #: solves take max_pairs_per_store / (2 lock_frames) pairs a call, those pairs first (see _pairs_to_store).
+    #: Measured (benchmarks/bench_calibration.py's ring, 32 sensors, 1 person, 20 mm noise, from unknown poses):
+    #: all sensors locked 2.2 s after the start and 0.2 deg / 9 mm at 28 s, against 13.9 s and 0.19 deg / 8 mm
+    #: storing every pair (8 solves a call, no pairs first); 96 pairs: 1.4 s, 0.19 deg / 7 mm, 20 % more work
+    max_pairs_per_store: int = 48
     irls_iterations: int = 3
     #: Tukey's c as a multiple of the weighted RMS joint residual of the previous round (floored at
     #: residual_floor_mm)
@@ -393,6 +397,7 @@ class RuntimeCalibrator:
         self._report_cache: tuple[int, list[SensorCalibration]] | None = None
         self._rows_cache: dict[tuple[str, ...], npt.NDArray[np.intp]] = {}
         self._store_pairs_cache: dict[tuple[bytes, int], tuple[npt.NDArray[np.intp], ...]] = {}
+        self._workspace: dict[str, FloatArray] = {}  # scratch arrays of posegraph.edge_moments, reused
         self._frame: tuple[Any, ...] | None = None  # the newest stored frame's pairs and moments (_check_jumps)
         self._tilt: dict[str, tuple[float, float] | None] = {}
         self._departed: dict[str, FloatArray] = {}  # removed sensors' last poses
@@ -678,7 +683,8 @@ class RuntimeCalibrator:
         # absent joints are stored as zeros with weight 0, so the solves never meet a NaN
         self._ring_x[:, slot] = 0.0
         self._ring_w[:, slot] = 0.0
-        finite = np.all(np.isfinite(joints), axis=-1)
+        # (a NaN or infinite coordinate makes the sum so; cheaper than all() over the last axis of 3)
+        finite = np.isfinite(joints[..., 0] + joints[..., 1] + joints[..., 2])
         # weights clipped to [0, 1], NaN as 0 (fmax ignores a NaN)
         w = np.where(finite, np.fmin(np.fmax(weights, 0.0), 1.0), 0.0)
         x = np.where((w > 0)[..., None], joints, 0.0)
@@ -716,7 +722,7 @@ class RuntimeCalibrator:
         seen = co_observed >= cfg.min_joints
         self._s.last_seen_ns[target_rows[seen]] = t
         self._s.last_seen_ns[source_rows[seen]] = t
-        chosen = self._pairs_to_store(edge, co_observed)
+        chosen = self._pairs_to_store(edge, target_rows, source_rows, co_observed)
         if chosen is not None:
             target, source, edge, seen, joint_bits = (
                 target[chosen], source[chosen], edge[chosen], seen[chosen], joint_bits[chosen]
@@ -725,7 +731,7 @@ class RuntimeCalibrator:
         mirror = self._mirror_index(persons)
         stacked = edge_moments(
             points, target_w, np.concatenate([points, points[:, mirror]]),
-            np.concatenate([source_w, source_w[:, mirror]]), stacked_target, stacked_source,
+            np.concatenate([source_w, source_w[:, mirror]]), stacked_target, stacked_source, self._workspace,
         )  # (2E, K): as labelled, then swapped
         n_pairs = len(edge)
         moments, flipped = stacked[:n_pairs], stacked[n_pairs:]
@@ -739,7 +745,8 @@ class RuntimeCalibrator:
         self._frame = (target, source, edge, seen, moments, flipped)
 
     def _pairs_to_store(
-        self, edge: npt.NDArray[np.intp], co_observed: npt.NDArray[np.integer[Any]]
+        self, edge: npt.NDArray[np.intp], target_rows: npt.NDArray[np.intp], source_rows: npt.NDArray[np.intp],
+        co_observed: npt.NDArray[np.integer[Any]],
     ) -> npt.NDArray[np.intp] | None:
         """Which of a frame's pairs (E,) get their moments stored: all (None) up to max_pairs_per_store; past that,
         the edges that place a sensor in the pose graph, and then the pairs next in the re-solve queue (converging
@@ -756,14 +763,23 @@ class RuntimeCalibrator:
         overlap = np.flatnonzero(co_observed > 0)
         if len(overlap) <= cfg.max_pairs_per_store:
             return overlap
-        parents = self._s.parent_edge[: len(self._ids)]
-        tree = np.isin(edge[overlap], parents[parents >= 0])
-        # the queue's order as one int64 key: locked pairs (always solved before, so last_solve_ns is a real time)
-        # after converging ones
-        key = self._e.last_solve_ns[edge[overlap]] + np.where(self._e.locked[edge[overlap]], np.int64(1) << 62, 0)
-        key = np.where(tree, np.iinfo(np.int64).min, key)
+        edge = edge[overlap]
+        # the queue's order (_solve_due's, past max_pairs_per_store) as one int64 key: the pairs that hold the graph
+        # together first, then converging before locked, then the longest unsolved (never: 0; times are >= 0)
+        key = np.maximum(self._e.last_solve_ns[edge], -1) + 1
+        key += np.where(self._e.locked[edge], np.int64(1) << 60, 0)
+        key += np.where(self._structural(target_rows[overlap], source_rows[overlap], edge), 0, np.int64(1) << 61)
         budget = cfg.max_pairs_per_store
         return np.sort(overlap[np.argpartition(key, budget - 1)[:budget]])
+
+    def _structural(
+        self, a: npt.NDArray[np.intp], b: npt.NDArray[np.intp], edge: npt.NDArray[np.intp]
+    ) -> npt.NDArray[np.bool_]:
+        """(E,) the pairs that place sensors with many of them: with the world anchor (a star that places every
+        sensor that co-observes it, in one step) and the edges of the pose graph's tree."""
+        parents = self._s.parent_edge[: len(self._ids)]
+        star = (a == self._anchor) | (b == self._anchor)
+        return star | np.isin(edge, parents[parents >= 0])
 
     def _store_pairs(self, rows: npt.NDArray[np.intp]) -> tuple[npt.NDArray[np.intp], ...]:
         """The pairs of a frame's sensors (S,) slots, cached per slots: indices into the frame of each pair's target
@@ -814,7 +830,7 @@ class RuntimeCalibrator:
         others_w = total_w[None] - w
         has_others = (others_w > 1e-9) & (w > 0)
         offset = world - (total[None] - weighted) / np.where(has_others, others_w, 1.0)[..., None]
-        distance = np.where(has_others, np.sqrt((offset * offset).sum(-1)), 0.0)
+        distance = np.where(has_others, np.sqrt(np.einsum("snc,snc->sn", offset, offset)), 0.0)
         w_used = np.where(has_others, w, 0.0)
         scale = np.sqrt((w_used * distance**2).sum(-1) / np.maximum(w_used.sum(-1), 1e-12))
         scale = np.maximum(scale, cfg.residual_floor_mm / 1000.0)
@@ -925,8 +941,17 @@ class RuntimeCalibrator:
             return False
         # spread the pairs over the stored frames so every call costs about the same; converging pairs first
         budget = min(cfg.max_pairs_per_solve, max(1, math.ceil(active.sum() * cfg.solve_hz / cfg.sample_hz)))
+        many = len(edge) > cfg.max_pairs_per_store
+        if many:
+            # frames are stored for the pairs next in this queue only (_pairs_to_store): taking fewer per call
+            # leaves each of them 2 lock_frames frames before its solve
+            budget = min(budget, max(1, cfg.max_pairs_per_store // (2 * cfg.lock_frames)))
         a, b, edge = a[due], b[due], edge[due]
-        order = np.lexsort((self._e.last_solve_ns[edge], self._e.locked[edge]))[:budget]
+        if many:  # ... and the pairs that hold the graph together go first
+            order = np.lexsort((self._e.last_solve_ns[edge], self._e.locked[edge], ~self._structural(a, b, edge)))
+        else:
+            order = np.lexsort((self._e.last_solve_ns[edge], self._e.locked[edge]))
+        order = order[:budget]
         a, b, edge = a[order], b[order], edge[order]
         new_frames = self._e.new_data[edge].copy()
         self._e.new_data[edge] = 0
@@ -1158,10 +1183,14 @@ class RuntimeCalibrator:
         cfg = self.config
         # a rough first pose beats none; after that, solves that are good, or better than the estimate so far
         current_deg = np.degrees(np.maximum(self._e.information[edge], 1e-12) ** -0.5)
-        limit = np.where(self._e.has[edge], np.maximum(cfg.max_solve_sigma_deg, current_deg), cfg.max_first_sigma_deg)
+        has_estimate = self._e.has[edge]
+        good = solve.sigma_deg <= np.where(has_estimate, cfg.max_solve_sigma_deg, cfg.max_first_sigma_deg)
+        # "better" by more than rounding: a solve over the very frames of the estimate has its sigma, and whether
+        # the round trip through the information lands a hair above or below must not decide
+        better = has_estimate & (solve.sigma_deg < current_deg * (1.0 - 1e-9))
+        keep = solve.ok & (good | better)
         if self.method == "paper":  # section 4.5 takes every window average as it comes
-            limit = np.full(len(edge), np.inf)
-        keep = solve.ok & (solve.sigma_deg <= limit)
+            keep = solve.ok
         if keep.all():  # (the usual case: no copies)
             r_new, t_new, frames, sigma_deg = solve.rotation, solve.translation, solve.frames_used, solve.sigma_deg
             residual_mm, joints_used = solve.residual_mm, solve.joints_used

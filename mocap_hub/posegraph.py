@@ -91,9 +91,19 @@ def pair_moments(
     return out
 
 
+def _buffer(workspace: dict[str, FloatArray] | None, name: str, shape: tuple[int, ...]) -> FloatArray:
+    """A float64 scratch array of this shape, kept in the caller's workspace between calls (None: a new one)."""
+    if workspace is None:
+        return np.empty(shape)
+    array = workspace.get(name)
+    if array is None or array.shape != shape:
+        array = workspace[name] = np.empty(shape)
+    return array
+
+
 def edge_moments(
     target_m: FloatArray, target_weight: FloatArray, source_m: FloatArray, source_weight: FloatArray,
-    target: npt.NDArray[np.intp], source: npt.NDArray[np.intp],
+    target: npt.NDArray[np.intp], source: npt.NDArray[np.intp], workspace: dict[str, FloatArray] | None = None,
 ) -> FloatArray:
     """(E, MOMENT_SIZE) pair_moments of the E pairs (target[e], source[e]) only, with every moment (second ones too).
 
@@ -101,37 +111,52 @@ def edge_moments(
     (M, N) >= 0; target, source: (E,) indices into them. The same sums as pair_moments (to rounding), pair by pair:
     per-point features of each set are made once, gathered per pair and summed by small batched products, so the
     cost follows E, not S x M (the calibrator stores a subset of the pairs of many sensors), and no product is big
-    enough for the BLAS to spread over threads (which on a loaded machine costs more than it saves).
+    enough for the BLAS to spread over threads (which on a loaded machine costs more than it saves). workspace: a
+    dict the caller keeps, in which the scratch arrays (a few MB with many sensors and people) are reused from call
+    to call: fresh ones that size come straight from the system, and first touching their pages costs more than
+    the sums (0.5 ms a call at 32 sensors and 4 people).
     """
     n_sets, n_points = target_weight.shape
     n_sources = source_weight.shape[0]
     wt, ws = target_weight, source_weight
-    # per source set and point (rows of N, so each is made by one contiguous operation): w, w x, w |x|^2,
-    # w x x^T, w^2; per target set and point: w, w y, w |y|^2, w^2
+    # per set and point, as rows of N (each made by one contiguous operation): for the sources w, w x, w x x^T
+    # (its 6 distinct entries), w^2; for the targets w, w y, w |y|^2, w^2
     x = np.ascontiguousarray(source_m.transpose(0, 2, 1))  # (M, 3, N)
-    source_features = np.empty((n_sources, 15, n_points))
+    source_features = _buffer(workspace, "source_features", (n_sources, 11, n_points))
     source_features[:, 0] = ws
     wx = np.multiply(ws[:, None, :], x, out=source_features[:, 1:4])
-    np.einsum("mcn,mcn->mn", wx, x, out=source_features[:, 4])
-    np.multiply(wx[:, :, None, :], x[:, None, :, :], out=source_features[:, 5:14].reshape(n_sources, 3, 3, n_points))
-    np.multiply(ws, ws, out=source_features[:, 14])
-    target_features = np.empty((n_sets, n_points, 6))
-    target_features[..., 0] = wt
-    wy = np.multiply(wt[..., None], target_m, out=target_features[..., 1:4])
-    np.einsum("snc,snc->sn", wy, target_m, out=target_features[..., 4])
-    np.multiply(wt, wt, out=target_features[..., 5])
-    # every product of a source feature by a target feature, summed over the points: (E, 15, 6)
-    sums = source_features[source] @ target_features[target]
-    out = np.empty((len(target), MOMENT_SIZE))
+    np.multiply(wx[:, _SYM_ROW], x[:, _SYM_COLUMN], out=source_features[:, 4:10])
+    np.multiply(ws, ws, out=source_features[:, 10])
+    y = np.ascontiguousarray(target_m.transpose(0, 2, 1))  # (S, 3, N)
+    target_features = _buffer(workspace, "target_features", (n_sets, 6, n_points))
+    target_features[:, 0] = wt
+    wy = np.multiply(wt[:, None, :], y, out=target_features[:, 1:4])
+    np.einsum("scn,scn->sn", wy, y, out=target_features[:, 4])
+    np.multiply(wt, wt, out=target_features[:, 5])
+    # every product of a source feature by a target feature, summed over the points: (E, 11, 6)
+    n_pairs = len(target)
+    gathered_source = np.take(source_features, source, axis=0, mode="clip",  # (mode raise buffers the out)
+                              out=_buffer(workspace, "source", (n_pairs, 11, n_points)))
+    gathered_target = np.take(target_features, target, axis=0, mode="clip",
+                              out=_buffer(workspace, "target", (n_pairs, 6, n_points)))
+    sums = np.matmul(gathered_source, gathered_target.transpose(0, 2, 1), out=_buffer(workspace, "sums", (n_pairs, 11, 6)))
+    out = np.empty((n_pairs, MOMENT_SIZE))
     out[:, _W] = sums[:, 0, 0]
-    out[:, _W2] = sums[:, 14, 5]
+    out[:, _W2] = sums[:, 10, 5]
     out[:, _SX] = sums[:, 1:4, 0]
     out[:, _SY] = sums[:, 0, 1:4]
     out[:, _SXY] = sums[:, 1:4, 1:4].reshape(-1, 9)  # sum w x_c y_d at [c, d]
-    out[:, _SXX] = sums[:, 5:14, 0]
+    out[:, _SXX] = sums[:, _SYM_OF_3X3, 0]
     out[:, _SYY] = sums[:, 0, 4]
-    out[:, _SXX_TRACE] = sums[:, 4, 0]
+    out[:, _SXX_TRACE] = sums[:, 4, 0] + sums[:, 7, 0] + sums[:, 9, 0]  # the diagonal of sum w x x^T
     return out
+
+
+#: the distinct entries (row, column) of a symmetric 3x3 matrix, and each of its 9 entries (row-major) among them,
+#: offset to edge_moments' source features
+_SYM_ROW = np.array([0, 0, 0, 1, 1, 2])
+_SYM_COLUMN = np.array([0, 1, 2, 1, 2, 2])
+_SYM_OF_3X3 = 4 + np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
 
 
 def kabsch_from_moments(

@@ -1,0 +1,61 @@
+"""Many sensors: past max_pairs_per_store pairs a stored frame keeps a budget of pairs (the anchor's, the pose
+graph's tree, the next to re-solve), and every sensor is still placed and locked from unknown poses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mocap_hub.calibration import CalibrationState, RuntimeCalibrator
+from mocap_node.sim import SimulatedRoom
+from mocap_node.sim.rig import rotation_from_ypr
+
+NS = 1_000_000_000
+TICK_NS = NS // 30
+
+
+def ring_poses(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 4, 4) world_from_sensor: on a 2.6 m circle, 1 m high, looking at the centre, pitched up to 10 deg."""
+    poses = np.zeros((n, 4, 4))
+    for k in range(n):
+        bearing = 360.0 * k / n
+        poses[k, :3, :3] = rotation_from_ypr(bearing + 180.0 + rng.uniform(-5, 5), rng.uniform(-10, 10), 0.0)
+        poses[k, :3, 3] = (2.6 * math.sin(math.radians(bearing)), 1.0, 2.6 * math.cos(math.radians(bearing)))
+        poses[k, 3, 3] = 1.0
+    return poses
+
+
+def test_sixteen_sensors_from_unknown_poses_lock_with_a_budget_of_pairs_per_frame() -> None:
+    rng = np.random.default_rng(16)
+    n_sensors, seconds = 16, 5.0
+    truth = SimulatedRoom("arc3", "turntable", "ideal", seed=0).truth_at(np.arange(int(seconds * 30)) * TICK_NS)[:, 0]
+    poses = ring_poses(n_sensors, rng)
+    sensor_from_world = np.linalg.inv(poses)
+    joints = np.einsum("sij,tkj->tski", sensor_from_world[:, :3, :3], truth) + sensor_from_world[:, None, :3, 3]
+    joints = joints[:, :, None] + rng.normal(0, 0.02, size=(len(truth), n_sensors, 1, 20, 3))  # (T, S, 1, 20, 3)
+    weight = np.ones(joints.shape[:-1])
+    ids = [f"s{k:02d}" for k in range(n_sensors)]
+    cal = RuntimeCalibrator("robust")
+    for sensor_id in ids:
+        cal.add_sensor(sensor_id)
+    budget = cal.config.max_pairs_per_store
+    assert n_sensors * (n_sensors - 1) // 2 > budget
+    stored_most = 0
+    for f in range(len(joints)):
+        stored = cal._stored
+        cal.update(f * TICK_NS, ids, joints[f], weight[f], ids[0])
+        if cal._stored > stored:  # this call stored a frame: at most the budget of pairs has moments
+            stored_most = max(stored_most, int((cal._ring_m[cal._new_slot, :, 0] > 0).sum()))
+    assert 0 < stored_most <= budget
+    assert all(item.state == CalibrationState.LOCKED for item in cal.report())
+    estimate = cal.world_from_sensor(ids)
+    got = np.linalg.inv(estimate[0]) @ estimate  # s00_from_sensor
+    want = np.linalg.inv(poses[0]) @ poses
+    step = np.swapaxes(want[:, :3, :3], 1, 2) @ got[:, :3, :3]
+    rotation_deg = np.degrees(np.arccos(np.clip((np.trace(step, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
+    translation_mm = 1000.0 * np.linalg.norm(got[:, :3, 3] - want[:, :3, 3], axis=-1)
+    print(f"16 sensors after {seconds:.0f} s: rotation max {rotation_deg.max():.2f} deg, translation max "
+          f"{translation_mm.max():.0f} mm")
+    assert rotation_deg.max() <= 1.0
+    assert translation_mm.max() <= 50.0
