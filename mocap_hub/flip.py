@@ -91,10 +91,12 @@ def lateral_fit_m(joints_m: npt.ArrayLike, reference_m: npt.ArrayLike) -> FloatA
 def _mean_known_distance(offset: FloatArray) -> FloatArray:
     """(...,) the mean length of the finite vectors among offset (..., L, 3); NaN where none is."""
     distance = np.sqrt((offset * offset) @ _ONES3)  # a product with ones: the cheapest sum over 3-vectors
+    total = np.add.reduce(distance, axis=-1)
+    if math.isfinite(np.add.reduce(total, axis=None)):
+        # Every distance known (distances >= 0: their sum is finite when every one is); np.mean is this sum and
+        # division, through a slower Python wrapper.
+        return np.asarray(total / distance.shape[-1])
     known = np.isfinite(distance)
-    if known.all():
-        # (np.mean is this sum and division, through a slower Python wrapper)
-        return np.asarray(np.add.reduce(distance, axis=-1) / distance.shape[-1])
     count = known.sum(axis=-1)
     total = np.where(known, distance, 0.0).sum(axis=-1)
     return np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0)
@@ -144,6 +146,10 @@ class FlipRepair:
         self._next_slot = 0
         # the last key list and its slots: the engine passes the same list while its bodies stay the same
         self._slots_cache: tuple[Sequence[Hashable] | None, int, _Slots] = (None, 0, slice(0, 0))
+        # Known of the cached slots (False when not known, and whenever the cache changes): every view averages
+        # its jitter already (its ticks only grow), every view's evidence is 0 (until evidence is written).
+        self._slots_averaging = False
+        self._slots_without_evidence = False
         self._residual = np.full((0, _N_LABEL_FREE, 3), np.nan)
         self._view_state = np.zeros((0, 3))
 
@@ -229,7 +235,8 @@ class FlipRepair:
             # The points of joints - fused that a left/right swap leaves alone: the central joints and the
             # midpoints of the left/right pairs (a central joint is its own partner: half of twice it is itself).
             label_free = 0.5 * (offset[:, _FREE_A] + offset[:, _FREE_B])
-            decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit, all_fit)
+            any_decided = any(decided_list) if decided is unchanged and decided_list is not None else bool(decided.any())
+            decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit, all_fit, any_decided)
         if consensus_forward is not None:
             hint = np.asarray(consensus_forward, dtype=np.float64)
             forward = forward_direction(joints)
@@ -263,11 +270,12 @@ class FlipRepair:
         decided: BoolArray,
         have_fit: BoolArray,
         all_fit: bool,
+        any_decided: bool,
     ) -> BoolArray:
         """decided, with every person turned over whose evidence of wrong labels passed TURN_EVIDENCE.
 
         label_free: (N, 12, 3) each view's label-free points of joints - fused (see decide), NaN where either is
-        unknown; all_fit: have_fit.all().
+        unknown; all_fit: have_fit.all(); any_decided: decided.any().
 
         Fit to the fused skeleton cannot tell a person whose labels are right from one whose labels and every
         view's state are all the wrong way round (a person born from a mirrored view keeps it): each labelling
@@ -284,7 +292,8 @@ class FlipRepair:
         jitter, ticks = state[:, _JITTER], state[:, _TICKS]
         # A low quantile over the points: occluded (inferred) joints jitter far more, and a view of the front
         # loses some of them behind the other person. (moved >= 0: its sum is finite when every value is.)
-        if all_fit and math.isfinite(np.add.reduce(moved, axis=None)) and ticks.min() > 0:
+        if all_fit and math.isfinite(np.add.reduce(moved, axis=None)) and (self._slots_averaging or ticks.min() > 0):
+            self._slots_averaging = True
             # Every point of every view known, and every view averaging already (the usual case): the quantile
             # is the same element of every row, and every view's average moves.
             sample = np.partition(moved, _QUANTILE_ALL_KNOWN, axis=1)[:, _QUANTILE_ALL_KNOWN]
@@ -303,15 +312,17 @@ class FlipRepair:
             self._view_state[slots] = state
         previous_evidence = state[:, _EVIDENCE]
 
-        if not decided.any():
+        if not any_decided:
             # No view taken as mirrored: no evidence this tick, the old evidence only leaks away; with none left
             # (the usual case) no person can turn, and the evidence stays 0.
-            if not previous_evidence.any():
+            if self._slots_without_evidence or not previous_evidence.any():
+                self._slots_without_evidence = True
                 return decided
             evidence = EVIDENCE_LEAK * previous_evidence
             if not evidence.any():
                 self._view_state[slots, _EVIDENCE] = evidence
                 return decided
+        self._slots_without_evidence = False
         settled = (ticks >= JITTER_SETTLE_TICKS) & have_fit
         n_groups = int(group.max()) + 1
         member = group[None, :] == np.arange(n_groups)[:, None]  # (G, N)
@@ -363,6 +374,7 @@ class FlipRepair:
         if index and index == list(range(index[0], index[0] + len(index))):
             slots = slice(index[0], index[0] + len(index))
         self._slots_cache = (keys, len(keys), slots)
+        self._slots_averaging = self._slots_without_evidence = False
         return slots
 
     def _compact_slots(self) -> None:
@@ -466,6 +478,7 @@ def consensus_forward(forward: npt.ArrayLike, weight: npt.ArrayLike) -> FloatArr
 
 #: A person whose root moved at least this far over the motion window is walking (metres).
 WALKING_DISPLACEMENT_M = 0.25
+_NAN3 = [math.nan] * 3
 #: Seconds of root history the walking direction is measured over.
 MOTION_WINDOW_S = 0.6
 #: A walking person whose fused forward direction is this far from the walking direction faces backwards.
@@ -521,8 +534,8 @@ class MotionPrior:
         self._t_ns = t_ns
         if roots.shape != (len(keys), 3):
             raise ValueError(f"MotionPrior: root_m must be ({len(keys)}, 3), got {roots.shape}")
-        oldest = np.full((len(keys), 3), np.nan)
         rows = roots.tolist()  # Python floats: cheaper than a numpy row per person and tick
+        oldest: list[list[float]] = []
         any_oldest = False
         for p, key in enumerate(keys):  # per person (a handful), not per joint
             history = self._history.setdefault(key, [])
@@ -532,15 +545,17 @@ class MotionPrior:
             while history and t_ns - history[0][0] > self.window_ns:
                 history.pop(0)
             if history and t_ns - history[0][0] >= self.window_ns // 2:
-                oldest[p] = history[0][1]
+                oldest.append(history[0][1])
                 any_oldest = True
+            else:
+                oldest.append(_NAN3)
         if not any_oldest:
-            return oldest  # no root history long enough: nobody is known to walk
-        step = roots - oldest
+            return np.full((len(keys), 3), np.nan)  # no root history long enough: nobody is known to walk
+        step = roots - np.array(oldest)
         step[:, 1] = 0.0
         distance = np.hypot(step[:, 0], step[:, 2])[:, None]
-        walking = distance >= self.min_displacement_m  # False for NaN
-        return np.divide(step, distance, out=np.full(step.shape, np.nan), where=walking)
+        # (divided by NaN where not walking, NaN included: NaN)
+        return step / np.where(distance >= self.min_displacement_m, distance, np.nan)
 
     def backwards(self, forward: npt.ArrayLike, walking: npt.ArrayLike) -> BoolArray:
         """(P,) which persons face against their walking direction and have for hold_s (BACKWARDS_HOLD_S).
