@@ -50,10 +50,9 @@ from mocap_hub.merge import (
     MergeResult,
     agreement_update,
     impose_bone_lengths,
-    joint_angles_deg,
     merge_table,
     merge_weighted,
-    variance_weight,
+    tracked_variance_weight,
 )
 from mocap_hub.persons import Person, PersonTracker
 from mocap_hub.ranking import ReferenceSelector, lead_sensors, locality_mask, locality_order, ranks
@@ -892,7 +891,7 @@ class FusionEngine:
         # Tracked joints by the inverse of their error variance (merge.variance_weight), views from the side and,
         # flip-repaired, from behind included at their low weights: they are what links a sensor that sees the
         # actor's front to one that sees the side or back (with cos^2, zero at 90 deg, they gave nothing).
-        weight = np.where(status == JointStatus.TRACKED, variance_weight(joint_angles_deg(alpha, beta), status), 0.0)
+        weight = tracked_variance_weight(alpha, beta, status)
         # (the usual case, nothing blocked and every sensor calibrated, costs no further numpy call)
         if self._blocked_until and max(self._blocked_until.values()) > t:
             blocked = np.array([self._blocked_until.get(sensor_ids[k], -1) > t for k in s_has.tolist()], dtype=bool)
