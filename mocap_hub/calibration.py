@@ -392,6 +392,8 @@ class RuntimeCalibrator:
         self._ring_flip: FloatArray = np.zeros((self._frames, 0, MOMENT_SIZE))
         # ... and per stored frame and edge the mirrored-frame test's verdict once made (_unmirror)
         self._ring_swap: npt.NDArray[np.int8] = np.zeros((self._frames, 0), dtype=np.int8)
+        # per slot, the edges its frame wrote (None: unknown, clear them all)
+        self._slot_edges: list[npt.NDArray[np.intp] | None] = [None] * self._frames
         #: bumped whenever a pose, state or edge changes: report() is cached against it
         self._version = 0
         self._report_cache: tuple[int, list[SensorCalibration]] | None = None
@@ -447,6 +449,7 @@ class RuntimeCalibrator:
             ring_swap[:, to_rows] = self._ring_swap[:, from_rows]
         self._s, self._e, self._ring_x, self._ring_w = sensors, edges, ring_x, ring_w
         self._ring_m, self._ring_joints, self._ring_flip, self._ring_swap = ring_m, ring_joints, ring_flip, ring_swap
+        self._slot_edges = [None] * self._frames  # (edge rows follow the capacity)
         self._capacity = capacity
         self._rows_cache.clear()
 
@@ -691,12 +694,22 @@ class RuntimeCalibrator:
         self._ring_x[rows, slot, :persons] = x
         self._ring_w[rows, slot, :persons] = w
         self._new_slot = slot
-        self._ring_m[slot] = 0.0
-        self._ring_joints[slot] = 0
-        self._ring_flip[slot] = 0.0
-        self._ring_swap[slot] = 0
+        # the slot's previous frame: only the pairs it wrote are not zero (with many sensors, a budget of them)
+        written = self._slot_edges[slot]
+        self._slot_edges[slot] = None
+        if written is None:
+            self._ring_m[slot] = 0.0
+            self._ring_joints[slot] = 0
+            self._ring_flip[slot] = 0.0
+            self._ring_swap[slot] = 0
+        else:
+            self._ring_m[slot, written] = 0.0
+            self._ring_joints[slot, written] = 0
+            self._ring_flip[slot, written] = 0.0
+            self._ring_swap[slot, written] = 0
         self._frame = None
         if len(rows) < 2:
+            self._slot_edges[slot] = np.zeros(0, dtype=np.intp)
             return
 
         # Every pair's moments of this frame (posegraph.edge_moments), as labelled and with the source's left and
@@ -737,6 +750,7 @@ class RuntimeCalibrator:
         moments, flipped = stacked[:n_pairs], stacked[n_pairs:]
         self._ring_m[slot, edge] = moments
         self._ring_joints[slot, edge] = joint_bits
+        self._slot_edges[slot] = edge
         # the left/right-swapped moments, for the solves that look for mirrored frames (when that test is on)
         if cfg.mirror_fit_ratio > 0:
             self._ring_flip[slot, edge] = flipped
