@@ -200,8 +200,9 @@ class FlipRepair:
             )
         before_list = list(map(self._mirrored.get, keys, repeat(False)))
         # (N, 2): the fit as reported and with the left/right labels swapped; the same gather gives the label-free
-        # residuals _turn_by_jitter measures (np.take: several times cheaper than fancy indexing over many bodies)
-        offset = np.take(joints, _GATHER_REPORTED, axis=1) - np.take(fused, _GATHER_FUSED, axis=1)
+        # residuals _turn_by_jitter measures (take: several times cheaper than fancy indexing over many bodies; the
+        # method, not np.take's Python wrapper)
+        offset = joints.take(_GATHER_REPORTED, axis=1) - fused.take(_GATHER_FUSED, axis=1)
         fit = _mean_known_distance(offset[:, : 2 * _N_LATERAL].reshape(n, 2, _N_LATERAL, 3))
         # gain > 0: the swapped labels fit better; a view's state changes only past the hysteresis
         hysteresis = self.hysteresis_m
@@ -296,7 +297,8 @@ class FlipRepair:
             self._slots_averaging = True
             # Every point of every view known, and every view averaging already (the usual case): the quantile
             # is the same element of every row, and every view's average moves.
-            sample = np.partition(moved, _QUANTILE_ALL_KNOWN, axis=1)[:, _QUANTILE_ALL_KNOWN]
+            moved.partition(_QUANTILE_ALL_KNOWN, axis=1)  # (in place: moved is not needed again)
+            sample = moved[:, _QUANTILE_ALL_KNOWN]
             jitter += JITTER_RATE * (sample - jitter)
             ticks += 1.0
         else:
@@ -430,7 +432,7 @@ def forward_directions_upper_lower(joints_m: FloatArray) -> FloatArray:
             np.concatenate([base + _SHOULDER_L, base + _HIP_L]),
         )
     flat = joints.reshape(-1, 3)
-    right = np.take(flat, rows[0], axis=0) - np.take(flat, rows[1], axis=0)  # (2P, 3)
+    right = flat.take(rows[0], axis=0) - flat.take(rows[1], axis=0)  # (2P, 3)
     forward = np.zeros(right.shape)
     forward[:, 0] = right[:, 2]
     np.negative(right[:, 0], out=forward[:, 2])

@@ -32,7 +32,7 @@ def ranks(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike) -> tuple[npt.NDArra
         return rank_from_angle(alpha), rank_from_angle(beta)
     # shared.kinematics.rank_from_angle for both at once, in four numpy calls: NaN sorts above every limit, so
     # searchsorted alone gives it rank 4.
-    rank = 1 + np.searchsorted(_RANK_LIMITS_DEG, np.abs(np.concatenate([alpha.ravel(), beta.ravel()])), side="right")
+    rank = 1 + _RANK_LIMITS_DEG.searchsorted(np.abs(np.concatenate([alpha.ravel(), beta.ravel()])), side="right")
     rank = rank.astype(np.int8)
     return rank[: alpha.size].reshape(alpha.shape), rank[alpha.size :].reshape(beta.shape)
 
@@ -61,9 +61,9 @@ def lead_sensors(
     score = np.where(ok, score, np.inf)
     if score.shape[1] == 0:
         return np.full(score.shape[0], -1, dtype=np.intp)
-    best = np.argmin(score, axis=1)
+    best = score.argmin(axis=1)
     # (the row minimum is the score at best, NaN included: argmin and min both stop at the first NaN)
-    return np.where(np.isfinite(score.min(axis=1)), best, -1).astype(np.intp, copy=False)
+    return np.where(np.isfinite(np.minimum.reduce(score, axis=1)), best, -1).astype(np.intp, copy=False)
 
 
 def locality_order(world_from_sensor: npt.ArrayLike, centre_m: npt.ArrayLike | None = None) -> IntArray:
