@@ -106,8 +106,7 @@ def _rotation_matrices(rotvec: FloatArray) -> FloatArray:
     theta = np.sqrt(_einsum("ikn,ikn->kn", rotvec, rotvec))
     safe = np.maximum(theta, 1e-150)  # theta = 0: the skew and outer terms vanish with r, any finite factor does
     cos = np.cos(theta)
-    matrices = rotvec[:, None] * rotvec[None, :]
-    matrices *= (1.0 - cos) / (safe * safe)
+    matrices = _einsum("ikn,jkn,kn->ijkn", rotvec, rotvec, (1.0 - cos) / (safe * safe))  # (r_i r_j) q, one call
     flat = matrices.reshape(9, k, n)
     skew = rotvec * (np.sin(safe) / safe)  # [r]x sin(t)/t
     if k * n <= _SKEW_GATHER_MAX:  # few rotations: one gather of the nine entries (fewer calls)
@@ -582,26 +581,26 @@ class FrameAligner:
             at = (sensor[fi], slot[fi], bi)
             body_keys = keys[fi, bi]
         packet = self._packet[at].reshape(n, _PACKET)
-        valid = packet[:, _P_VALID] != 0.0
+        valid = packet[:, _P_VALID]  # 1.0 or 0.0: logical_and reads it as the flag
         raw_status = packet[:, _P_STATUS]
         lengths = packet[:, _P_BONES]
         if self.own_lengths:
-            rebuilt = valid & np.isfinite(lengths)
+            rebuilt = np.logical_and(valid, np.isfinite(lengths))
             every_bone = np.count_nonzero(rebuilt) == rebuilt.size
             if not every_bone:
-                missing = valid & ~rebuilt
+                missing = np.logical_and(valid, ~rebuilt)
                 ask = np.flatnonzero(missing.any(axis=1))
                 if len(ask):
                     s_b = np.broadcast_arrays(*at)[0].reshape(-1)
                     looked_up = bone_length_of(s_b[ask].astype(np.intp), (body_keys[ask] - 1).astype(np.intp))
                     lengths = lengths.copy()  # the row keeps the packet's own lengths
                     lengths[ask] = np.where(missing[ask], looked_up, lengths[ask])
-                    rebuilt = valid & np.isfinite(lengths)
+                    rebuilt = np.logical_and(valid, np.isfinite(lengths))
                     every_bone = bool(rebuilt.all())
         else:
             s_b = np.broadcast_arrays(*at)[0].reshape(-1)
             lengths = np.asarray(bone_length_of(s_b.astype(np.intp), (body_keys - 1).astype(np.intp)), dtype=np.float64)
-            rebuilt = valid & np.isfinite(lengths)
+            rebuilt = np.logical_and(valid, np.isfinite(lengths))
             every_bone = np.count_nonzero(rebuilt) == rebuilt.size
         # Rotation vectors in level order, components before bodies (see _forward_kinematics).
         rotvec = packet[:, _P_ROTVEC].reshape(n, N_BONES, 3).transpose(2, 1, 0).take(_LEVEL_ORDER, axis=1)
