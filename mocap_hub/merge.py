@@ -316,8 +316,11 @@ _ROW_START: dict[tuple[int, ...], npt.NDArray[np.intp]] = {}
 
 
 def _max_over_sensors(values: npt.NDArray[_Scalar]) -> npt.NDArray[_Scalar]:
-    """(P, 20) the maximum of values (P, 20, S) over the sensors (NaN if any is NaN), as the value at the argmax:
-    argmax runs vectorised along short rows, where max does not (about a third of the cost at 32 sensors)."""
+    """(P, 20) the maximum of values (P, 20, S) over the sensors (NaN if any is NaN). From 16 sensors on, the
+    value at the argmax: argmax runs vectorised along rows of a few tens, where max does not (about a third of
+    the cost at 32 sensors); below, max, one call instead of four."""
+    if values.shape[-1] < 16:
+        return values.max(axis=-1)
     start = _ROW_START.get(values.shape)
     if start is None:
         if len(_ROW_START) >= _INDEX_CACHE_SIZE:
@@ -369,6 +372,8 @@ def merge_weighted(
         )
     if facing not in FACING_MODES:
         raise ValueError(f"merge_weighted: facing must be one of {FACING_MODES}, got {facing!r}")
+    if robust_scale_m == 0:
+        raise ValueError("merge_weighted: robust_scale_m must not be 0")
     # Joint-major (P, 20, S) from here on: each weighted sum over sensors is then one product (_weighted_mean).
     finite, stacked = _joint_major(joints)
     # The prior: the quality x the agreement where the sensor may be merged (0 where not), 0 for unknown joints.
@@ -387,12 +392,14 @@ def merge_weighted(
     if finite is not None:
         prior = np.where(finite, prior, 0.0)
     weight = prior
-    inverse_scale2 = 1.0 / (robust_scale_m * robust_scale_m)
+    # Cauchy weights prior / (1 + d^2 / scale^2), as prior scale^2 / (scale^2 + d^2): one call less a round.
+    scale2 = robust_scale_m * robust_scale_m
+    prior_scaled = prior * scale2 if robust_rounds else prior
     for _ in range(robust_rounds):
         # Cauchy reweighting against the weighted mean. Where a joint's total weight is 0 so is every prior,
         # so the mean there (0) never matters; unknown joints have zero prior.
         off = stacked - _weighted_mean(stacked, weight)
-        weight = prior / (1.0 + (_XYZ @ (off * off)) * inverse_scale2)  # @: the cheapest sum over the rows
+        weight = prior_scaled / (scale2 + _XYZ @ (off * off))  # @: the cheapest sum over the rows
     return _finish(stacked, np.swapaxes(states, 1, 2), weight, quality)
 
 
