@@ -116,18 +116,25 @@ def edge_moments(
     to call: fresh ones that size come straight from the system, and first touching their pages costs more than
     the sums (0.5 ms a call at 32 sensors and 4 people).
     """
-    n_sets, n_points = target_weight.shape
-    n_sources = source_weight.shape[0]
-    wt, ws = target_weight, source_weight
+    # only the sets some pair uses, when fewer pairs than sets (a budget of the pairs of many sensors)
+    used_sources: slice | npt.NDArray[np.intp] = slice(None)
+    used_targets: slice | npt.NDArray[np.intp] = slice(None)
+    if len(source) < len(source_weight):
+        used_sources, source = np.unique(source, return_inverse=True)
+    if len(target) < len(target_weight):
+        used_targets, target = np.unique(target, return_inverse=True)
+    wt, ws = target_weight[used_targets], source_weight[used_sources]
+    n_sets, n_points = wt.shape
+    n_sources = len(ws)
     # per set and point, as rows of N (each made by one contiguous operation): for the sources w, w x, w x x^T
     # (its 6 distinct entries), w^2; for the targets w, w y, w |y|^2, w^2
-    x = np.ascontiguousarray(source_m.transpose(0, 2, 1))  # (M, 3, N)
+    x = np.ascontiguousarray(source_m[used_sources].transpose(0, 2, 1))  # (M, 3, N)
     source_features = _buffer(workspace, "source_features", (n_sources, 11, n_points))
     source_features[:, 0] = ws
     wx = np.multiply(ws[:, None, :], x, out=source_features[:, 1:4])
     np.multiply(wx[:, _SYM_ROW], x[:, _SYM_COLUMN], out=source_features[:, 4:10])
     np.multiply(ws, ws, out=source_features[:, 10])
-    y = np.ascontiguousarray(target_m.transpose(0, 2, 1))  # (S, 3, N)
+    y = np.ascontiguousarray(target_m[used_targets].transpose(0, 2, 1))  # (S, 3, N)
     target_features = _buffer(workspace, "target_features", (n_sets, 6, n_points))
     target_features[:, 0] = wt
     wy = np.multiply(wt[:, None, :], y, out=target_features[:, 1:4])
