@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_hub.calibration import CalibrationState, CalibratorConfig, RuntimeCalibrator
+from mocap_hub.calibration import CalibrationState, CalibratorConfig, RuntimeCalibrator, _Solve
 from mocap_hub.posegraph import (
     best_fit_ss_from_moments,
     edge_moments,
@@ -157,3 +157,24 @@ def test_residual_coefficients_give_the_residual_of_any_transform(rng: np.random
     shift = rng.normal(size=(4, 3))
     want = residual_ss_from_moments(np.repeat(moments, 4, axis=0), rotation, shift)
     np.testing.assert_allclose((moments * residual_coefficients(rotation, shift)).sum(-1), want, rtol=1e-10)
+
+
+@pytest.mark.parametrize("ratio", [1.0 - 1e-12, 1.0 + 1e-12])
+def test_a_solve_as_good_as_the_estimate_to_rounding_is_not_taken(ratio: float) -> None:
+    # a window solve over the estimate's own frames has its sigma; the round trip through the information must
+    # not decide whether it counts as new frames (it did, by the last bit, before)
+    cal = RuntimeCalibrator("robust")
+    cal.add_sensor("a")
+    cal.add_sensor("b")
+    edge = np.array([cal._pair_row(0, 1)])
+    sigma_deg = 5.0  # above max_solve_sigma_deg: taken only if better than the estimate
+    cal._e.has[edge] = True
+    cal._e.information[edge] = np.radians(sigma_deg) ** -2
+    cal._e.accumulated[edge] = 6.0
+    solve = _Solve(np.eye(3)[None], np.zeros((1, 3)), np.array([20.0]), np.array([12]), np.array([6]),
+                   np.array([True]), np.array([sigma_deg * ratio]))
+    cal._accept(1_000_000_000, edge, solve, np.array([1]))
+    assert cal._e.accumulated[edge][0] == 6.0
+    solve.sigma_deg[:] = sigma_deg * 0.9
+    cal._accept(1_100_000_000, edge, solve, np.array([1]))
+    assert cal._e.accumulated[edge][0] == 7.0
