@@ -736,18 +736,27 @@ class RuntimeCalibrator:
         self._s.last_seen_ns[target_rows[seen]] = t
         self._s.last_seen_ns[source_rows[seen]] = t
         chosen = self._pairs_to_store(edge, target_rows, source_rows, co_observed)
-        if chosen is not None:
+        mirror = self._mirror_index(persons)
+        sources_m = np.concatenate([points, points[:, mirror]])  # the S sources, then their S swapped copies
+        sources_w = np.concatenate([source_w, source_w[:, mirror]])
+        n_pairs = len(target)
+        if chosen is None:
+            stacked = edge_moments(points, target_w, sources_m, sources_w, stacked_target, stacked_source,
+                                   self._workspace)  # (2E, K): as labelled, then swapped
+            moments, flipped = stacked[:n_pairs], stacked[n_pairs:]
+        else:
+            # With many sensors, the swapped moments only for pairs not locked: a locked pair's solve does not
+            # look for mirrored frames, and its jump check makes them for the few frames that need them
             target, source, edge, seen, joint_bits = (
                 target[chosen], source[chosen], edge[chosen], seen[chosen], joint_bits[chosen]
             )
-            stacked_target, stacked_source = np.concatenate([target, target]), np.concatenate([source, source + n])
-        mirror = self._mirror_index(persons)
-        stacked = edge_moments(
-            points, target_w, np.concatenate([points, points[:, mirror]]),
-            np.concatenate([source_w, source_w[:, mirror]]), stacked_target, stacked_source, self._workspace,
-        )  # (2E, K): as labelled, then swapped
-        n_pairs = len(edge)
-        moments, flipped = stacked[:n_pairs], stacked[n_pairs:]
+            n_pairs = len(target)
+            swap = np.flatnonzero(~self._e.locked[edge])
+            stacked = edge_moments(points, target_w, sources_m, sources_w, np.concatenate([target, target[swap]]),
+                                   np.concatenate([source, source[swap] + n]), self._workspace)
+            moments = stacked[:n_pairs]
+            flipped = np.zeros_like(moments)
+            flipped[swap] = stacked[n_pairs:]
         self._ring_m[slot, edge] = moments
         self._ring_joints[slot, edge] = joint_bits
         self._slot_edges[slot] = edge
@@ -756,7 +765,8 @@ class RuntimeCalibrator:
             self._ring_flip[slot, edge] = flipped
         self._e.new_data[edge[seen]] += 1
         # kept for the jump check of this frame
-        self._frame = (target, source, edge, seen, moments, flipped)
+        self._frame = (target, source, edge, seen, moments, flipped, chosen is None, points, target_w, sources_m,
+                       sources_w, n)
 
     def _pairs_to_store(
         self, edge: npt.NDArray[np.intp], target_rows: npt.NDArray[np.intp], source_rows: npt.NDArray[np.intp],
@@ -871,7 +881,7 @@ class RuntimeCalibrator:
         cfg = self.config
         if self._frame is None:
             return
-        target, source, edge, seen, moments, flipped = self._frame
+        target, source, edge, seen, moments, flipped, all_swapped, points, target_w, sources_m, sources_w, n = self._frame
         check = self._e.locked[edge] & seen
         if not check.any():
             return
@@ -884,7 +894,10 @@ class RuntimeCalibrator:
         bad = frame_mm > limit_mm
         if bad.any():
             # a flipped skeleton is not a moved sensor: the source's left/right-swapped joints may fit instead
-            flipped = flipped[check][bad]
+            if all_swapped:
+                flipped = flipped[check][bad]
+            else:  # (made for the frames that need them: see _store)
+                flipped = edge_moments(points, target_w, sources_m, sources_w, target[bad], source[bad] + n)
             flipped_mm = 1000.0 * np.sqrt(residual_ss_from_moments(flipped, rotation[bad], translation[bad])
                                           / np.maximum(flipped[:, 0], 1e-12))
             bad[bad] = np.where(flipped[:, 0] > 0, flipped_mm, np.inf) > limit_mm[bad]

@@ -59,3 +59,31 @@ def test_sixteen_sensors_from_unknown_poses_lock_with_a_budget_of_pairs_per_fram
           f"{translation_mm.max():.0f} mm")
     assert rotation_deg.max() <= 1.0
     assert translation_mm.max() <= 50.0
+
+
+def test_a_moved_sensor_among_sixteen_is_found_and_placed_again() -> None:
+    rng = np.random.default_rng(17)
+    n_sensors, seconds, move_s = 16, 9.0, 4.0
+    truth = SimulatedRoom("arc3", "turntable", "ideal", seed=0).truth_at(np.arange(int(seconds * 30)) * TICK_NS)[:, 0]
+    poses = ring_poses(n_sensors, rng)
+    moved = poses.copy()
+    moved[5, :3, :3] = rotation_from_ypr(15.0, 0.0, 0.0) @ poses[5, :3, :3]
+    moved[5, :3, 3] += (0.5, 0.0, 0.0)
+    t_s = np.arange(len(truth)) / 30.0
+    world_from_sensor = np.where((t_s >= move_s)[:, None, None, None], moved[None], poses[None])  # (T, S, 4, 4)
+    sensor_from_world = np.linalg.inv(world_from_sensor)
+    joints = np.einsum("tsij,tkj->tski", sensor_from_world[..., :3, :3], truth) + sensor_from_world[:, :, None, :3, 3]
+    joints = joints[:, :, None] + rng.normal(0, 0.01, size=(len(truth), n_sensors, 1, 20, 3))
+    weight = np.ones(joints.shape[:-1])
+    ids = [f"s{k:02d}" for k in range(n_sensors)]
+    cal = RuntimeCalibrator("robust")
+    for sensor_id in ids:
+        cal.add_sensor(sensor_id)
+    for f in range(len(joints)):
+        cal.update(f * TICK_NS, ids, joints[f], weight[f], ids[0])
+    assert cal.moves_detected >= 1
+    assert cal.state("s05") == CalibrationState.LOCKED
+    estimate = cal.world_from_sensor(ids)
+    got = np.linalg.inv(estimate[0]) @ estimate[5]
+    want = np.linalg.inv(moved[0]) @ moved[5]
+    assert 1000.0 * np.linalg.norm(got[:3, 3] - want[:3, 3]) <= 50.0
