@@ -400,6 +400,9 @@ class RuntimeCalibrator:
         self._rows_cache: dict[tuple[str, ...], npt.NDArray[np.intp]] = {}
         self._store_pairs_cache: dict[tuple[bytes, int], tuple[npt.NDArray[np.intp], ...]] = {}
         self._workspace: dict[str, FloatArray] = {}  # scratch arrays of posegraph.edge_moments, reused
+        # the live sensors' pairs (a, b, edge row), for the capacity and sensor list they were made for
+        self._live_pairs: tuple[tuple[int, tuple[str, ...]], npt.NDArray[np.intp], npt.NDArray[np.intp],
+                                npt.NDArray[np.intp]] | None = None
         self._frame: tuple[Any, ...] | None = None  # the newest stored frame's pairs and moments (_check_jumps)
         self._tilt: dict[str, tuple[float, float] | None] = {}
         self._departed: dict[str, FloatArray] = {}  # removed sensors' last poses
@@ -954,13 +957,14 @@ class RuntimeCalibrator:
     # --- window solves -------------------------------------------------------------------------------------------
     def _solve_due(self, t: int) -> bool:
         cfg = self.config
-        live = [k for k, s in enumerate(self._ids) if s]
-        if len(live) < 2:
+        key = (self._capacity, tuple(self._ids))
+        if self._live_pairs is None or self._live_pairs[0] != key:  # (sensors came or went)
+            live = np.array([k for k, s in enumerate(self._ids) if s], dtype=np.intp)
+            i, j = _pairs_of(len(live))
+            self._live_pairs = (key, live[i], live[j], self._pair_rows(live[i], live[j], self._capacity))
+        _, a, b, edge = self._live_pairs
+        if len(edge) == 0:
             return False
-        live_arr = np.array(live, dtype=np.intp)
-        i, j = _pairs_of(len(live_arr))
-        a, b = live_arr[i], live_arr[j]
-        edge = self._pair_rows(a, b, self._capacity)
         active = self._e.new_data[edge] > 0
         rate_hz = np.where(self._e.locked[edge], cfg.locked_solve_hz, cfg.solve_hz)
         due = active & (t - self._e.last_solve_ns[edge] >= 0.999 * _NS_PER_S / rate_hz)
@@ -1025,9 +1029,9 @@ class RuntimeCalibrator:
         todo = candidate & (verdict == 0)
         if todo.any():
             pair, frame = np.nonzero(todo)
-            flat, flat_flipped = moments[pair, frame], flipped[pair, frame]
-            ms_plain = best_fit_ss_from_moments(flat) / flat[:, 0]
-            ms_flip = best_fit_ss_from_moments(flat_flipped) / flat_flipped[:, 0]
+            flat = np.concatenate([moments[pair, frame], flipped[pair, frame]])  # as labelled, then swapped
+            ms = best_fit_ss_from_moments(flat) / flat[:, 0]
+            ms_plain, ms_flip = ms[: len(pair)], ms[len(pair):]
             floor_m = cfg.residual_floor_mm / 1000.0
             swap = (ms_flip < cfg.mirror_fit_ratio**2 * ms_plain) & (
                 ms_plain > (cfg.mirror_min_mm / 1000.0) ** 2 + floor_m**2
