@@ -243,8 +243,7 @@ class PersonTracker:
         else:
             previous = np.array(previous_ids, dtype=np.intp)
             assigned = np.full(n, -1, dtype=np.intp)
-            self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, np.arange(n),
-                        assigned)  # fmt: skip
+            self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, None, assigned)
 
         # Unmatched bodies of creating sensors start persons: greedy clusters within the gate.
         unmatched = assigned < 0
@@ -353,6 +352,14 @@ class PersonTracker:
         for k in with_bodies:
             persons[k].size_m = float(mean[k])
 
+    def _predicted_roots(self, t_ns: int) -> list[list[float]]:
+        """Each person's Person.predicted_root at t_ns, in Python floats (the same products and sums)."""
+        predicted = []
+        for p in self.persons:
+            dt_s = min(max((t_ns - p.last_seen_ns) * 1e-9, 0.0), 0.5)
+            predicted.append([r + v * dt_s for r, v in zip(p.root_m.tolist(), p.velocity_mps.tolist(), strict=True)])
+        return predicted
+
     def _match_few(
         self,
         t_ns: int,
@@ -369,10 +376,7 @@ class PersonTracker:
         if not persons:
             return None
         gate_m, bonus = self.gate_m, self.sticky_bonus_m
-        predicted = []
-        for p in persons:
-            dt_s = min(max((t_ns - p.last_seen_ns) * 1e-9, 0.0), 0.5)
-            predicted.append([r + v * dt_s for r, v in zip(p.root_m.tolist(), p.velocity_mps.tolist(), strict=True)])
+        predicted = self._predicted_roots(t_ns)
         person_ids = [p.person_id for p in persons]
         person_sizes = [p.size_m for p in persons]
         columns = range(len(persons))
@@ -447,29 +451,31 @@ class PersonTracker:
         roots_world_m: FloatArray,
         size_m: FloatArray,
         calibrated: npt.NDArray[np.bool_],
-        subset: IntArray,
+        subset: IntArray | None,
         assigned: IntArray,
     ) -> None:
-        """Assign the bodies `subset` to persons not yet taken by another body of the same sensor (in place).
+        """Assign the bodies `subset` to persons not yet taken by another body of the same sensor (in place);
+        subset None: every body, none assigned yet (no selection copied).
 
         previous: (N,) the person id each body was paired with last tick, -1 for none."""
-        if not self.persons or len(subset) == 0:
+        if not self.persons or (subset is not None and len(subset) == 0):
             return
         n_persons = len(self.persons)
-        sensor = body_sensor[subset]
-        predicted = np.array([p.predicted_root(t_ns) for p in self.persons])
+        sensor = body_sensor if subset is None else body_sensor[subset]
+        predicted = np.array(self._predicted_roots(t_ns))
         person_ids = np.array([p.person_id for p in self.persons], dtype=np.intp)
         sizes = np.array([p.size_m for p in self.persons])
-        sticky = previous[subset][:, None] == person_ids[None, :]
+        sticky = (previous if subset is None else previous[subset])[:, None] == person_ids[None, :]
         body_calibrated = calibrated[sensor]
         all_calibrated = bool(body_calibrated.all())
-        if body_calibrated.any():
-            offset = roots_world_m[subset][:, None, :] - predicted[None, :, :]
+        if all_calibrated or body_calibrated.any():
+            roots = roots_world_m if subset is None else roots_world_m[subset]
+            offset = roots[:, None, :] - predicted[None, :, :]
             distance = np.sqrt(np.einsum("bpk,bpk->bp", offset, offset))
             within = distance <= self.gate_m  # False for NaN
         if not all_calibrated:
             # Before calibration there is no common frame: match by size instead (and keep last pairing).
-            size_cost = np.abs(size_m[subset][:, None] - sizes[None, :]) * 0.1
+            size_cost = np.abs((size_m if subset is None else size_m[subset])[:, None] - sizes[None, :]) * 0.1
             size_cost = np.where(np.isfinite(size_cost), size_cost, 0.0)
             if body_calibrated.any():
                 cost = np.where(body_calibrated[:, None], distance, size_cost)
@@ -478,51 +484,54 @@ class PersonTracker:
                 cost, gate = size_cost, np.ones(size_cost.shape, dtype=bool)
         else:
             cost, gate = distance, within
-        done = np.flatnonzero(assigned >= 0)
+        done = np.flatnonzero(assigned >= 0) if subset is not None else ()
         if len(done):
             taken = np.zeros((n_sensors, n_persons), dtype=bool)
             taken[body_sensor[done], assigned[done]] = True
             gate = gate & ~taken[sensor]
         # Gated-out pairs (and so every unknown distance) cost 1e6; the others are finite.
         cost = np.where(gate, cost - self.sticky_bonus_m * sticky, 1e6)
+        everything = np.arange(len(sensor)) if subset is None else subset
         if n_persons == 1:
             # One person: each sensor gives it its best body within the gate (vectorised, no assignment).
             if np.bincount(sensor).max() == 1:  # one body per sensor: each is its sensor's best
-                assigned[subset[gate[:, 0]]] = 0
+                assigned[everything[gate[:, 0]]] = 0
                 return
             order = np.lexsort((cost[:, 0], sensor))
-            first = np.ones(len(subset), dtype=bool)
+            first = np.ones(len(sensor), dtype=bool)
             first[1:] = sensor[order][1:] != sensor[order][:-1]
             best = order[first]
             best = best[gate[best, 0]]
-            assigned[subset[best]] = 0
+            assigned[everything[best]] = 0
             return
         # Per sensor, the Hungarian assignment of its bodies to the persons. Where every body's cheapest person
         # is strictly cheapest in its row and no other body of the sensor has the same cheapest person, taking
         # each row's minimum is the unique optimum, which is what the assignment would return: the common case
         # (each body near its own person) needs no solve.
-        best = np.argmin(cost, axis=1)
+        best = cost.argmin(axis=1)
         two = np.partition(cost, 1, axis=1)
         pair = sensor * n_persons + best
-        order = np.argsort(pair, kind="stable")
-        clash = np.zeros(len(subset), dtype=bool)
+        order = pair.argsort(kind="stable")
+        clash = np.zeros(len(sensor), dtype=bool)
         same = pair[order][1:] == pair[order][:-1]
         clash[order[1:][same]] = True
         clash[order[:-1][same]] = True
         unsure = np.zeros(n_sensors, dtype=bool)
         unsure[sensor[clash | (two[:, 0] >= two[:, 1])]] = True
+        if not unsure.any():  # every body's cheapest person is the answer (the usual case)
+            easy = np.flatnonzero(np.take_along_axis(gate, best[:, None], axis=1)[:, 0])
+            assigned[everything[easy]] = best[easy]
+            return
         easy = np.flatnonzero(~unsure[sensor])
         easy = easy[gate[easy, best[easy]]]
-        assigned[subset[easy]] = best[easy]
+        assigned[everything[easy]] = best[easy]
         hard = np.flatnonzero(unsure[sensor])
-        if len(hard) == 0:
-            return
         hard = hard[np.argsort(sensor[hard], kind="stable")]
         bounds = np.flatnonzero(np.diff(sensor[hard])) + 1
         for group in np.split(hard, bounds):
             rows, cols = linear_sum_assignment(cost[group])
             keep = gate[group[rows], cols]
-            assigned[subset[group[rows[keep]]]] = cols[keep]
+            assigned[everything[group[rows[keep]]]] = cols[keep]
 
     def observe(self, t_ns: int, index: int, root_m: FloatArray, joints_m: FloatArray, bone_length_m: FloatArray) -> None:
         """Record a person's fused result of this tick.
