@@ -376,19 +376,14 @@ def merge_weighted(
         raise ValueError("merge_weighted: robust_scale_m must not be 0")
     # Joint-major (P, 20, S) from here on: each weighted sum over sensors is then one product (_weighted_mean).
     finite, stacked = _joint_major(joints)
-    # The prior: the quality x the agreement where the sensor may be merged (0 where not), 0 for unknown joints.
-    # Per view first, where it is cheaper.
-    agree_ok = np.where(ok, agree, 0.0)
     if facing == "variance":
-        table = _view_weight_table(alpha_deg, beta_deg, health)
-        index = _status_index("merge", states)
-        quality = np.take(table, index)
-        prior = np.take(table * agree_ok[..., None], index)
+        quality = np.take(_view_weight_table(alpha_deg, beta_deg, health), _status_index("merge", states))
     else:
         angles = joint_angles_deg(alpha_deg, beta_deg)
         quality = STATUS_WEIGHT[np.clip(states, 0, 2)] * facing_weight(angles, zero_at_deg) * health[:, None]
         quality = np.swapaxes(quality, 1, 2)
-        prior = quality * agree_ok[:, None, :]
+    # The prior: the quality x the agreement where the sensor may be merged (0 where not), 0 for unknown joints.
+    prior = quality * np.where(ok, agree, 0.0)[:, None, :]
     if finite is not None:
         prior = np.where(finite, prior, 0.0)
     weight = prior
