@@ -612,9 +612,9 @@ _STATUS_VALUES = bytes(range(int(_UNKNOWN), int(_TRACKED) + 1))  # what a status
 #: bits 8j.., OR-ing the integer shifted right by 6, 12 and 18 moves joints 4i+1, 4i+2, 4i+3 next to joint 4i
 #: (bits 32i..32i+7, every status below 4), and this mask keeps those bytes; the packed bytes are then every 4th.
 _STATUS_LANES = sum(0xFF << 32 * i for i in range(_STATUS_BYTES))
-#: A rotvec whose rounded units have a squared norm up to this lies, before and after rounding (each component
-#: moves by at most half a unit), more than half a unit inside MAX_ROTVEC_RAD: both limits hold without the
-#: truncation of _checked_bodies_to_wire (integers: the squares are exact).
+#: A rotvec whose rounded units have a squared norm up to this lies a unit inside MAX_ROTVEC_RAD after rounding,
+#: and inside it before (rounding moves it by at most sqrt(3)/2 units): both of the checked path's limits hold
+#: without its truncation (integers: the squares are exact).
 _FAST_MAX_ROTVEC_UNITS_SQ = math.floor((MAX_ROTVEC_RAD * ROTVEC_UNITS_PER_RAD - 1.0) ** 2)
 #: A raw joint this far inside MAX_COORDINATE_M stays inside it however its offset rounds (half a unit, 0.05 mm).
 _FAST_MAX_RAW_M = MAX_COORDINATE_M - 1.0 / RAW_UNITS_PER_M
