@@ -668,15 +668,16 @@ class FrameAligner:
             # is interpolated) or the later frame does not have it (held), and the later frame has no new bodies.
             # (A body found in another slot of the later frame would break this: its id is in no other slot there.)
             n = np.count_nonzero(key_before)
+            sides = frames if paired else frames[:, :1]  # every body held: the earlier frames' rows only
             if n == len(key_before):  # every slot of the grid holds a body
                 s_idx, b_idx = s_flat, b_flat
-                body_rows = self._rows[sensor_grid, frames[:, None, :], slot_grid].reshape(n, 2, _ROW)
+                body_rows = self._rows[sensor_grid, sides[:, None, :], slot_grid].reshape(n, -1, _ROW)
             else:
                 present = np.flatnonzero(key_before)
                 s_idx, b_idx = s_flat[present], b_flat[present]
                 key_before, key_after = key_before[present], key_after[present]
-                body_rows = self._rows[s_idx[:, None], frames[s_idx], b_idx[:, None]]
-            first, second = body_rows[:, 0], body_rows[:, 1]
+                body_rows = self._rows[s_idx[:, None], sides[s_idx], b_idx[:, None]]
+            first, second = body_rows[:, 0], body_rows[:, -1]
             times = meta if n_bodies == 1 and n == n_sensors else meta[s_idx]  # (N, 2, 4)
             if not paired:  # every body held (no later frame, as when the tick follows the newest frames)
                 w = np.zeros(n)
