@@ -74,6 +74,7 @@ _QUANTILE_ALL_KNOWN = (_N_LABEL_FREE - 1) // 4
 #: the fit offsets (N, 2L, 3) then joints - fused at _LABEL_FREE_A and _LABEL_FREE_B, in one take and subtraction
 _GATHER_REPORTED = np.concatenate([_BOTH_LABELLINGS.ravel(), _LABEL_FREE_A, _LABEL_FREE_B])
 _GATHER_FUSED = np.concatenate([_LATERAL, _LATERAL, _LABEL_FREE_A, _LABEL_FREE_B])
+_GATHER_FREE = np.concatenate([_LABEL_FREE_A, _LABEL_FREE_B])
 _FREE_A = slice(2 * _N_LATERAL, 2 * _N_LATERAL + _N_LABEL_FREE)
 _FREE_B = slice(2 * _N_LATERAL + _N_LABEL_FREE, None)
 
@@ -202,8 +203,16 @@ class FlipRepair:
         # (N, 2): the fit as reported and with the left/right labels swapped; the same gather gives the label-free
         # residuals _turn_by_jitter measures (take: several times cheaper than fancy indexing over many bodies; the
         # method, not np.take's Python wrapper)
-        offset = joints.take(_GATHER_REPORTED, axis=1) - fused.take(_GATHER_FUSED, axis=1)
-        fit = _mean_known_distance(offset[:, : 2 * _N_LATERAL].reshape(n, 2, _N_LATERAL, 3))
+        if n <= _VIEWS_IN_PYTHON:
+            offset = joints.take(_GATHER_REPORTED, axis=1) - fused.take(_GATHER_FUSED, axis=1)
+            fit_offset = offset[:, : 2 * _N_LATERAL].reshape(n, 2, _N_LATERAL, 3)
+            free_a, free_b = offset[:, _FREE_A], offset[:, _FREE_B]
+        else:
+            # many views: the same differences in smaller arrays (the fused lateral joints gathered once)
+            fit_offset = joints.take(_BOTH_LABELLINGS, axis=1) - fused.take(_LATERAL, axis=1)[:, None]
+            free = joints.take(_GATHER_FREE, axis=1) - fused.take(_GATHER_FREE, axis=1)
+            free_a, free_b = free[:, :_N_LABEL_FREE], free[:, _N_LABEL_FREE:]
+        fit = _mean_known_distance(fit_offset)
         # gain > 0: the swapped labels fit better; a view's state changes only past the hysteresis
         hysteresis = self.hysteresis_m
         decided_list: list[bool] | None = None
@@ -235,7 +244,7 @@ class FlipRepair:
                 decided = self._keep_mixed_states(keys, group, before, decided, have_fit, gain)
             # The points of joints - fused that a left/right swap leaves alone: the central joints and the
             # midpoints of the left/right pairs (a central joint is its own partner: half of twice it is itself).
-            label_free = 0.5 * (offset[:, _FREE_A] + offset[:, _FREE_B])
+            label_free = 0.5 * (free_a + free_b)
             any_decided = any(decided_list) if decided is unchanged and decided_list is not None else bool(decided.any())
             decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit, all_fit, any_decided)
         if consensus_forward is not None:
