@@ -996,12 +996,12 @@ class RuntimeCalibrator:
             frame_w = self._ring_m[:, edge, 0]  # (F, B)
             slots = np.flatnonzero((in_window.T & (frame_w > 0)).any(axis=1))
             in_window = in_window[:, slots]
-            moments = np.swapaxes(self._ring_m[slots[:, None], edge], 0, 1) * in_window[..., None]  # (B, F', K)
+            moments = self._ring_m[slots[:, None], edge].swapaxes(0, 1) * in_window[..., None]  # (B, F', K)
             joint_bits = np.where(in_window, self._ring_joints[slots[:, None], edge].T, 0)
             # a locked pair's sensors are placed, and the engine repairs their mirrored views itself
             converging = ~self._e.locked[edge]
             if converging.any() and cfg.mirror_fit_ratio > 0:
-                flipped = np.swapaxes(self._ring_flip[slots[:, None], edge[converging]], 0, 1)
+                flipped = self._ring_flip[slots[:, None], edge[converging]].swapaxes(0, 1)
                 flipped = flipped * in_window[converging][..., None]  # (B', F', K)
                 moments[converging] = self._unmirror(moments[converging], flipped, slots, edge[converging])
             solve = self._solve_robust(moments, joint_bits, a, b, edge)
@@ -1058,7 +1058,7 @@ class RuntimeCalibrator:
         n_pairs = len(moments)
         frame_w = moments[..., 0]
         has_frame = frame_w > 0
-        count = has_frame.sum(-1)
+        count = np.add.reduce(has_frame, axis=-1)
         ok = (count >= cfg.min_frames) & (np.bitwise_count(np.bitwise_or.reduce(joint_bits, axis=1)) >= cfg.min_joints)
         all_ok = bool(ok.all())
         if not all_ok:
@@ -1090,7 +1090,7 @@ class RuntimeCalibrator:
         rounds = cfg.irls_iterations - (1 if warm else 0)
         if self._e.locked[edge].all():
             rounds = 1
-        total = moments.sum(axis=1) if not warm or rounds < 1 else moments  # (the rounds make their own)
+        total = np.add.reduce(moments, axis=1) if not warm or rounds < 1 else moments  # (the rounds make their own)
         if warm:
             r_est, t_est = self._e.rotation[edge], self._e.translation[edge]
         else:
@@ -1106,23 +1106,25 @@ class RuntimeCalibrator:
             frame_ss = np.maximum((moments @ coefficients[:, :, None])[..., 0], 0.0)
             frame_ms = frame_ss / np.maximum(frame_w, 1e-12)
             # the median frame's mean square (frames without data sort last)
-            median_ms = np.sort(np.where(has_frame, frame_ms, np.inf), axis=-1)[median_at]
+            ordered = np.where(has_frame, frame_ms, np.inf)
+            ordered.sort(axis=-1)
+            median_ms = ordered[median_at]
             limit_ms = cfg.frame_reject_factor**2 * np.maximum(median_ms, floor_m**2)
             use = has_frame & (frame_ms <= limit_ms[:, None])
-            total = (moments * use[..., None]).sum(axis=1)
-            total_ss = np.maximum((total * coefficients).sum(-1), 0.0)
+            total = np.add.reduce(moments * use[..., None], axis=1)
+            total_ss = np.maximum(np.add.reduce(total * coefficients, axis=-1), 0.0)
             sigma_axis_m = np.sqrt(total_ss / total[:, 0] / 3.0)
             r_est, t_est = kabsch_from_moments(total, up_b, up_a, prior(total, sigma_axis_m))
-        total_ss = np.maximum((total * residual_coefficients(r_est, t_est)).sum(-1), 0.0)
+        total_ss = np.maximum(np.add.reduce(total * residual_coefficients(r_est, t_est), axis=-1), 0.0)
         rms_m = np.sqrt(total_ss / total[:, 0])
         # the expected error: the points' information about a rotation (see _rotation_sigma_deg) plus the prior's
         sigma_axis = np.maximum(rms_m, floor_m) / np.sqrt(3.0)
         information = rotation_information_from_moments(total, cfg.correlation_factor) / sigma_axis[:, None, None] ** 2
-        information += tilt_information[:, None, None] * (np.eye(3) - up_b[:, :, None] * up_b[:, None, :])
+        information += tilt_information[:, None, None] * (_EYE3 - up_b[:, :, None] * up_b[:, None, :])
         smallest = np.linalg.eigvalsh(information)[:, 0]
         sigma_deg = np.degrees(1.0 / np.sqrt(np.maximum(smallest, 1e-12)))
         joints_used = np.bitwise_count(np.bitwise_or.reduce(np.where(use, joint_bits, 0), axis=1)).astype(np.intp)
-        frames_used = use.sum(-1)
+        frames_used = np.add.reduce(use, axis=-1)
         if all_ok:
             return _Solve(r_est, t_est, 1000.0 * rms_m, joints_used, frames_used, ok, sigma_deg)
         result = _Solve(np.tile(np.eye(3), (n_pairs, 1, 1)), np.zeros((n_pairs, 3)), np.full(n_pairs, np.nan),
@@ -1235,10 +1237,10 @@ class RuntimeCalibrator:
             residual_mm, joints_used = solve.residual_mm[keep], solve.joints_used[keep]
         has = self._e.has[edge]
         r_old, t_old = self._e.rotation[edge], self._e.translation[edge]
-        step = np.swapaxes(r_old, -1, -2) @ r_new
+        step = r_old.swapaxes(-1, -2) @ r_new
         deviation_deg = np.degrees(rotation_angle_rad(step))
         shift = t_new - t_old
-        deviation_mm = 1000.0 * np.sqrt((shift * shift).sum(-1))
+        deviation_mm = 1000.0 * np.sqrt(np.add.reduce(shift * shift, axis=-1))
         credible = sigma_deg <= cfg.reset_sigma_ratio * current_deg
         far = has & credible & ((deviation_deg > cfg.reset_deg) | (deviation_mm > cfg.reset_mm))
         self._e.disagree[edge] = np.where(far, self._e.disagree[edge] + 1, 0)
@@ -1290,7 +1292,7 @@ class RuntimeCalibrator:
             return
         full = self._e.history_n[edge] >= cfg.spread_solves
         # (E, K): how far each recent solve is from the estimate; unfilled rows do not count (full is False)
-        spread = np.swapaxes(self._e.history_rotation[edge], -1, -2) @ r_blend[:, None]
+        spread = self._e.history_rotation[edge].swapaxes(-1, -2) @ r_blend[:, None]
         spread_deg = np.degrees(rotation_angle_rad(spread)).max(-1)
         spread_m = self._e.history_translation[edge] - t_blend[:, None, :]
         spread_mm = 1000.0 * np.sqrt((spread_m * spread_m).sum(-1)).max(-1)
@@ -1505,6 +1507,8 @@ class RuntimeCalibrator:
 
 
 _STATES = tuple(CalibrationState)
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 
 
 def _check_pose(value: npt.ArrayLike, what: str) -> FloatArray:

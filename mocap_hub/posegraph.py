@@ -25,6 +25,9 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
+
 
 def kabsch(
     source_m: FloatArray,
@@ -184,8 +187,8 @@ def kabsch_from_moments(
     if prior_source is not None and prior_target is not None and prior_weight is not None:
         cross = cross + prior_weight[:, None, None] * prior_source[:, :, None] * prior_target[:, None, :]
     u, _, vt = np.linalg.svd(cross)
-    v = np.swapaxes(vt, -1, -2)
-    ut = np.swapaxes(u, -1, -2)
+    v = vt.swapaxes(-1, -2)
+    ut = u.swapaxes(-1, -2)
     d = np.sign(np.linalg.det(v @ ut))
     d = np.where(d == 0, 1.0, d)
     v = v.copy()
@@ -202,8 +205,8 @@ def best_fit_ss_from_moments(moments: FloatArray) -> FloatArray:
     total = np.maximum(moments[:, _W], 1e-12)
     sum_x, sum_y = moments[:, _SX], moments[:, _SY]
     cross = moments[:, _SXY].reshape(-1, 3, 3) - sum_x[:, :, None] * sum_y[:, None, :] / total[:, None, None]
-    spread_x = moments[:, _SXX_TRACE] - (sum_x * sum_x).sum(-1) / total
-    spread_y = moments[:, _SYY] - (sum_y * sum_y).sum(-1) / total
+    spread_x = moments[:, _SXX_TRACE] - np.add.reduce(sum_x * sum_x, axis=-1) / total
+    spread_y = moments[:, _SYY] - np.add.reduce(sum_y * sum_y, axis=-1) / total
     singular = np.linalg.svd(cross, compute_uv=False)
     sign = np.where(np.linalg.det(cross) < 0, -1.0, 1.0)
     return np.maximum(spread_x + spread_y - 2.0 * (singular[:, 0] + singular[:, 1] + sign * singular[:, 2]), 0.0)
@@ -218,10 +221,10 @@ def residual_ss_from_moments(moments: FloatArray, rotation: FloatArray, translat
     rotated_sum_x = (rotation @ sum_x[..., None])[..., 0]
     cross = moments[..., _SXY].reshape(*moments.shape[:-1], 3, 3)
     # tr(R C) with C = sum w x y^T: sum_dc R_dc C_cd
-    trace = (rotation * np.swapaxes(cross, -1, -2)).sum(axis=(-1, -2))
+    trace = np.add.reduce(rotation * cross.swapaxes(-1, -2), axis=(-1, -2))
     ss = (
-        moments[..., _SXX_TRACE] + moments[..., _SYY] + moments[..., _W] * (translation * translation).sum(-1)
-        + 2.0 * (translation * (rotated_sum_x - moments[..., _SY])).sum(-1) - 2.0 * trace
+        moments[..., _SXX_TRACE] + moments[..., _SYY] + moments[..., _W] * np.add.reduce(translation * translation, axis=-1)
+        + 2.0 * np.add.reduce(translation * (rotated_sum_x - moments[..., _SY]), axis=-1) - 2.0 * trace
     )
     return np.maximum(ss, 0.0)
 
@@ -230,10 +233,10 @@ def residual_coefficients(rotation: FloatArray, translation: FloatArray) -> Floa
     """(B, MOMENT_SIZE) c such that moments . c is residual_ss_from_moments (before its clip at 0) under R (B, 3, 3),
     t (B, 3): the residual is linear in the moments, so one product gives it for every frame of a window."""
     out = np.zeros((len(rotation), MOMENT_SIZE))
-    out[:, _W] = (translation * translation).sum(-1)
-    out[:, _SX] = 2.0 * (np.swapaxes(rotation, -1, -2) @ translation[:, :, None])[..., 0]  # t.(R sx) = (R^T t).sx
+    out[:, _W] = np.add.reduce(translation * translation, axis=-1)
+    out[:, _SX] = 2.0 * (rotation.swapaxes(-1, -2) @ translation[:, :, None])[..., 0]  # t.(R sx) = (R^T t).sx
     out[:, _SY] = -2.0 * translation
-    out[:, _SXY] = -2.0 * np.swapaxes(rotation, -1, -2).reshape(-1, 9)  # tr(R C) = sum R_dc C_cd
+    out[:, _SXY] = -2.0 * rotation.swapaxes(-1, -2).reshape(-1, 9)  # tr(R C) = sum R_dc C_cd
     out[:, _SYY] = 1.0
     out[:, _SXX_TRACE] = 1.0
     return out
@@ -248,7 +251,7 @@ def rotation_information_from_moments(moments: FloatArray, correlation_factor: f
     total = np.maximum(moments[:, _W], 1e-12)
     centre = moments[:, _SX] / total[:, None]
     second = moments[:, _SXX].reshape(-1, 3, 3) / total[:, None, None] - centre[:, :, None] * centre[:, None, :]
-    spread = np.trace(second, axis1=1, axis2=2)[:, None, None] * np.eye(3) - second
+    spread = (second[:, 0, 0] + second[:, 1, 1] + second[:, 2, 2])[:, None, None] * _EYE3 - second
     n_eff = total**2 / np.maximum(moments[:, _W2], 1e-12) / correlation_factor
     return n_eff[:, None, None] * spread
 
@@ -270,13 +273,13 @@ def rotvec_from_matrix(m: FloatArray) -> FloatArray:
 
 def matrix_from_rotvec(v: FloatArray) -> FloatArray:
     """(..., 3, 3) rotation matrices of rotation vectors (..., 3) (Rodrigues)."""
-    angle = np.linalg.norm(v, axis=-1)
+    angle = np.sqrt(np.add.reduce(v * v, axis=-1))
     axis = np.divide(v, angle[..., None], out=np.zeros_like(v), where=angle[..., None] > 1e-12)
     x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
     zero = np.zeros_like(x)
     k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*v.shape[:-1], 3, 3)
     sin, cos = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
-    return np.eye(3) + sin * k + (1.0 - cos) * (k @ k)
+    return _EYE3 + sin * k + (1.0 - cos) * (k @ k)
 
 
 def project_to_rotation(m: FloatArray) -> FloatArray:
