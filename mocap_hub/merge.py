@@ -432,14 +432,16 @@ def merge_table(
     inferred = present & (states == JointStatus.INFERRED)
 
     # Rank 3: a joint on the far side of the body from the sensor is a guess even when reported tracked.
-    far_side = np.zeros_like(tracked)
+    rank3 = tracked & (rank == 3)
     if joints_sensor_m is not None:
         local = np.asarray(joints_sensor_m, dtype=np.float64)
         upper_left_far = local[..., _SHOULDER_L, 2] > local[..., _SHOULDER_R, 2]  # +Z points away from the sensor
         lower_left_far = local[..., _HIP_L, 2] > local[..., _HIP_R, 2]
         left_far = np.where(upper, upper_left_far[:, None, :], lower_left_far[:, None, :])
         far_side = np.where(side > 0, left_far, np.where(side < 0, ~left_far, False))
-    rank3_far = tracked & (rank == 3) & far_side
+        rank3_far = rank3 & far_side
+    else:
+        rank3_far = np.zeros_like(rank3)
 
     # Priority per sensor and joint (lower is better); status before rank (Table 2).
     big = np.int16(99)
