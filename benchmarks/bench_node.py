@@ -232,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     per_frame_us = time_pipeline()
     one_body = report["sizes"].get("1", [])
     print(f"node agent, source: {figures['source']}")
+    if hasattr(os, "getloadavg"):  # the machine is shared: say how busy it was
+        print("  load average after the run: {:.2f}, {:.2f}, {:.2f} (1, 5, 15 min)".format(*os.getloadavg()))
     print(
         f"  window {figures['window_s']:.1f} s: read {figures['read_hz']:.1f} Hz, sent {figures['sent_hz']:.1f} Hz,"
         f" dropped {figures['dropped']}"
