@@ -11,9 +11,9 @@ that arrive after a tick they should have served are counted as late, never wait
 All sensors' rings are stored in one set of arrays, so a tick's bracket search, gather, forward kinematics
 (`rebuild`: shared.kinematics.forward_kinematics's rule, the angle set rebuilt with each body's bone lengths as
 shared.packets.rebuild_bodies does per frame) and interpolation run once for every sensor and body together.
-A tick costs a fixed number of numpy calls whatever the sensor and body counts (about 40 for the bracket, gathers
-and interpolation, 25 for the one batched rebuild of the frames new since the last tick), so the layouts are
-chosen to keep that number small: one argmin finds both bracketing frames, an empty ring slot stands in for a
+A tick costs a near-fixed number of numpy calls whatever the sensor and body counts (a few dozen for the bracket,
+gathers and interpolation, as many for the one batched rebuild of the frames new since the last tick), and at 3
+sensors that number is the cost, so the layouts are chosen to keep it small: one argmin finds both bracketing frames, an empty ring slot stands in for a
 missing side, each body is one packet row for the rebuild and one row for the ticks.
 """
 
