@@ -9,7 +9,11 @@ import numpy as np
 import pytest
 from skeletons import standing_skeleton
 
+from mocap_hub import engine as engine_module
 from mocap_hub import merge
+from mocap_hub.engine import EngineConfig, FusionEngine
+from mocap_hub.offline import run_offline
+from mocap_node.sim import SimulatedRoom
 from shared.kinematics import bone_lengths
 from shared.topology import (
     BONE_CHILD,
@@ -461,3 +465,37 @@ def test_bone_projection_and_walk_match_the_oracle_with_unknowns_and_collapsed_b
             got = merge.impose_bone_lengths(joints, lengths, rounds)
             want = old_impose_bone_lengths(joints, lengths, rounds)
             np.testing.assert_allclose(got, want, rtol=0, atol=ATOL)
+
+
+def old_tracked_variance_weight(alpha_deg, beta_deg, status):
+    states = np.asarray(status)
+    weight = old_variance_weight(old_joint_angles_deg(alpha_deg, beta_deg), states)
+    return np.where(states == JointStatus.TRACKED, weight, 0.0)
+
+
+def _fused_run(rig: str, scenario: str, mode: str) -> list[list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]]:
+    room = SimulatedRoom(rig, scenario, preset="typical", seed=1)
+    run = run_offline(room, FusionEngine(EngineConfig(merge_mode=mode)), 4.0, keep_ticks_from_s=0.0)
+    return [[(p.person_id, p.joints_m, p.status, p.sources) for p in tick.persons] for tick in run.ticks]
+
+
+@pytest.mark.parametrize(("rig", "scenario", "mode"), [("ring4", "two_people", "weighted"), ("arc3", "turntable", "table")])
+def test_the_engine_fuses_the_same_with_the_oracle_merge(
+    monkeypatch: pytest.MonkeyPatch, rig: str, scenario: str, mode: str
+) -> None:
+    """End to end on the simulator (4 s, calibration from scratch): the engine with this module and with the
+    oracle in its place put out the same persons, joints to round-off (the loop feeds the fused result back into
+    calibration, agreement and flip repair, so a real difference would grow), the same statuses and sources."""
+    got = _fused_run(rig, scenario, mode)
+    for name, oracle in (("merge_weighted", old_merge_weighted), ("merge_table", old_merge_table),
+                         ("impose_bone_lengths", old_impose_bone_lengths),
+                         ("tracked_variance_weight", old_tracked_variance_weight)):  # fmt: skip
+        monkeypatch.setattr(engine_module, name, oracle)
+    want = _fused_run(rig, scenario, mode)
+    assert len(got) == len(want) and sum(len(tick) for tick in want) > len(want) // 2
+    for tick_got, tick_want in zip(got, want, strict=True):
+        assert [p[0] for p in tick_got] == [p[0] for p in tick_want]
+        for (_, joints, status, sources), (_, joints_want, status_want, sources_want) in zip(tick_got, tick_want, strict=True):
+            np.testing.assert_allclose(joints, joints_want, rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(status, status_want)
+            np.testing.assert_array_equal(sources, sources_want)
