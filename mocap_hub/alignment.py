@@ -675,7 +675,7 @@ class FrameAligner:
             sides = frames if paired else frames[:, :1]  # every body held: the earlier frames' rows only
             if n == len(key_before):  # every slot of the grid holds a body
                 s_idx, b_idx = s_flat, b_flat
-                body_rows = self._rows[sensor_grid, sides[:, None, :], slot_grid].reshape(n, -1, _ROW)
+                body_rows = self._rows[sensor_grid, sides[:, None, :], slot_grid].reshape(n, sides.shape[1], _ROW)
             else:
                 present = np.flatnonzero(key_before)
                 s_idx, b_idx = s_flat[present], b_flat[present]

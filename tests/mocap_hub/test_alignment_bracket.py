@@ -90,3 +90,16 @@ def test_rotation_matrices_match_scipy(rng: np.random.Generator, n_bodies: int) 
     want = Rotation.from_rotvec(rotvec).as_matrix().reshape(19, n_bodies, 3, 3).transpose(2, 3, 0, 1)
     got = _rotation_matrices(np.ascontiguousarray(rotvec.reshape(19, n_bodies, 3).transpose(2, 0, 1)))
     np.testing.assert_allclose(got, want, atol=1e-14)
+
+
+def test_no_sensors_and_frames_without_bodies_give_empty_arrays() -> None:
+    aligner = FrameAligner(deadline_ns=DEADLINE_NS)
+    for step in ("no sensor", "no frame", "a frame without bodies"):
+        if step == "no frame":
+            aligner.add_sensor("a")
+        if step == "a frame without bodies":
+            aligner.push(protocol.Frame("a", 0, T_TICK, ()), T_TICK)
+        got = aligner.align(T_TICK, _lengths)
+        assert got.n == 0, step
+        assert got.joints_m.shape == (0, 20, 3) and got.status.shape == (0, 20) and got.bone_length_m.shape == (0, 19)
+        assert got.seq_before.shape == got.t_after_hub_ns.shape == got.weight_after.shape == (0,)
