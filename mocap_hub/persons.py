@@ -315,7 +315,10 @@ class PersonTracker:
         rows = np.flatnonzero((assigned >= 0) & np.isfinite(size_m) & (size_m > 0))
         persons = self.persons
         if len(rows) > _SIZES_IN_PYTHON:
-            self._update_sizes_at_once(assigned[rows], size_m[rows])
+            if len(rows) == len(assigned):  # every body (the usual case): no selection
+                self._update_sizes_at_once(assigned, size_m)
+            else:
+                self._update_sizes_at_once(assigned[rows], size_m[rows])
             return
         for k, size in zip(assigned[rows].tolist(), size_m[rows].tolist(), strict=True):
             person = persons[k]
