@@ -265,7 +265,10 @@ def rotation_angle_rad(m: FloatArray) -> FloatArray:
 def rotvec_from_matrix(m: FloatArray) -> FloatArray:
     """(..., 3) rotation vectors of rotation matrices (..., 3, 3); exact below 179 degrees (ambiguous at 180)."""
     angle = rotation_angle_rad(m)
-    axis = np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    axis = np.empty((*m.shape[:-2], 3))
+    np.subtract(m[..., 2, 1], m[..., 1, 2], out=axis[..., 0])
+    np.subtract(m[..., 0, 2], m[..., 2, 0], out=axis[..., 1])
+    np.subtract(m[..., 1, 0], m[..., 0, 1], out=axis[..., 2])
     sin = np.sin(angle)
     scale = np.divide(angle, 2.0 * sin, out=np.full_like(angle, 0.5), where=sin > 1e-9)
     return axis * scale[..., None]
@@ -275,9 +278,10 @@ def matrix_from_rotvec(v: FloatArray) -> FloatArray:
     """(..., 3, 3) rotation matrices of rotation vectors (..., 3) (Rodrigues)."""
     angle = np.sqrt(np.add.reduce(v * v, axis=-1))
     axis = np.divide(v, angle[..., None], out=np.zeros_like(v), where=angle[..., None] > 1e-12)
-    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
-    zero = np.zeros_like(x)
-    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*v.shape[:-1], 3, 3)
+    # the cross-product matrix of the axis
+    k = np.zeros((*v.shape[:-1], 3, 3))
+    k[..., 2, 1], k[..., 0, 2], k[..., 1, 0] = axis[..., 0], axis[..., 1], axis[..., 2]
+    k[..., 1, 2], k[..., 2, 0], k[..., 0, 1] = -axis[..., 0], -axis[..., 1], -axis[..., 2]
     sin, cos = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
     return _EYE3 + sin * k + (1.0 - cos) * (k @ k)
 
