@@ -525,9 +525,10 @@ def _bone_rounds(start: FloatArray, half: FloatArray, rounds: int, norms: FloatA
     length; none is tested inside the loop (the caller silences the warnings of such a bone). Returns
     (38, N, 3): the bone vectors after the rounds, then 19 rows free for the caller.
 
-    A round is five numpy calls (the engine runs 12 rounds a tick, each call costing about a microsecond): the
-    lengths, the bones scaled to their half lengths beside the bones themselves in one (38, N, 3) buffer, and one
-    product with _ROUND_FROM_STACKED over every skeleton at once into the other buffer's bones."""
+    A round is five numpy calls (the engine runs 12 rounds a tick, each call costing about a microsecond), four
+    for one skeleton: the lengths, the bones scaled to their half lengths beside the bones themselves in one
+    (38, N, 3) buffer, and one product with _ROUND_FROM_STACKED over every skeleton at once into the other
+    buffer's bones."""
     n_skeletons = start.shape[1]
     # Two buffers in turn, with their views made once: [bones, scaled bones, the whole as a matrix, its bones].
     views = []
@@ -536,11 +537,21 @@ def _bone_rounds(start: FloatArray, half: FloatArray, rounds: int, norms: FloatA
         matrix = buffer.reshape(2 * N_BONES, 3 * n_skeletons)
         views.append((buffer, buffer[:N_BONES], buffer[N_BONES:], matrix, matrix[:N_BONES]))
     views[0][1][...] = start
+    # One skeleton (the usual case): its half lengths go into the matrix, [I - K/2 | K diag(half)], and the
+    # buffer holds unit bones instead, one call less a round.
+    single = n_skeletons == 1
+    round_matrix = _ROUND_FROM_STACKED
+    if single:
+        round_matrix = _ROUND_FROM_STACKED.copy()
+        np.multiply(_BONE_COUPLING, half[:, 0], out=round_matrix[:, N_BONES:])
     for k in range(rounds):
         _, bones, scaled, matrix, _ = views[k & 1]
         norm = np.sqrt(np.vecdot(bones, bones), out=norms[k])
-        np.multiply((half / norm)[..., None], bones, out=scaled)
-        np.matmul(_ROUND_FROM_STACKED, matrix, out=views[(k + 1) & 1][4])
+        if single:
+            np.divide(bones, norm[..., None], out=scaled)
+        else:
+            np.multiply((half / norm)[..., None], bones, out=scaled)
+        np.matmul(round_matrix, matrix, out=views[(k + 1) & 1][4])
     return views[rounds & 1][0]
 
 
