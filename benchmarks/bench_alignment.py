@@ -10,7 +10,9 @@ newest frame (what bench_fusion's render delay of 0 gives: every body held from 
 The lookup returns the default bone lengths (with own lengths, as the engine runs by default, it is asked only
 for bodies with a rebuildable bone of no length of their own, which these frames do not have). CPU time of the
 thread, p50 and p99 in ms; the cost of one tiny numpy operation is printed first, since these costs are mostly
-such operations and scale with it on a loaded machine.
+such operations and scale with it on a loaded machine. These are warm-cache figures, the aligner running alone in
+a loop: inside the engine's tick, where the other stages run between two alignments, the same calls cost about
+twice as much (bench_fusion's alignment column, which also holds the engine's own part of that stage).
 """
 
 from __future__ import annotations
