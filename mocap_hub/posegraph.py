@@ -259,7 +259,7 @@ def rotation_information_from_moments(moments: FloatArray, correlation_factor: f
 def rotation_angle_rad(m: FloatArray) -> FloatArray:
     """(...) the rotation angle of rotation matrices (..., 3, 3), from the trace."""
     cos = 0.5 * (m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2] - 1.0)
-    return np.arccos(np.clip(cos, -1.0, 1.0))
+    return np.arccos(np.minimum(np.maximum(cos, -1.0), 1.0))  # (np.clip, without its Python wrapper)
 
 
 def rotvec_from_matrix(m: FloatArray) -> FloatArray:
