@@ -10,6 +10,7 @@ capture area). All functions are vectorised over persons and sensors.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,6 +23,8 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 _RANK_LIMITS_DEG = np.array(RANK_LIMITS_DEG)
+#: up to this many (person, sensor) cells, lead_sensors works in Python floats (cheaper than numpy calls on so few)
+_LEAD_IN_PYTHON = 16
 
 
 def ranks(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike) -> tuple[npt.NDArray[np.int8], npt.NDArray[np.int8]]:
@@ -55,8 +58,10 @@ def lead_sensors(
             f"lead_sensors: rank_upper, rank_lower, alpha_deg and eligible must all be (P, S); got "
             f"{ru.shape}, {rl.shape}, {alpha.shape}, {ok.shape}"
         )
-    # Rank first; |alpha| (at most 180, NaN treated as 180) breaks ties within a rank. (The ranks summed as
-    # float64 in one call.)
+    # Rank first; |alpha| (at most 180, NaN treated as 180) breaks ties within a rank.
+    if ru.size <= _LEAD_IN_PYTHON and ru.dtype.kind in "iu" and rl.dtype.kind in "iu":
+        return _lead_sensors_few(ru.tolist(), rl.tolist(), alpha.tolist(), ok.tolist())
+    # (the ranks summed as float64 in one call)
     score = np.add(ru, rl, dtype=np.float64) * 1000.0 + np.where(np.isfinite(alpha), alpha, 180.0)
     score = np.where(ok, score, np.inf)
     if score.shape[1] == 0:
@@ -64,6 +69,23 @@ def lead_sensors(
     best = score.argmin(axis=1)
     # (the row minimum is the score at best, NaN included: argmin and min both stop at the first NaN)
     return np.where(np.isfinite(np.minimum.reduce(score, axis=1)), best, -1).astype(np.intp, copy=False)
+
+
+def _lead_sensors_few(
+    rank_upper: list[list[int]], rank_lower: list[list[int]], abs_alpha_deg: list[list[float]], eligible: list[list[bool]]
+) -> IntArray:
+    """lead_sensors on a few cells of whole-number ranks, in Python floats: the same scores (whole ranks sum
+    exactly), the first of equal bests."""
+    lead = []
+    for ru, rl, alpha, ok in zip(rank_upper, rank_lower, abs_alpha_deg, eligible, strict=True):
+        best, best_score = -1, math.inf
+        for s, (upper, lower, a, allowed) in enumerate(zip(ru, rl, alpha, ok, strict=True)):
+            if allowed:
+                score = float(upper + lower) * 1000.0 + (a if math.isfinite(a) else 180.0)
+                if score < best_score:
+                    best, best_score = s, score
+        lead.append(best)
+    return np.array(lead, dtype=np.intp)
 
 
 def locality_order(world_from_sensor: npt.ArrayLike, centre_m: npt.ArrayLike | None = None) -> IntArray:
@@ -160,14 +182,14 @@ class ReferenceSelector:
         usable: (S,) bool, sensors that could serve (calibrated and seeing the person); lead_index: the lead
         sensor's index or -1; place: (S,) locality places. Returns the change made, if any.
         """
-        alpha = np.abs(np.asarray(alpha_deg, dtype=np.float64))
         current = None
         if self.reference is not None and self.reference in sensor_ids:
             current = list(sensor_ids).index(self.reference)
         if current is not None:
-            current_alpha = alpha[current]
-            if not (current_alpha > self.switch_angle_deg) and np.isfinite(current_alpha):
+            current_alpha = abs(float(np.asarray(alpha_deg, dtype=np.float64)[current]))
+            if not (current_alpha > self.switch_angle_deg) and math.isfinite(current_alpha):
                 return None  # the actor still faces the reference (the usual case)
+        alpha = np.abs(np.asarray(alpha_deg, dtype=np.float64))
         ok = np.asarray(usable, dtype=bool) & self.candidates(sensor_ids)
         places = np.asarray(place, dtype=np.intp)
         if current is None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mocap_hub import ranking
 from mocap_hub.ranking import (
     ReferenceSelector,
     circular_distance,
@@ -82,9 +83,14 @@ def test_reference_switches_when_the_actor_turns_away() -> None:
         ReferenceSelector(switch_angle_deg=0.0)
 
 
-def test_lead_sensors_matches_the_formula_it_replaced(rng: np.random.Generator) -> None:
-    """The float64 sum in one call and the row minimum for "any eligible" give the old formula's leads: random
-    Table 1 ranks, angles with unknowns, sometimes nobody eligible."""
+@pytest.mark.parametrize("in_python", [0, 1000])
+def test_lead_sensors_matches_the_formula_it_replaced(
+    in_python: int, rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """lead_sensors in numpy (a float64 sum in one call, the row minimum for "any eligible") and in Python floats
+    (few cells) give the old formula's leads: random Table 1 ranks, angles with unknowns, sometimes nobody
+    eligible."""
+    monkeypatch.setattr(ranking, "_LEAD_IN_PYTHON", in_python)
     for _ in range(200):
         n_persons, n_sensors = int(rng.integers(1, 5)), int(rng.integers(1, 9))
         ru = rng.integers(1, 5, (n_persons, n_sensors)).astype(np.int8)
