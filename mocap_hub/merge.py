@@ -207,18 +207,17 @@ def _tracked_view_weights(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, out
     angles[..., 1] = b
     angles[..., 2] = 0.5 * (np.fmax(a, b) + np.fmin(a, b))  # the mean, or whichever is known (fmax/fmin skip NaN)
     sigma = _tracked_sigma_mm(angles)
-    out[...] = _BEST_VARIANCE_MM2 / (sigma * sigma + BIAS_MM * BIAS_MM)
+    np.divide(_BEST_VARIANCE_MM2, sigma * sigma + BIAS_MM * BIAS_MM, out=out)
 
 
-def _view_weight_table(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike, health: FloatArray) -> FloatArray:
-    """(P, S, 5) each view's variance weights x health (S,), by column: tracked at each of its three governing
-    angles, inferred, unknown (0). alpha_deg, beta_deg: (P, S). Gathered by _status_index("merge", states), it
-    gives variance_weight(joint_angles_deg(alpha_deg, beta_deg), states) x health, joint-major: the formula runs
-    per view, not per joint."""
+def _view_weight_table(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike) -> FloatArray:
+    """(P, S, 5) each view's variance weights by column: tracked at each of its three governing angles,
+    inferred, unknown (0). alpha_deg, beta_deg: (P, S). Gathered by _status_index("merge", states), it gives
+    variance_weight(joint_angles_deg(alpha_deg, beta_deg), states), joint-major: the formula runs per view, not
+    per joint."""
     table = np.zeros((*np.shape(alpha_deg), 5))
     _tracked_view_weights(alpha_deg, beta_deg, table[..., :3])
     table[..., 3] = _INFERRED_WEIGHT
-    table *= health[:, None]
     return table
 
 
@@ -297,15 +296,15 @@ def _finish(
 ) -> MergeResult:
     """The merge's result from the final weights, all joint-major: stacked (P, 20, 4, S) as from _joint_major
     (zero weight where unknown); states, weight, quality: (P, 20, S)."""
-    summed = (stacked @ weight[..., None])[..., 0]  # (P, 20, 4): the weighted sum, and the total weight
-    total = summed[..., 3]
+    summed = stacked @ weight[..., None]  # (P, 20, 4, 1): the weighted sum, and the total weight
+    total = summed[:, :, 3]  # (P, 20, 1): broadcasts against (P, 20, 3) and (P, 20, S) as it is
     # Dividing by at least _TINY instead of testing total > 0: where the total is 0 every weight is 0 too.
     divisor = np.maximum(total, _TINY)
-    mean = summed[..., :3] / divisor[..., None]
-    seen = total > 0
+    mean = summed[:, :, :3, 0] / divisor
+    seen = total[..., 0] > 0
     if not seen.all():
         mean[~seen] = np.nan
-    sources = weight / divisor[..., None] >= SOURCE_SHARE
+    sources = weight / divisor >= SOURCE_SHARE
     fused_status = _max_over_sensors(np.multiply(sources, states))  # int8: a non-source's status counts as 0
     confidence = np.minimum(np.maximum(_max_over_sensors(np.where(sources, quality, 0.0)), 0.0), 1.0)
     return MergeResult(mean, fused_status, confidence, sources, np.swapaxes(weight, 1, 2))
@@ -377,7 +376,8 @@ def merge_weighted(
     # Joint-major (P, 20, S) from here on: each weighted sum over sensors is then one product (_weighted_mean).
     finite, stacked = _joint_major(joints)
     if facing == "variance":
-        quality = np.take(_view_weight_table(alpha_deg, beta_deg, health), _status_index("merge", states))
+        # x health (S,) after the gather: joint-major, it broadcasts along the sensors as it is
+        quality = np.take(_view_weight_table(alpha_deg, beta_deg), _status_index("merge", states)) * health
     else:
         angles = joint_angles_deg(alpha_deg, beta_deg)
         quality = STATUS_WEIGHT[np.clip(states, 0, 2)] * facing_weight(angles, zero_at_deg) * health[:, None]
