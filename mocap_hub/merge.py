@@ -12,6 +12,11 @@ loops over joints or sensors in Python.
   weighs status x facing (cos^2 falloff, zero past `zero_at_deg` unless nothing else sees the joint) x the
   sensor's calibration health x its recent agreement with the fused result, then a few rounds of robust
   (Cauchy) reweighting against the weighted mean drop a sensor's outlying joints.
+
+The engine calls these every tick on small arrays (3-32 sensors, 1-4 persons), where each numpy call costs about
+a microsecond whatever its size: the hot paths are written for few calls (per-view weight tables gathered by
+cached status indices, joint-major stacks whose weighted sums are one product, the bone-length rounds on the
+bone vectors), and tests/mocap_hub/test_merge_equivalence.py holds them to the straightforward formulas.
 """
 
 from __future__ import annotations
@@ -618,7 +623,8 @@ def impose_bone_lengths(
     The walk alone piles every bone's length error onto the joints beyond it (a hand moves by the errors of
     five bones: arc3 face-on, fused 50 mm against 37 mm); `rounds` of `merge.project_bone_lengths` first, which
     move both ends of each bone, bring the lengths nearly right where the merge put the joints, so the exact
-    walk that follows moves little.
+    walk that follows moves little. With every joint and length known (the engine's case) rounds and walk run on
+    the bone vectors alone (_impose_known).
 
     joints_m: (..., 20, 3), NaN where unknown (a bone with an unknown end keeps its joint as is);
     bone_length_m: (..., 19) or (19,). Returns (..., 20, 3).
