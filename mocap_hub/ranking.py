@@ -11,6 +11,7 @@ capture area). All functions are vectorised over persons and sensors.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -23,6 +24,8 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 _RANK_LIMITS_DEG = np.array(RANK_LIMITS_DEG)
+#: up to this many angles each, ranks bisects in Python floats (cheaper than numpy calls on so few)
+_RANKS_IN_PYTHON = 16
 #: up to this many (person, sensor) cells, lead_sensors works in Python floats (cheaper than numpy calls on so few)
 _LEAD_IN_PYTHON = 16
 
@@ -33,6 +36,12 @@ def ranks(alpha_deg: npt.ArrayLike, beta_deg: npt.ArrayLike) -> tuple[npt.NDArra
     beta = np.asarray(beta_deg, dtype=np.float64)
     if alpha.shape != beta.shape:
         return rank_from_angle(alpha), rank_from_angle(beta)
+    if alpha.size <= _RANKS_IN_PYTHON:
+        # Few angles (the usual case): bisect in Python floats, the same comparisons (NaN compares below no
+        # limit, so it is rank 4 as in searchsorted).
+        upper = [1 + bisect_right(RANK_LIMITS_DEG, abs(a)) for a in alpha.ravel().tolist()]
+        lower = [1 + bisect_right(RANK_LIMITS_DEG, abs(b)) for b in beta.ravel().tolist()]
+        return np.array(upper, dtype=np.int8).reshape(alpha.shape), np.array(lower, dtype=np.int8).reshape(beta.shape)
     # shared.kinematics.rank_from_angle for both at once, in four numpy calls: NaN sorts above every limit, so
     # searchsorted alone gives it rank 4.
     rank = 1 + _RANK_LIMITS_DEG.searchsorted(np.abs(np.concatenate([alpha.ravel(), beta.ravel()])), side="right")

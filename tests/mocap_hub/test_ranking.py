@@ -106,3 +106,20 @@ def test_lead_sensors_matches_the_formula_it_replaced(
         got = lead_sensors(ru, rl, alpha, eligible)
         assert got.dtype == np.intp
         np.testing.assert_array_equal(got, want)
+
+
+def test_few_ranks_bisected_in_python_equal_the_searchsorted(rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch) -> None:
+    """ranks' Python bisect (few angles) and its numpy searchsorted agree on Table 1's limits themselves, either
+    side of them, signed zeros, NaN and infinities, and random angles."""
+    edges = np.array([10.0, 30.0, 60.0, -10.0, -30.0, -60.0, np.nan, np.inf, -np.inf, 0.0, -0.0, 180.0,
+                      np.nextafter(10.0, 0.0), np.nextafter(10.0, 20.0), np.nextafter(-60.0, -70.0)])  # fmt: skip
+    for n in range(13):
+        alpha = np.where(rng.random(n) < 0.5, rng.choice(edges, n), rng.uniform(-200.0, 200.0, n))
+        beta = rng.choice(edges, n)
+        got = []
+        for limit in (1000, 0):
+            monkeypatch.setattr(ranking, "_RANKS_IN_PYTHON", limit)
+            got.append(ranks(alpha, beta))
+        for python, numpy in zip(*got, strict=True):
+            assert python.dtype == numpy.dtype == np.int8
+            np.testing.assert_array_equal(python, numpy)
