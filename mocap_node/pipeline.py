@@ -32,6 +32,10 @@ BODY_FORGET_NS = 500_000_000
 _UNKNOWN = np.int8(JointStatus.UNKNOWN)  # numpy numbers: an enum member costs a lookup at every use
 _INFERRED = np.int8(JointStatus.INFERRED)
 _TRACKED = np.int8(JointStatus.TRACKED)
+#: Whether an int8 status is a known code (INFERRED or TRACKED), indexed by the status itself: 256 entries, so a
+#: negative status indexes from the end, where every entry is False.
+_KNOWN_CODE = np.zeros(256, dtype=bool)
+_KNOWN_CODE[[_INFERRED, _TRACKED]] = True
 
 
 class JointSmoother(Protocol):
@@ -93,7 +97,10 @@ def settle_status(
     """
     # +Z is out of the sensor toward the scene (NaN compares False); a ufunc's reduce costs less than .all()
     usable = np.logical_and.reduce(np.isfinite(joints_m), axis=-1) & (joints_m[..., 2] > 0.0)
-    usable &= (status >= _INFERRED) & (status <= _TRACKED)
+    if status.dtype == np.int8:  # the usual case (to_uniform gives int8): one lookup instead of two comparisons
+        usable &= _KNOWN_CODE[status]
+    else:
+        usable &= (status >= _INFERRED) & (status <= _TRACKED)
     settled = np.where(usable, status, _UNKNOWN).astype(np.int8, copy=False)
     joints = np.where(usable[..., None], joints_m, np.nan)
     return joints, settled

@@ -411,6 +411,8 @@ def body_measurements(joints_m: npt.ArrayLike, status: npt.ArrayLike) -> BodyMea
 
     yaw = _plane_yaw_deg(measured.unit_cross[:, :, k:])
     yaw = np.where(_planes_known(states), yaw, np.nan)
+    if len(lead) == 1:  # (B, 20, 3), as the node packs: already in shape
+        return BodyMeasurements(rotvec, valid, bone_length, yaw[:, 0], yaw[:, 1])
     return BodyMeasurements(
         rotvec.reshape(*lead, N_BONES, 3),
         valid.reshape(*lead, N_BONES),

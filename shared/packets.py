@@ -79,7 +79,7 @@ def pack_bodies(
     # A longer "bone" is a tracking glitch (NaN compares False: unmeasured bones stay NaN).
     lengths = measured.bone_length_m
     lengths = np.where(lengths <= MAX_BONE_LENGTH_M, lengths, np.nan)
-    roots = joints[:, ROOT].copy()
+    roots = root.copy()  # as usable joints left it: a body's root is usable or the body was refused
     rotvec, valid = measured.rotvec, measured.valid
     alpha_deg, beta_deg = measured.alpha_deg.tolist(), measured.beta_deg.tolist()  # Python floats
     return tuple(

@@ -189,3 +189,20 @@ def test_one_body_frame_fits_the_byte_budget(rng: np.random.Generator) -> None:
     message = SensorPipeline("kinect-1", KINECT_V1).process(frame_of(pose(rng)))
     size = sum(len(part) for part in protocol.encode(message))
     assert size <= 400, size
+
+
+def test_settle_status_is_the_same_for_int8_and_wider_statuses() -> None:
+    """int8 statuses take a lookup table, others two comparisons: every int8 value, NaN, inf and z <= 0 agree."""
+    rng = np.random.default_rng(12)
+    joints = rng.normal(0.0, 2.0, (26, 20, 3))
+    joints[rng.random(joints.shape) < 0.05] = np.nan
+    joints[rng.random(joints.shape) < 0.02] = np.inf
+    every_int8 = np.arange(-128, 128)
+    status = rng.permutation(np.concatenate([every_int8, rng.integers(0, 3, 26 * 20 - 256)])).astype(np.int8)
+    status = status.reshape(26, 20)
+    got_joints, got = settle_status(joints, status)
+    want_joints, want = settle_status(joints, status.astype(np.int64))
+    np.testing.assert_array_equal(got_joints, want_joints)
+    np.testing.assert_array_equal(got, want)
+    assert got.dtype == want.dtype == np.int8
+    assert set(np.unique(got)) == {0, 1, 2}
