@@ -28,10 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-try:  # numpy's einsum without its Python wrapper (about 1.5 us a call, several calls a tick); same results
+try:  # numpy's einsum and count_nonzero without their Python wrappers (1.5 and 0.3 us a call, several calls a
+    # tick); the same functions underneath
     from numpy._core.multiarray import c_einsum as _einsum
+    from numpy._core.multiarray import count_nonzero as _count_nonzero
 except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
+    _count_nonzero = np.count_nonzero
 
 from shared.kinematics import ROOT_REFERENCE
 from shared.protocol import Frame
@@ -574,7 +577,7 @@ class FrameAligner:
         """Rebuild (forward kinematics) the frames (sensor, slot), (F,) each, all at once."""
         self._meta[sensor, _STALE, slot] = 0
         keys = self._body_key[sensor, slot, :n_bodies]
-        n = np.count_nonzero(keys)
+        n = _count_nonzero(keys)
         if not n:
             return
         if n == keys.size:  # every frame full: the frames' first n_bodies slots, gathered without a search
@@ -590,7 +593,7 @@ class FrameAligner:
         lengths = packet[:, _P_BONES]
         if self.own_lengths:
             rebuilt = np.logical_and(valid, np.isfinite(lengths))
-            every_bone = np.count_nonzero(rebuilt) == rebuilt.size
+            every_bone = _count_nonzero(rebuilt) == rebuilt.size
             if not every_bone:
                 missing = np.logical_and(valid, ~rebuilt)
                 ask = np.flatnonzero(missing.any(axis=1))
@@ -605,7 +608,7 @@ class FrameAligner:
             s_b = np.broadcast_arrays(*at)[0].reshape(-1)
             lengths = np.asarray(bone_length_of(s_b.astype(np.intp), (body_keys - 1).astype(np.intp)), dtype=np.float64)
             rebuilt = np.logical_and(valid, np.isfinite(lengths))
-            every_bone = np.count_nonzero(rebuilt) == rebuilt.size
+            every_bone = _count_nonzero(rebuilt) == rebuilt.size
         # Rotation vectors in level order, components before bodies (see _forward_kinematics).
         rotvec = packet[:, _P_ROTVEC].reshape(n, N_BONES, 3).transpose(2, 1, 0).take(_LEVEL_ORDER, axis=1)
         level_rebuilt = rebuilt if every_bone else rebuilt.T.take(_LEVEL_ORDER, axis=0)  # read only if not every_bone
@@ -653,25 +656,25 @@ class FrameAligner:
         rows = self._sensor_rows[:n_sensors]
         meta = self._meta[rows, :, frames]  # (S, 2, 4): each side's hub time, 1 - time, seq, stale
         todo = meta[:, :, _STALE]
-        if np.count_nonzero(todo):
+        if _count_nonzero(todo):
             side, s = todo.T.nonzero()  # the earlier frames first, then the later ones
             self._build(s, frames[s, side], n_bodies, bone_length_of)
         sensor_grid, slot_grid, s_flat, b_flat = self._grid(n_sensors, n_bodies)
         # Per (sensor, body slot): the body keys of the earlier frame and of the later one, (S * B, 2).
         keys = self._body_key[sensor_grid, frames[:, None, :], slot_grid].reshape(-1, 2)
         key_before, key_after = keys[:, 0], keys[:, 1]
-        paired = np.count_nonzero(key_after)
+        paired = _count_nonzero(key_after)
         if not paired:
             usual = True
         elif paired == len(key_after):
-            usual = not np.count_nonzero(key_after != key_before)
+            usual = not _count_nonzero(key_after != key_before)
         else:
-            usual = not np.count_nonzero((key_after != key_before) & (key_after != 0))
+            usual = not _count_nonzero((key_after != key_before) & (key_after != 0))
         if usual:
             # The usual tick: each body of a sensor's earlier frame sits in the same slot of its later frame (then it
             # is interpolated) or the later frame does not have it (held), and the later frame has no new bodies.
             # (A body found in another slot of the later frame would break this: its id is in no other slot there.)
-            n = np.count_nonzero(key_before)
+            n = _count_nonzero(key_before)
             sides = frames if paired else frames[:, :1]  # every body held: the earlier frames' rows only
             if n == len(key_before):  # every slot of the grid holds a body
                 s_idx, b_idx = s_flat, b_flat
@@ -776,10 +779,10 @@ def _interpolate(first: FloatArray, second: FloatArray, joints_second: FloatArra
     joints_first = first[:, _JOINTS]
     joints = joints_first + w[:, None] * (joints_second - joints_first)
     unknown = np.isnan(joints)
-    if np.count_nonzero(unknown):  # a joint known in only one of the two frames is held from that frame
+    if _count_nonzero(unknown):  # a joint known in only one of the two frames is held from that frame
         joints = np.where(unknown, np.where(np.isfinite(joints_first), joints_first, joints_second), joints)
     near = w >= 0.5
-    n_near = np.count_nonzero(near)
+    n_near = _count_nonzero(near)
     if not n_near:
         nearer = first[:, _AFTER_JOINTS]
     elif n_near == n:
