@@ -805,8 +805,8 @@ class RuntimeCalibrator:
         """(E,) the pairs that place sensors with many of them: with the world anchor (a star that places every
         sensor that co-observes it, in one step) and the edges of the pose graph's tree."""
         parents = self._s.parent_edge[: len(self._ids)]
-        star = (a == self._anchor) | (b == self._anchor)
-        return star | np.isin(edge, parents[parents >= 0])
+        tree = np.isin(edge, parents[parents >= 0])
+        return tree if self._anchor is None else tree | (a == self._anchor) | (b == self._anchor)
 
     def _store_pairs(self, rows: npt.NDArray[np.intp]) -> tuple[npt.NDArray[np.intp], ...]:
         """The pairs of a frame's sensors (S,) slots, cached per slots: indices into the frame of each pair's target

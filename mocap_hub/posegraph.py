@@ -22,11 +22,15 @@ from collections.abc import Mapping
 
 import numpy as np
 import numpy.typing as npt
+from scipy import sparse
+from scipy.sparse import linalg as sparse_linalg
 
 FloatArray = npt.NDArray[np.float64]
 
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
+#: solve_pose_graph's sparse forms past this many free nodes
+_LARGE_GRAPH = 10
 
 
 def kabsch(
@@ -381,28 +385,58 @@ def solve_pose_graph(
     ei, ej, r_ij, t_ij_all, info = edge_i[use], edge_j[use], rotation_ij[use], translation_ij[use], information[use]
     rotations = poses[:, :3, :3].copy()
     rotations[~reached] = np.eye(3)
+    free_ids = np.flatnonzero(free)
+    # Many sensors: the sums per node by a sparse product and the translations from the normal equations (a
+    # graph Laplacian, free x free) rather than np.add.at and a dense (edges x free) least squares, which with
+    # 32 sensors and every pair co-observing cost 2 ms single-threaded and 50 ms threaded on a loaded machine.
+    # A handful of sensors keep the dense forms (the same solution to rounding).
+    large = len(free_ids) > _LARGE_GRAPH
+    if large:
+        edge_index = np.arange(len(ei))
+        to_j = sparse.csr_array((info, (ej, edge_index)), shape=(n_nodes, len(ei)))
+        to_i = sparse.csr_array((info, (ei, edge_index)), shape=(n_nodes, len(ei)))
     for _ in range(averaging_iterations):  # Jacobi sweeps of chordal rotation averaging
         # R_j = R_i R_ij and R_i = R_j R_ij^T: weighted sums of each node's neighbour predictions
-        total = np.zeros((n_nodes, 3, 3))
-        np.add.at(total, ej, info[:, None, None] * (rotations[ei] @ r_ij))
-        np.add.at(total, ei, info[:, None, None] * (rotations[ej] @ np.swapaxes(r_ij, -1, -2)))
+        if large:
+            total = (to_j @ (rotations[ei] @ r_ij).reshape(-1, 9) + to_i @ (rotations[ej] @ r_ij.swapaxes(-1, -2))
+                     .reshape(-1, 9)).reshape(n_nodes, 3, 3)
+        else:
+            total = np.zeros((n_nodes, 3, 3))
+            np.add.at(total, ej, info[:, None, None] * (rotations[ei] @ r_ij))
+            np.add.at(total, ei, info[:, None, None] * (rotations[ej] @ np.swapaxes(r_ij, -1, -2)))
         updated = project_to_rotation(total[free])
         rotations[free] = updated
 
     # Translations: t_j - t_i = R_i t_ij on every edge, weighted least squares with the fixed nodes known.
-    free_ids = np.flatnonzero(free)
     column = np.full(n_nodes, -1, dtype=np.intp)
     column[free_ids] = np.arange(len(free_ids))
     rhs = np.einsum("eab,eb->ea", rotations[ei], t_ij_all)
     known = poses[:, :3, 3]
-    incidence = np.zeros((len(ei), len(free_ids)))
-    rows = np.arange(len(ei))
-    for end, sign in ((ej, 1.0), (ei, -1.0)):
-        is_free = column[end] >= 0
-        incidence[rows[is_free], column[end][is_free]] += sign
-        rhs[~is_free] -= sign * known[end[~is_free]]
-    sqrt_info = np.sqrt(info)[:, None]
-    solution, *_ = np.linalg.lstsq(incidence * sqrt_info, rhs * sqrt_info, rcond=None)
+    if large:
+        # x_j - x_i = rhs_e, the fixed ends moved to the right: (A^T W A) x = A^T W rhs, A the signed incidence
+        signs, rows_of, columns_of = [], [], []
+        for end, sign in ((ej, 1.0), (ei, -1.0)):
+            is_free = column[end] >= 0
+            rhs[~is_free] -= sign * known[end[~is_free]]
+            signs.append(np.full(int(is_free.sum()), sign))
+            rows_of.append(np.flatnonzero(is_free))
+            columns_of.append(column[end][is_free])
+        incidence_sparse = sparse.csr_array(
+            (np.concatenate(signs), (np.concatenate(rows_of), np.concatenate(columns_of))),
+            shape=(len(ei), len(free_ids)),
+        )
+        weighted = incidence_sparse.T.multiply(info[None, :]).tocsr()  # A^T W
+        # (SuperLU, not LAPACK: the BLAS's threads made a 127 x 127 solve cost 200 ms on the loaded machine)
+        solution = sparse_linalg.spsolve((weighted @ incidence_sparse).tocsc(), weighted @ rhs).reshape(-1, 3)
+    else:
+        incidence = np.zeros((len(ei), len(free_ids)))
+        rows = np.arange(len(ei))
+        for end, sign in ((ej, 1.0), (ei, -1.0)):
+            is_free = column[end] >= 0
+            incidence[rows[is_free], column[end][is_free]] += sign
+            rhs[~is_free] -= sign * known[end[~is_free]]
+        sqrt_info = np.sqrt(info)[:, None]
+        solution, *_ = np.linalg.lstsq(incidence * sqrt_info, rhs * sqrt_info, rcond=None)
     poses[free_ids, :3, :3] = rotations[free_ids]
     poses[free_ids, :3, 3] = solution
     return poses, reached, parent, parent_edge

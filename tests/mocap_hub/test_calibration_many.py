@@ -6,7 +6,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
 
+from mocap_hub import posegraph
 from mocap_hub.calibration import CalibrationState, RuntimeCalibrator
 from mocap_node.sim import SimulatedRoom
 from mocap_node.sim.rig import rotation_from_ypr
@@ -87,3 +90,26 @@ def test_a_moved_sensor_among_sixteen_is_found_and_placed_again() -> None:
     got = np.linalg.inv(estimate[0]) @ estimate[5]
     want = np.linalg.inv(moved[0]) @ moved[5]
     assert 1000.0 * np.linalg.norm(got[:3, 3] - want[:3, 3]) <= 50.0
+
+
+def test_the_pose_graph_of_many_sensors_solves_sparse_as_the_dense_least_squares(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    rng = np.random.default_rng(20)
+    n = 20
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.random(n, random_state=3).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(n, 3))
+    i, j = np.triu_indices(n, k=1)
+    keep = rng.uniform(size=len(i)) < 0.4
+    i, j = i[keep], j[keep]
+    relative = np.linalg.inv(poses[i]) @ poses[j]
+    noisy_r = Rotation.from_rotvec(rng.normal(0, 0.01, size=(len(i), 3))).as_matrix() @ relative[:, :3, :3]
+    noisy_t = relative[:, :3, 3] + rng.normal(0, 0.01, size=(len(i), 3))
+    information = rng.uniform(1.0, 10.0, size=len(i))
+    sparse_poses, reached, *_ = posegraph.solve_pose_graph(n, i, j, noisy_r, noisy_t, information, {0: poses[0]})
+    monkeypatch.setattr(posegraph, "_LARGE_GRAPH", 10_000)
+    dense_poses, *_ = posegraph.solve_pose_graph(n, i, j, noisy_r, noisy_t, information, {0: poses[0]})
+    assert reached.all()
+    np.testing.assert_allclose(sparse_poses, dense_poses, atol=1e-9)
+    assert np.abs(sparse_poses[:, :3, 3] - poses[:, :3, 3]).max() < 0.1  # and near the truth
