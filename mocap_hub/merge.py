@@ -58,6 +58,9 @@ _GOVERNING_ANGLE = np.where(_UPPER, 0, np.where(_LOWER, 1, 2)).astype(np.intp)
 #: side of the body faces a sensor.
 _SIDE = np.array([1 if "Left" in n else -1 if "Right" in n else 0 for n in UNIFORM.joint_names], dtype=np.int8)
 _SHOULDER_L, _SHOULDER_R = UNIFORM.index("ShoulderLeft"), UNIFORM.index("ShoulderRight")
+#: (20, 1) the joint masks as columns, for merge_table's joint-major (P, 20, S) arrays
+_UPPER_COLUMN, _LOWER_COLUMN = _UPPER[:, None], _LOWER[:, None]
+_LEFT_COLUMN, _RIGHT_COLUMN = (_SIDE > 0)[:, None], (_SIDE < 0)[:, None]
 _HIP_L, _HIP_R = UNIFORM.index("HipLeft"), UNIFORM.index("HipRight")
 
 #: Status weights of the weighted merge: an inferred joint is a guess (often 10 cm off), worth a tenth of a
@@ -274,8 +277,7 @@ def _joint_major(joints: FloatArray) -> tuple[BoolArray | None, FloatArray]:
     sensors runs along contiguous rows, which at 32 sensors costs a third less than 4-vectors."""
     n_persons, n_sensors = joints.shape[:2]
     stacked = np.empty((n_persons, N_UNIFORM_JOINTS, 4, n_sensors))
-    xyz = stacked[:, :, :3]
-    xyz[...] = joints.transpose(0, 2, 3, 1)
+    stacked[:, :, :3] = joints.transpose(0, 2, 3, 1)
     stacked[:, :, 3] = 1.0
     # One sum tells whether every coordinate is finite (an overflowing sum only takes the path below).
     if np.isfinite(joints.sum()):
@@ -284,6 +286,7 @@ def _joint_major(joints: FloatArray) -> tuple[BoolArray | None, FloatArray]:
     # unknown coordinate keeps the others, which its zero weight ignores.
     total = stacked[:, :, 0] + stacked[:, :, 1]
     total += stacked[:, :, 2]
+    xyz = stacked[:, :, :3]
     np.copyto(xyz, 0.0, where=~np.isfinite(xyz))
     return np.isfinite(total), stacked
 
@@ -427,9 +430,8 @@ def merge_table(
     ru = np.asarray(rank_upper, dtype=np.int8)[:, None, :]
     rl = np.asarray(rank_lower, dtype=np.int8)[:, None, :]
     lead = np.asarray(lead_index, dtype=np.intp)
-    upper, lower, side = _UPPER[:, None], _LOWER[:, None], _SIDE[:, None]
     # Per joint, the rank of the angle that governs it (alpha upper, beta lower; the Spine takes the better one).
-    rank = np.where(upper, ru, np.where(lower, rl, np.minimum(ru, rl)))
+    rank = np.where(_UPPER_COLUMN, ru, np.where(_LOWER_COLUMN, rl, np.minimum(ru, rl)))
     finite, stacked = _joint_major(joints)
     states = np.swapaxes(states, 1, 2)
     present = ok[:, None, :] if finite is None else finite & ok[:, None, :]
@@ -442,8 +444,8 @@ def merge_table(
         local = np.asarray(joints_sensor_m, dtype=np.float64)
         upper_left_far = local[..., _SHOULDER_L, 2] > local[..., _SHOULDER_R, 2]  # +Z points away from the sensor
         lower_left_far = local[..., _HIP_L, 2] > local[..., _HIP_R, 2]
-        left_far = np.where(upper, upper_left_far[:, None, :], lower_left_far[:, None, :])
-        far_side = np.where(side > 0, left_far, np.where(side < 0, ~left_far, False))
+        left_far = np.where(_UPPER_COLUMN, upper_left_far[:, None, :], lower_left_far[:, None, :])
+        far_side = np.where(_LEFT_COLUMN, left_far, np.where(_RIGHT_COLUMN, ~left_far, False))
         rank3_far = rank3 & far_side
     else:
         rank3_far = np.zeros_like(rank3)
