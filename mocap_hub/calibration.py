@@ -1320,6 +1320,16 @@ class RuntimeCalibrator:
         use = self._e.has[edge] & live[i] & live[j]
         i, j, edge = i[use], j[use], edge[use]
         information = self._e.information[edge]
+        if len(edge) > cfg.max_pairs_per_store:
+            # many sensors: each one's GRAPH_EDGES_PER_SENSOR best-informed edges (and every tree edge) are plenty
+            # for the graph's loops, and keep its cost per sensor rather than per pair
+            keep = np.zeros(len(edge), dtype=bool)
+            for end in (i, j):
+                order = np.lexsort((-information, end))
+                first = np.searchsorted(end[order], end[order])  # the group's first place in the order
+                keep[order[np.arange(len(order)) - first < _GRAPH_EDGES_PER_SENSOR]] = True
+            keep |= np.isin(edge, self._s.parent_edge[:n])
+            i, j, edge, information = i[keep], j[keep], edge[keep], information[keep]
         fixed = {k: self._s.pose[k] for k in range(n) if self._s.fixed[k] and live[k]}
         if not fixed:
             return
@@ -1507,6 +1517,8 @@ class RuntimeCalibrator:
 
 
 _STATES = tuple(CalibrationState)
+#: with many sensors (past max_pairs_per_store pairs) the pose graph takes each sensor's this many best edges
+_GRAPH_EDGES_PER_SENSOR = 8
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
 
