@@ -200,10 +200,11 @@ class FlipRepair:
                 f"{fused.shape}"
             )
         before_list = list(map(self._mirrored.get, keys, repeat(False)))
-        # (N, 2): the fit as reported and with the left/right labels swapped; the same gather gives the label-free
-        # residuals _turn_by_jitter measures (take: several times cheaper than fancy indexing over many bodies; the
-        # method, not np.take's Python wrapper)
+        # (N, 2): the fit as reported and with the left/right labels swapped, and the differences _turn_by_jitter
+        # measures (take: several times cheaper than fancy indexing over many bodies; the method, not np.take's
+        # Python wrapper)
         if n <= _VIEWS_IN_PYTHON:
+            # few views: both from one gather and subtraction (fewer calls)
             offset = joints.take(_GATHER_REPORTED, axis=1) - fused.take(_GATHER_FUSED, axis=1)
             fit_offset = offset[:, : 2 * _N_LATERAL].reshape(n, 2, _N_LATERAL, 3)
             free_a, free_b = offset[:, _FREE_A], offset[:, _FREE_B]
