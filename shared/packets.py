@@ -63,12 +63,17 @@ def pack_bodies(
     # far from the spine, so a joint that is comes from a tracking glitch. The usual frame passes a cheaper test
     # than the joint-by-joint one: every joint that near a root that far inside MAX_COORDINATE_M lies inside it
     # too. NaN fails it; the root is tested first, so that the offsets are finite or inf without a warning.
+    # A frame whose only other joints are NaN and UNKNOWN (lost: the pipeline makes them so) passes a second cheap
+    # test: an UNKNOWN joint's position enters no packet, and NaN raises no floating-point warning in measuring.
     root = joints[:, ROOT]
-    if not (
-        np.abs(root).max() <= MAX_COORDINATE_M - MAX_RAW_OFFSET_M
-        and np.abs(joints - root[:, None]).max() <= MAX_RAW_OFFSET_M
-    ):
+    if not np.abs(root).max() <= MAX_COORDINATE_M - MAX_RAW_OFFSET_M:
         joints, states = _without_unusable_joints(ids, joints, states)
+    else:
+        offset_m = np.abs(joints - root[:, None])
+        if not offset_m.max() <= MAX_RAW_OFFSET_M:
+            lost = np.isnan(offset_m) & (states == _UNKNOWN)[..., None]
+            if not np.where(lost, 0.0, offset_m).max() <= MAX_RAW_OFFSET_M:
+                joints, states = _without_unusable_joints(ids, joints, states)
     states = states.astype(np.int8)
 
     measured = body_measurements(joints, states)

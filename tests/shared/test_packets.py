@@ -225,22 +225,51 @@ def test_packets_hold_exactly_what_the_kinematics_functions_give(n_bodies: int) 
             joints[0, hand] = [np.inf, 0.0, 0.0] if case % 2 else joints[0, ROOT] + [3.5, 0.0, 0.0]
         if case % 3 == 2:  # 17-19 m away: inside the limit but past the cheap test
             joints += [0.0, 0.0, rng.uniform(17.0, 19.0)] - joints[:, ROOT, None] * [0.0, 0.0, 1.0]
-        packets = pack_bodies(list(range(n_bodies)), joints, status)
-        usable = (np.abs(joints) <= 20.0).all(-1) & (np.abs(joints - joints[:, ROOT, None]) <= 3.2).all(-1)
-        clean = np.where(usable[..., None], joints, np.nan)
-        states = np.where(usable, status, UNKNOWN).astype(np.int8)
-        angles = decompose(clean, states)
-        lengths = tracked_bone_lengths(clean, states)
-        with np.errstate(invalid="ignore"):
-            lengths = np.where(lengths <= MAX_BONE_LENGTH_M, lengths, np.nan)
-        alpha, beta = confidence_angles(clean, states)
-        raw = np.where(required_raw_joints(angles.valid, states)[..., None], clean, np.nan)
-        for b, packet in enumerate(packets):
-            np.testing.assert_array_equal(packet.root_m, joints[b, ROOT])
-            np.testing.assert_array_equal(packet.rotvec, angles.rotvec[b])
-            np.testing.assert_array_equal(packet.valid, angles.valid[b])
-            np.testing.assert_array_equal(packet.raw_joints_m, raw[b])
-            np.testing.assert_array_equal(packet.status, states[b])
-            np.testing.assert_array_equal(packet.bone_length_m, lengths[b])
-            np.testing.assert_array_equal([packet.alpha_deg, packet.beta_deg], [alpha[b], beta[b]])
-            assert type(packet.alpha_deg) is float and packet.status.dtype == np.int8
+        _assert_packets_are_the_definitions(joints, status)
+
+
+@pytest.mark.parametrize("n_bodies", [1, 3])
+def test_lost_joints_take_the_cheap_test_and_give_the_definitions(n_bodies: int) -> None:
+    # A lost joint (NaN, UNKNOWN: as the pipeline sends it) needs no cleaning; NaN on a known joint, or an UNKNOWN
+    # one far off or infinite, still goes the joint-by-joint way. Either way: the definitions, bit for bit.
+    rng = np.random.default_rng(70 + n_bodies)
+    for case in range(12):
+        joints, status, _ = random_poses(rng, n_bodies)
+        lost = rng.random(status.shape) < 0.15
+        lost[:, ROOT] = False
+        status[lost] = UNKNOWN
+        joints[lost] = np.nan
+        b, j = 0, int(rng.choice(np.delete(np.arange(20), ROOT)))
+        if case % 4 == 1:
+            joints[b, j, 0] = np.nan  # one coordinate lost
+            status[b, j] = UNKNOWN
+        elif case % 4 == 2:
+            joints[b, j] = np.nan  # NaN but still called known: UNKNOWN in the packet
+            status[b, j] = INFERRED
+        elif case % 4 == 3:
+            joints[b, j] = [np.inf, 0.0, 0.0] if case % 8 == 3 else joints[b, ROOT] + [0.0, 5.0, 0.0]
+            status[b, j] = UNKNOWN
+        _assert_packets_are_the_definitions(joints, status)
+
+
+def _assert_packets_are_the_definitions(joints: np.ndarray, status: np.ndarray) -> None:
+    n_bodies = len(joints)
+    packets = pack_bodies(list(range(n_bodies)), joints, status)
+    usable = (np.abs(joints) <= 20.0).all(-1) & (np.abs(joints - joints[:, ROOT, None]) <= 3.2).all(-1)
+    clean = np.where(usable[..., None], joints, np.nan)
+    states = np.where(usable, status, UNKNOWN).astype(np.int8)
+    angles = decompose(clean, states)
+    lengths = tracked_bone_lengths(clean, states)
+    with np.errstate(invalid="ignore"):
+        lengths = np.where(lengths <= MAX_BONE_LENGTH_M, lengths, np.nan)
+    alpha, beta = confidence_angles(clean, states)
+    raw = np.where(required_raw_joints(angles.valid, states)[..., None], clean, np.nan)
+    for b, packet in enumerate(packets):
+        np.testing.assert_array_equal(packet.root_m, joints[b, ROOT])
+        np.testing.assert_array_equal(packet.rotvec, angles.rotvec[b])
+        np.testing.assert_array_equal(packet.valid, angles.valid[b])
+        np.testing.assert_array_equal(packet.raw_joints_m, raw[b])
+        np.testing.assert_array_equal(packet.status, states[b])
+        np.testing.assert_array_equal(packet.bone_length_m, lengths[b])
+        np.testing.assert_array_equal([packet.alpha_deg, packet.beta_deg], [alpha[b], beta[b]])
+        assert type(packet.alpha_deg) is float and packet.status.dtype == np.int8
