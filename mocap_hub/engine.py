@@ -1019,9 +1019,8 @@ class FusionEngine:
         matched = np.bincount(s_of[view_ok], minlength=n_sensors)
         with np.errstate(invalid="ignore", divide="ignore"):
             share = np.where(bodies > 0, matched / np.maximum(bodies, 1), np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            distance = np.nanmin(residual, axis=0) if residual.size else np.full(n_sensors, np.nan)
+        # (fmin ignores NaN like nanmin, without its warning for an unseen sensor or the catch_warnings around it)
+        distance = np.fmin.reduce(residual, axis=0) if residual.size else np.full(n_sensors, np.nan)
         if self._watch_state.shape[0] != n_sensors:
             self._watch_state = np.zeros((n_sensors, 3))  # ticks watched, distance average, matched share average
         state = self._watch_state
@@ -1030,13 +1029,12 @@ class FusionEngine:
         watched = calibrated & (bodies > 0)
         if ref_index >= 0:
             watched[ref_index] = False
-        d = np.where(np.isfinite(distance), distance, 0.3)
-        fresh = watched & (state[:, 0] == 0)
-        state[fresh, 1], state[fresh, 2] = d[fresh], share[fresh]
-        state[watched, 1] += _WATCH_RATE * (d[watched] - state[watched, 1])
-        state[watched, 2] += _WATCH_RATE * (share[watched] - state[watched, 2])
-        state[watched, 0] += 1
-        state[~watched] = 0.0
+        # The averages of the watched sensors move toward this tick's (starting from it), the others restart.
+        sample = np.stack([np.where(np.isfinite(distance), distance, 0.3), share], axis=1)
+        average = np.where((state[:, 0] == 0)[:, None], sample, state[:, 1:])
+        average += _WATCH_RATE * (sample - average)
+        state = np.where(watched[:, None], np.concatenate([state[:, :1] + 1, average], axis=1), 0.0)
+        self._watch_state = state
         bad = (state[:, 0] >= _WATCH_TICKS) & ((state[:, 1] > _WATCH_RESIDUAL_M) | (state[:, 2] < _WATCH_MATCHED))
         for s in np.flatnonzero(bad).tolist():
             log.info("calibration of %s disagrees with the fused persons (%.2f m, %.0f%% matched); reset",
