@@ -1,6 +1,7 @@
 """Hub latency and CPU on loopback: what the hub adds beyond the alignment deadline, and what it costs.
 
-    .venv/bin/python benchmarks/bench_latency.py [--seconds 8] [--warmup 3] [--quick]
+    .venv/bin/python benchmarks/bench_latency.py [--seconds 8] [--warmup 3] [--quick] [--sensors 3 32]
+        [--clients 1 10 100] [--skip-loss]
 
 A real hub process (`python -m mocap_hub serve`, ports chosen by the hub) is fed by simulated nodes: ZeroMQ
 DEALERs in a child process, one per sensor, each sending a FRAME (one standing body, packed once; only seq and
@@ -14,8 +15,8 @@ serialisation, fan-out and the WebSocket hop. The clients offer permessage-defla
 --no-deflate: a hub that accepts it compresses every message once per client. (Clients read only the message head, so 100 of them in one Python
 process do not measure their own JSON parsing.) p50 and p99 over `--seconds` after `--warmup`.
 
-CPU: the hub process's user + system time (/proc/PID/stat) over the window, as % of one core, at 32 sensors x
-30 Hz with one client, split by the hub's own thread-CPU accounts (/api/status cpu_s) into the engine's tick and
+CPU: the hub process's user + system time (/proc/PID/stat) over the window, as % of one core and per tick, in
+every run (the target is for 32 sensors x 30 Hz with one client), split by the hub's own thread-CPU accounts (/api/status cpu_s) into the engine's tick and
 the rest (ingest, which includes the engine's push_frame; serialise + fan-out; event loop, sends and HTTP). Frame loss: at 32 sensors x 60 Hz, frames the hub counted (plus sequence-gap drops) against
 frames sent.
 
@@ -232,6 +233,8 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
     if measure_cpu:
         wall_s = wall_after - wall_before
         result["cpu_percent"] = 100.0 * (cpu_after - cpu_before) / wall_s
+        # per tick the hub ran: CPU time, so a loaded machine (fewer ticks, longer waits) shifts it less
+        result["cpu_ms_per_tick"] = 1e3 * (cpu_after - cpu_before) / max(1, result["ticks"])
         split_before, split_after = status_before.get("cpu_s"), status.get("cpu_s")
         if split_before and split_after:  # the hub's own thread-CPU accounts (engine tick, fan-out, ingest)
             for key in ("engine_tick", "fanout", "ingest"):
@@ -252,27 +255,29 @@ async def main_async(args: argparse.Namespace) -> int:
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, float]] = []
-    client_counts = (1, 10) if args.quick else (1, 10, 100)
+    client_counts = [c for c in args.clients if c <= 10] if args.quick else args.clients
     compression = None if args.no_deflate else "deflate"
     print(f"clients {'refuse' if args.no_deflate else 'offer'} permessage-deflate", flush=True)
-    for n_sensors in (3, 32):
+    for n_sensors in args.sensors:
         hub = Hub(log_dir / f"hub-{n_sensors}.log")
         try:
             for clients in client_counts:
                 row = await _scenario(hub, n_sensors, 30.0, clients, args.seconds, args.warmup,
-                                      prefix=f"s{n_sensors}c{clients}-", measure_cpu=clients == 1,
+                                      prefix=f"s{n_sensors}c{clients}-", measure_cpu=True,
                                       compression=compression)
                 rows.append(row)
                 print(_row_text(row), flush=True)
         finally:
             hub.stop()
-    hub = Hub(log_dir / "hub-32x60.log")
-    try:
-        loss = await _scenario(hub, 32, 60.0, 1, args.seconds, args.warmup, prefix="l-", measure_cpu=True,
-                               compression=compression)
-        print(_row_text(loss), flush=True)
-    finally:
-        hub.stop()
+    loss = None
+    if not args.skip_loss:
+        hub = Hub(log_dir / "hub-32x60.log")
+        try:
+            loss = await _scenario(hub, 32, 60.0, 1, args.seconds, args.warmup, prefix="l-", measure_cpu=True,
+                                   compression=compression)
+            print(_row_text(loss), flush=True)
+        finally:
+            hub.stop()
 
     print("\nsummary (targets from issue 8)")
     for row in rows:
@@ -281,25 +286,32 @@ async def main_async(args: argparse.Namespace) -> int:
         print(f"  {int(row['sensors']):2d} sensors x {int(row['clients']):3d} clients: p50 {row['p50_ms']:6.2f} ms, "
               f"p99 {row['p99_ms']:6.2f} ms (p99 target {target_p99:g} ms{'' if row['clients'] > 10 else ', p50 2 ms'}) "
               f"{'ok' if ok else 'MISSED'}")
-    cpu = next(r["cpu_percent"] for r in rows if r["sensors"] == 32 and r["clients"] == 1)
-    print(f"  hub CPU at 32 x 30 Hz, 1 client: {cpu:.1f} % of one core (target 25 %) {'ok' if cpu <= 25 else 'MISSED'}")
-    row32 = next(r for r in rows if r["sensors"] == 32 and r["clients"] == 1)
-    if "cpu_engine_tick_percent" in row32:
+    for row in rows:
+        print(f"  {int(row['sensors']):2d} sensors x {int(row['clients']):3d} clients: hub CPU "
+              f"{row['cpu_ms_per_tick']:.2f} ms per tick ({row['cpu_percent']:.1f} % of one core)")
+    row32 = next((r for r in rows if r["sensors"] == 32 and r["clients"] == 1), None)
+    if row32 is not None:
+        cpu = row32["cpu_percent"]
+        print(f"  hub CPU at 32 x 30 Hz, 1 client: {cpu:.1f} % of one core (target 25 %) "
+              f"{'ok' if cpu <= 25 else 'MISSED'}")
+    if row32 is not None and "cpu_engine_tick_percent" in row32:
         print(f"    of which the engine's tick {row32['cpu_engine_tick_percent']:.1f} %, outside it "
               f"{row32['cpu_outside_engine_percent']:.1f} % (ingest: receive, decode, bookkeeping and the engine's "
               f"push_frame {row32['cpu_ingest_percent']:.1f} %; serialise + fan-out "
               f"{row32['cpu_fanout_percent']:.1f} %; the rest: event loop, WebSocket sends, HTTP)")
         print(f"    engine tick + ingest + fan-out scaled to every tick and frame (a starved hub skips ticks): "
               f"{row32['cpu_full_rate_percent']:.1f} %")
-    starved = [r for r in [*rows, loss] if r["runqueue_wait_percent"] > 10]
+    runs = [*rows, loss] if loss is not None else rows
+    starved = [r for r in runs if r["runqueue_wait_percent"] > 10]
     if starved:
-        print(f"  NOTE: the hub was starved in {len(starved)} of {len(rows) + 1} runs (waited for a CPU up to "
+        print(f"  NOTE: the hub was starved in {len(starved)} of {len(runs)} runs (waited for a CPU up to "
               f"{max(r['runqueue_wait_percent'] for r in starved):.0f}% of the time): their latency and CPU say more "
               f"about this machine than about the hub; rerun on a quiet one")
-    lost = loss["frames_sent"] - loss["frames_received"]
-    print(f"  32 x 60 Hz: sent {int(loss['frames_sent'])}, hub received {int(loss['frames_received'])}, "
-          f"sequence gaps {int(loss['drops'])}, lost {int(lost)} (target 0) {'ok' if lost == 0 else 'MISSED'}; "
-          f"hub CPU {loss['cpu_percent']:.1f} %")
+    if loss is not None:
+        lost = loss["frames_sent"] - loss["frames_received"]
+        print(f"  32 x 60 Hz: sent {int(loss['frames_sent'])}, hub received {int(loss['frames_received'])}, "
+              f"sequence gaps {int(loss['drops'])}, lost {int(lost)} (target 0) {'ok' if lost == 0 else 'MISSED'}; "
+              f"hub CPU {loss['cpu_percent']:.1f} %")
     print(f"  (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: the figures include other work "
           f"on this machine)")
     print(json.dumps({"rows": rows, "loss_32x60": loss}), file=open(log_dir / "bench_latency.json", "w"))  # noqa: SIM115
@@ -327,6 +339,10 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=8.0, help="measurement window per scenario")
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds before measuring (connect, sync)")
     parser.add_argument("--quick", action="store_true", help="skip the 100-client runs")
+    parser.add_argument("--sensors", type=int, nargs="+", default=[3, 32], help="sensor counts (default 3 32)")
+    parser.add_argument("--clients", type=int, nargs="+", default=[1, 10, 100],
+                        help="WebSocket client counts (default 1 10 100)")
+    parser.add_argument("--skip-loss", action="store_true", help="skip the 32 x 60 Hz frame-loss run")
     parser.add_argument("--no-deflate", action="store_true",
                         help="clients refuse permessage-deflate (browsers offer it; what a hub that declines costs)")
     parser.add_argument("--log-dir", default="/tmp/mocap-bench-latency", help="hub logs and the JSON figures")

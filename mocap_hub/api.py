@@ -28,7 +28,7 @@ from mocap_hub import __version__
 from mocap_hub.config import MAX_OUTPUT_RATE_HZ, HubConfig
 from mocap_hub.security import ApiGuard, is_loopback
 from mocap_hub.service import HubService
-from mocap_hub.ws import SCHEMA_VERSION
+from mocap_hub.ws import SCHEMA_VERSION, ServerSendCapture
 from mocap_hub.ws import router as ws_router
 
 log = logging.getLogger(__name__)
@@ -272,6 +272,8 @@ def create_app(
     if config.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=list(config.cors_origins), allow_credentials=False,
                            allow_methods=["GET", "POST", "PUT"], allow_headers=["Authorization", "Content-Type"])
+    # Outermost: the skeleton stream's direct fan-out needs the server's own send (mocap_hub.ws.direct_connection).
+    app.add_middleware(ServerSendCapture)
     app.include_router(ws_router)
 
     @app.get("/api/health", response_model=Health, tags=["status"])

@@ -63,6 +63,11 @@ class HubConfig:
     #: offer WebSocket permessage-deflate to clients that ask for it. Off by default: skeleton messages are small,
     #: and compressing every message once per client was the largest cost of a hub serving 50 clients (the soak).
     ws_compression: bool = False
+    #: build each tick's WebSocket frame once and write it straight to every uncompressed client's connection
+    #: (uvicorn's default WebSocket protocol), instead of one send per client through its own task: with 100
+    #: clients that send path put milliseconds between the first client's tick and the last's. Off: every client
+    #: takes the ASGI send.
+    ws_direct_fanout: bool = True
     #: CURVE security for the nodes (docs/security.md): a folder made by `mocap-hub keys` holding hub.key_secret
     #: and authorized_nodes/*.key. Set: only nodes with an authorised key connect. None: unauthenticated (warned).
     keys_dir: str | None = None

@@ -4,8 +4,8 @@ Nodes connect DEALER sockets whose identity is their sensor id; the ROUTER sees 
 drain takes all queued messages without awaiting between them (one await per message caps an asyncio loop near
 60k msg/s; draining reaches several hundred thousand). Drains come in batches: a message arriving within
 MIN_DRAIN_GAP_NS of the last drain waits for the next one (at 32 sensors x 30 Hz nearly every frame was a
-wake-up of its own, and a wake-up cost several times the frame's handling), the tick loop drains right before
-each tick, and while clock pongs are due every arrival is drained at once, so no round trip is stretched.
+wake-up of its own), the tick loop drains right before each tick, and while clock pongs are due every arrival is
+drained at once, so no round trip is stretched; after a large drain (a backlog, a flood) the next starts at once.
 Decoding is shared.protocol's; bad input is dropped and counted by reason, with a rate-limited warning.
 
 `Ingest.handle()` is the whole per-message logic and needs no socket, so a recording replays through it offline.
@@ -54,6 +54,10 @@ MIN_DRAIN_GAP_NS = 2_000_000
 #: after clock pings go out, arrivals are drained at once (no gap) until every pong is back or this has passed:
 #: a pong's receive stamp is the end of its round trip, and a stretched round trip is a worse clock sample
 PONG_WAIT_NS = 50_000_000
+#: a drain that took at least this many messages means a backlog or a flood: the next one starts at once, since
+#: each wake-up is amortised already and idling through the gap would only slow the drain (on a loaded machine a
+#: timer wakes late, and a 100k-message flood took ten times as long to drain)
+BATCH_ENOUGH = 32
 #: ZeroMQ drops a connection that sends a message larger than this, before it is buffered whole (the protocol's
 #: own limits are far below: shared.protocol.MAX_BODY_BYTES)
 MAX_ZMQ_MESSAGE_BYTES = 1 << 16
@@ -205,6 +209,7 @@ class Ingest:
         self._watching = False  # the reader callback is registered on _fd
         self._draining = False
         self._last_drain_ns: int | None = None
+        self._last_drain_messages = 0
         self._pongs_due = 0
         self._pongs_due_until_ns = 0
 
@@ -271,10 +276,14 @@ class Ingest:
             self._drain()  # what was queued before the callback was in place
             while True:
                 await asyncio.sleep(HOUSEKEEPING_PERIOD_NS / 1e9)
-                self.housekeeping(self._now_ns())
-                # ZeroMQ's descriptor signals edges: a send (the pings above) may have taken in messages whose
-                # edge no callback will see, so look again.
-                self._look_again()
+                now_ns = self._now_ns()
+                self.housekeeping(now_ns)
+                if self._pongs_pending(now_ns) and self._drain_again is not None:
+                    self._drain()  # pings went out: their pongs must not wait for a batch (the reader comes back on)
+                else:
+                    # ZeroMQ's descriptor signals edges: a send (the pings above) may have taken in messages whose
+                    # edge no callback will see, so look again.
+                    self._look_again()
         finally:
             if self._drain_again is not None:
                 self._drain_again.cancel()
@@ -309,12 +318,20 @@ class Ingest:
             return
         now_ns = self._now_ns()
         wait_ns = 0 if self._last_drain_ns is None else self._last_drain_ns + MIN_DRAIN_GAP_NS - now_ns
-        if wait_ns <= 0 or (self._pongs_due > 0 and now_ns < self._pongs_due_until_ns):
+        if wait_ns <= 0 or self._last_drain_messages >= BATCH_ENOUGH or self._pongs_pending(now_ns):
             self._drain()
+            return
+        raw = self._raw
+        # The descriptor also signals ZeroMQ's own commands (a send's acknowledgements, a new connection): defer
+        # only for messages. Reading EVENTS takes in the signal; with nothing queued, the next arrival signals anew.
+        if raw is None or not int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
             return
         loop = self._loop if self._loop is not None else asyncio.get_running_loop()
         self._watch(False)
         self._drain_again = loop.call_later(wait_ns / 1e9, self._drain)
+
+    def _pongs_pending(self, now_ns: int) -> bool:
+        return self._pongs_due > 0 and now_ns < self._pongs_due_until_ns
 
     def _look_again(self) -> None:
         """After a send from outside a drain: the send may have taken in the descriptor's signal of messages that
@@ -345,6 +362,7 @@ class Ingest:
         now_ns = self._now_ns
         drain_until_ns = now_ns() + MAX_DRAIN_NS
         receive = self.receive
+        messages0 = self.messages
         self._draining = True
         try:
             for count in range(MAX_DRAIN_BATCH):
@@ -372,6 +390,7 @@ class Ingest:
             self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
         finally:
             self._draining = False
+            self._last_drain_messages = self.messages - messages0
             self.cpu_ns += time.thread_time_ns() - cpu0_ns
 
     def _send(self, identity: bytes, message: protocol.Message) -> bool:

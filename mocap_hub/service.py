@@ -115,6 +115,7 @@ class HubService:
         self.output_rate_hz = config.output_rate_hz
         self.broadcaster = SkeletonBroadcaster()
         self.broadcaster.output_rate_hz = self.output_rate_hz
+        self.broadcaster.direct_fanout = bool(getattr(config, "ws_direct_fanout", True))
         self.recordings = RecordingManager(
             config.recordings_dir, snapshot=self._snapshot,
             metadata={"config": json.dumps(jsonable(config.redacted()))},

@@ -5,7 +5,9 @@ frame). The first message is a hello with the joint names and bones, then one sk
 
 Each tick is serialised once per (format, sensors) variant that some client asked for, never once per client,
 and handed to every client's latest-wins slot: a slow client skips ticks instead of delaying the others or the
-merge.
+merge. Under uvicorn's default WebSocket protocol with no extension negotiated, the WebSocket frame itself is
+built once per variant too and written straight to each client's transport (see direct_connection), and a
+client whose transport still holds more than DIRECT_BUFFER_LIMIT_BYTES unsent skips the tick.
 """
 
 from __future__ import annotations
@@ -22,6 +24,13 @@ import numpy as np
 import numpy.typing as npt
 import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from websockets.frames import Frame, Opcode
+from websockets.protocol import State
+
+try:  # uvicorn's default WebSocket protocol (uvicorn >= 0.35), whose transport the direct fan-out writes to
+    from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+except ImportError:  # pragma: no cover - another uvicorn: every client takes the ASGI path
+    WebSocketsSansIOProtocol = None  # type: ignore[assignment,misc]
 
 from shared.topology import BONE_CHILD, BONE_PARENT, UNIFORM
 
@@ -32,6 +41,9 @@ SCHEMA_VERSION = (1, 0)
 FORMATS = ("json", "msgpack")
 #: WebSocket close code for a bad request (RFC 6455 "policy violation")
 CLOSE_BAD_REQUEST = 1008
+#: a directly written client whose transport holds more than this unsent skips the tick (latest wins): asyncio's
+#: default high-water mark, where uvicorn's own send would start waiting
+DIRECT_BUFFER_LIMIT_BYTES = 64 * 1024
 
 router = APIRouter()
 
@@ -154,6 +166,13 @@ def encode(message: dict[str, Any], format: str) -> str | bytes:
     return encode_json(message).decode()
 
 
+def encode_bytes(message: dict[str, Any], format: str) -> bytes:
+    """A message as the bytes of its frame: UTF-8 JSON or msgpack."""
+    if format == "msgpack":
+        return msgpack.packb(message, use_bin_type=True)
+    return encode_json(message)
+
+
 def encode_json(message: dict[str, Any]) -> bytes:
     """A message as compact UTF-8 JSON, by orjson (about ten times json.dumps, and this runs every tick).
 
@@ -179,6 +198,10 @@ class LatestSlot:
         self._item = item
         self._event.set()
 
+    def discard(self) -> None:
+        """Drop the unsent item, if any."""
+        self._item = None
+
     def close(self) -> None:
         self.closed = True
         self._event.set()
@@ -197,10 +220,72 @@ class LatestSlot:
 
 @dataclass(eq=False)
 class SkeletonClient:
+    """One connection. Ticks go to `slot` (its task sends them), or straight to `direct`'s transport once set.
+
+    slot.replaced counts the ticks this client skipped either way; sent, the ones handed to its connection.
+    """
+
     format: str
     sensors: bool
     slot: LatestSlot = field(default_factory=LatestSlot)
     sent: int = 0
+    #: uvicorn's protocol object of the connection, once its hello is out (direct_connection), or None
+    direct: Any | None = None
+
+    def write_direct(self, frame: bytes) -> None:
+        """Write one prebuilt WebSocket frame to the connection, or skip it while the connection is backed up."""
+        protocol: Any = self.direct
+        transport = protocol.transport
+        if protocol.conn.state is not State.OPEN or transport.is_closing():
+            return  # closing: the connection's task sees the disconnect and removes the client
+        if transport.get_write_buffer_size() > DIRECT_BUFFER_LIMIT_BYTES:
+            self.slot.replaced += 1
+            return
+        transport.write(frame)
+        self.sent += 1
+
+
+#: the scope key under which ServerSendCapture keeps the server's own send callable of a WebSocket connection
+SERVER_SEND_SCOPE_KEY = "mocap_hub.server_send"
+
+
+class ServerSendCapture:
+    """ASGI middleware, the outermost: keeps the server's own `send` of each WebSocket connection in its scope.
+
+    Middleware further in (Starlette's exception handling among it) wraps `send` in closures, which hide the
+    server's protocol object that direct_connection needs.
+    """
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "websocket":
+            scope[SERVER_SEND_SCOPE_KEY] = send
+        await self.app(scope, receive, send)
+
+
+def direct_connection(websocket: WebSocket) -> Any | None:
+    """The uvicorn protocol object under `websocket` if ticks may be written straight to its transport, else None.
+
+    Why: a tick handed to each client's task and sent through Starlette's and uvicorn's send cost tens of
+    microseconds per client, on the event loop after the tick: with 100 clients the last got it milliseconds after
+    the first. A server's WebSocket frame is the same bytes for every client (server frames are not masked), so
+    with no extension negotiated it is built once and written to each transport, as uvicorn's send would write it
+    (one whole frame per write: the protocol's own pings and closes, also whole frames, never interleave with it).
+    With permessage-deflate (compressed per client), another WebSocket protocol or server, or an app without
+    ServerSendCapture, the ASGI path stays.
+    """
+    if WebSocketsSansIOProtocol is None:  # pragma: no cover
+        return None
+    server_send = websocket.scope.get(SERVER_SEND_SCOPE_KEY)
+    protocol = getattr(server_send, "__self__", None)  # uvicorn's ASGI send is a method of the connection's protocol
+    if not isinstance(protocol, WebSocketsSansIOProtocol):
+        return None
+    conn = getattr(protocol, "conn", None)
+    if conn is None or getattr(protocol, "transport", None) is None or conn.extensions:
+        return None
+    return protocol
 
 
 class SkeletonBroadcaster:
@@ -210,6 +295,8 @@ class SkeletonBroadcaster:
         self.clients: set[SkeletonClient] = set()
         self.published = 0
         self.output_rate_hz: float | None = None
+        #: write ticks straight to the connections that allow it (direct_connection; HubConfig.ws_direct_fanout)
+        self.direct_fanout = True
 
     def add(self, format: str, sensors: bool) -> SkeletonClient:
         client = SkeletonClient(format, sensors)
@@ -225,15 +312,27 @@ class SkeletonBroadcaster:
             return
         self.published += 1
         messages: dict[bool, dict[str, Any]] = {}
+        encoded: dict[tuple[str, bool], bytes] = {}
         payloads: dict[tuple[str, bool], str | bytes] = {}
+        frames: dict[tuple[str, bool], bytes] = {}
         for client in self.clients:
             key = (client.format, client.sensors)
-            payload = payloads.get(key)
-            if payload is None:
+            data = encoded.get(key)
+            if data is None:
                 message = messages.get(client.sensors)
                 if message is None:
                     message = messages[client.sensors] = tick_message(tick, seq, client.sensors)
-                payload = payloads[key] = encode(message, client.format)
+                data = encoded[key] = encode_bytes(message, client.format)
+            if client.direct is not None:
+                frame = frames.get(key)
+                if frame is None:
+                    opcode = Opcode.BINARY if client.format == "msgpack" else Opcode.TEXT
+                    frame = frames[key] = Frame(opcode, data).serialize(mask=False)
+                client.write_direct(frame)
+                continue
+            payload = payloads.get(key)
+            if payload is None:
+                payload = payloads[key] = data if client.format == "msgpack" else data.decode()
             client.slot.put(payload)
 
     def close(self) -> None:
@@ -243,6 +342,7 @@ class SkeletonBroadcaster:
     def stats(self) -> dict[str, int]:
         return {
             "clients": len(self.clients),
+            "direct": sum(c.direct is not None for c in self.clients),
             "published": self.published,
             "skipped": sum(c.slot.replaced for c in self.clients),
         }
@@ -265,6 +365,11 @@ async def skeleton_stream(websocket: WebSocket) -> None:
     try:
         hello = encode(hello_message(format, sensors, broadcaster.output_rate_hz), format)
         await _send(websocket, hello)
+        # From now on ticks may go straight to the connection (the hello is out, so it stays first); a tick put in
+        # the slot meanwhile is dropped, so none goes out behind a newer one. The loop then only waits for the close.
+        client.direct = direct_connection(websocket) if broadcaster.direct_fanout else None
+        if client.direct is not None:
+            client.slot.discard()
         while (payload := await client.slot.get()) is not None:
             await _send(websocket, payload)
             client.sent += 1

@@ -1,0 +1,91 @@
+"""Ingest drains in batches (MIN_DRAIN_GAP_NS) without losing a wake-up of ZeroMQ's edge-triggered descriptor, and
+without stretching a clock pong's round trip."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+import zmq
+from test_ingest import live_ingest
+
+from mocap_hub.ingest import Ingest
+from shared import protocol
+
+
+async def _until_deferred(ingest: Ingest, timeout_s: float = 5.0) -> None:
+    """Until the reader callback has seen the socket readable and put the drain off."""
+    async with asyncio.timeout(timeout_s):
+        while ingest._drain_again is None:
+            await asyncio.sleep(0.001)  # ok-sleep: polls ingest's own state, under a timeout
+
+
+async def test_a_message_close_behind_a_drain_waits_for_the_batch_and_drain_now_takes_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("mocap_hub.ingest.HOUSEKEEPING_PERIOD_NS", 60_000_000_000)  # no pings, no look-agains
+    async with live_ingest() as live:
+        node = live.node("k1")
+        await node.join()
+        monkeypatch.setattr("mocap_hub.ingest.MIN_DRAIN_GAP_NS", 5_000_000_000)  # from the join's drain on
+        before = live.ingest.messages
+        await node.send(protocol.Heartbeat("k1", 1, frames_dropped=4))
+        await _until_deferred(live.ingest)
+        # Within the gap: the message waits, and the reader is off (a readable descriptor would fire every pass).
+        assert live.ingest.messages == before and not live.ingest._watching
+        live.ingest.drain_now()  # what the tick loop does right before a tick
+        assert live.ingest.messages == before + 1
+        assert live.ingest.sensors["k1"].node_frames_dropped == 4
+        assert live.ingest._drain_again is None and live.ingest._watching
+
+
+async def test_a_deferred_batch_is_drained_when_its_time_comes(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("mocap_hub.ingest.HOUSEKEEPING_PERIOD_NS", 60_000_000_000)
+    async with live_ingest() as live:
+        node = live.node("k1")
+        await node.join()
+        monkeypatch.setattr("mocap_hub.ingest.MIN_DRAIN_GAP_NS", 300_000_000)
+        for seq in range(1, 4):
+            await node.send(protocol.Heartbeat("k1", seq, frames_dropped=seq))
+        # Nothing but the scheduled drain can take them (the housekeeping sleeps for a minute); and later messages
+        # still wake the reader once it is back on.
+        await live.until(lambda: live.ingest.sensors["k1"].node_frames_dropped == 3)
+        await node.send(protocol.Heartbeat("k1", 4, frames_dropped=9))
+        await live.until(lambda: live.ingest.sensors["k1"].node_frames_dropped == 9)
+        assert live.ingest._watching
+
+
+async def test_a_pong_is_drained_at_once_while_pongs_are_due(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A batching gap of 10 s: a pong that waited for it would arrive with a 10 s round trip (or time out here).
+    async with live_ingest() as live:
+        node = live.node("k1")
+        await node.join()
+        monkeypatch.setattr("mocap_hub.ingest.MIN_DRAIN_GAP_NS", 10_000_000_000)
+        ping = await node.recv_until(protocol.ClockPing)
+        t_sent_ns = time.monotonic_ns()
+        await node.pong(ping)
+        await live.until(lambda: live.ingest.sensors["k1"].pongs == 1, timeout_s=5)
+        round_trip_ns = live.ingest.sensors["k1"].last_round_trip_ns
+        assert round_trip_ns is not None and round_trip_ns <= time.monotonic_ns() - ping.t_hub_send_ns
+        assert time.monotonic_ns() - t_sent_ns < 5_000_000_000
+
+
+async def test_messages_that_arrive_around_a_command_are_drained_without_the_housekeeping(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A command sent from another task may take in the descriptor's edge (found in review): ingest looks again."""
+    monkeypatch.setattr("mocap_hub.ingest.HOUSEKEEPING_PERIOD_NS", 60_000_000_000)
+    async with live_ingest() as live:
+        node = live.node("k1")
+        await node.join()
+        raw = live.ingest._raw
+        assert raw is not None
+        before = live.ingest.messages
+        await node.send(protocol.Heartbeat("k1", 1, frames_dropped=3))
+        # Without yielding to the loop (whose reader would drain it): wait until the heartbeat is in the hub's
+        # pipe. Reading EVENTS takes in the descriptor's edge, as a send's command processing does.
+        deadline_s = time.monotonic() + 5
+        while not int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+            assert time.monotonic() < deadline_s
+        assert live.ingest.messages == before
+        assert live.ingest.send_command("k1", protocol.CommandName.PAUSE)
+        await live.until(lambda: live.ingest.sensors["k1"].node_frames_dropped == 3, timeout_s=2)
