@@ -154,15 +154,9 @@ def edge_moments(
     gathered_target = np.take(target_features, target, axis=0, mode="clip",
                               out=_buffer(workspace, "target", (n_pairs, 6, n_points)))
     sums = np.matmul(gathered_source, gathered_target.transpose(0, 2, 1), out=_buffer(workspace, "sums", (n_pairs, 11, 6)))
-    out = np.empty((n_pairs, MOMENT_SIZE))
-    out[:, _W] = sums[:, 0, 0]
-    out[:, _W2] = sums[:, 10, 5]
-    out[:, _SX] = sums[:, 1:4, 0]
-    out[:, _SY] = sums[:, 0, 1:4]
-    out[:, _SXY] = sums[:, 1:4, 1:4].reshape(-1, 9)  # sum w x_c y_d at [c, d]
-    out[:, _SXX] = sums[:, _SYM_OF_3X3, 0]
-    out[:, _SYY] = sums[:, 0, 4]
-    out[:, _SXX_TRACE] = sums[:, 4, 0] + sums[:, 7, 0] + sums[:, 9, 0]  # the diagonal of sum w x x^T
+    # every moment but the last is one of the sums (_MOMENT_OF_SUMS); the last, sum w |x|^2, is x x^T's trace
+    out = np.take(sums.reshape(n_pairs, 66), _MOMENT_OF_SUMS, axis=1)
+    out[:, _SXX_TRACE] = sums[:, 4, 0] + sums[:, 7, 0] + sums[:, 9, 0]
     return out
 
 
@@ -171,6 +165,16 @@ def edge_moments(
 _SYM_ROW = np.array([0, 0, 0, 1, 1, 2])
 _SYM_COLUMN = np.array([0, 1, 2, 1, 2, 2])
 _SYM_OF_3X3 = 4 + np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
+#: where each moment is among edge_moments' (11, 6) sums of source by target features, flattened (the last,
+#: sum w |x|^2, is filled in apart)
+_MOMENT_OF_SUMS = np.empty(MOMENT_SIZE, dtype=np.intp)
+_MOMENT_OF_SUMS[_W], _MOMENT_OF_SUMS[_W2] = 0, 10 * 6 + 5
+_MOMENT_OF_SUMS[_SX] = np.arange(1, 4) * 6
+_MOMENT_OF_SUMS[_SY] = np.arange(1, 4)
+_MOMENT_OF_SUMS[_SXY] = (np.arange(1, 4)[:, None] * 6 + np.arange(1, 4)[None, :]).ravel()  # sum w x_c y_d at [c, d]
+_MOMENT_OF_SUMS[_SXX] = _SYM_OF_3X3 * 6
+_MOMENT_OF_SUMS[_SYY] = 4
+_MOMENT_OF_SUMS[_SXX_TRACE] = 0
 
 
 def kabsch_from_moments(
