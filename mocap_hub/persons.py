@@ -169,6 +169,7 @@ class PersonTracker:
         self._lost: list[_Lost] = []
         self._next_id = 0
         self._pairing: dict[tuple[str, int], int] = {}  # (sensor_id, body_id) -> person_id
+        self._ghosts: set[int] = set()  # person ids only a reset sensor saw (forget_sensor), dropped next tick
         self._keys: tuple[list[str], bytes, list[tuple[str, int]]] = ([], b"", [])
         # the key list the last update paired every body of, and the person ids it wrote (None once anything
         # else changed the pairings)
@@ -584,6 +585,10 @@ class PersonTracker:
             self._written = None
 
     def _retire(self, t_ns: int) -> None:
+        if self._ghosts:
+            self.persons = [p for p in self.persons if p.person_id not in self._ghosts]
+            self._ghosts = set()
+            self._written = None
         keep: list[Person] = []
         for p in self.persons:
             if t_ns - p.last_seen_ns > self.lost_after_ns:
@@ -596,6 +601,13 @@ class PersonTracker:
         self._lost = [lost for lost in self._lost if t_ns - lost.left_ns <= self.forget_after_ns]
 
     def forget_sensor(self, sensor_id: str) -> None:
+        """Forget sensor_id's pairings, and the persons only it saw: a sensor reset for a wrong pose may have
+        started persons of its own (a moved reference's view lands away from the person the others place), and
+        such a ghost would keep matching its bodies (by size, while it is uncalibrated), so that its views never
+        join the person the others see and the sensor never calibrates again."""
+        others = {v for k, v in self._pairing.items() if k[0] != sensor_id}
+        self._ghosts |= {v for k, v in self._pairing.items() if k[0] == sensor_id} - others
+        # (dropped at the next association: this tick's indices into self.persons still stand)
         self._pairing = {k: v for k, v in self._pairing.items() if k[0] != sensor_id}
         self._written = None
 
@@ -603,4 +615,5 @@ class PersonTracker:
         self.persons.clear()
         self._lost.clear()
         self._pairing.clear()
+        self._ghosts.clear()
         self._written = None

@@ -163,3 +163,19 @@ def test_ring4_with_calibration_set_by_hand_never_mirrors() -> None:
           f"{bins.face_on_single_mm:.1f} mm; mirrored bins {int(bins.mirrored.sum())}")
     assert not bins.mirrored.any()
     assert bins.face_on_fused_mm < 1.2 * bins.face_on_single_mm
+
+
+def test_a_moved_world_anchor_is_re_estimated_and_relocks() -> None:
+    """arc3's front sensor k2 holds the world frame and is moved 0.5 m and turned 15 deg at 10 s (the
+    sensor_moved scenario), after which its left arm is out of its view. The watchdog resets it and re-anchors
+    the world on another sensor; the person its displaced view started alone must go with it (or its body keeps
+    pairing with that ghost), and a view without alpha (one shoulder unseen) is judged by beta, so it locks
+    again within 3 s of the move (ideal preset: to 0.05 deg / 1 mm)."""
+    from mocap_hub.evaluation.runner import SimulationSpec, run_simulation
+
+    evaluation = run_simulation(SimulationSpec(rig="arc3", scenario="sensor_moved", preset="ideal", seed=1))
+    moved = evaluation.summary["calibration"]["k2"]
+    print(f"\narc3 ideal sensor_moved: k2 re-locks {moved['relock_s']} s after the move at {moved['moved_at_s']} s; "
+          f"final {moved['final_rotation_error_deg']} deg / {moved['final_translation_error_mm']} mm")
+    assert moved["final_state"] == "locked"
+    assert moved["relock_s"] is not None and moved["relock_s"] <= 3.0

@@ -260,3 +260,25 @@ def test_pairings_kept_from_last_tick_equal_the_pairings_looked_up(n_actors: int
                                 np.full((1, 19), np.nan))  # fmt: skip
             got.append(([tracker.persons[i].person_id for i in index.tolist()], dict(tracker._pairing)))
         assert got[0] == got[1]
+
+
+def test_forgetting_a_sensor_drops_the_persons_only_it_saw() -> None:
+    """A reset sensor (a wrong pose: a moved reference) may have started a person its displaced views alone see.
+    forget_sensor drops such a ghost at the next association, so the sensor's uncalibrated body pairs with the
+    person the others see; a person other sensors see too stays."""
+    tracker = PersonTracker()
+    everyone = np.ones(3, bool)
+    # s0 and s1 see the actor at x = 0; s2 (moved, pose not yet known to be wrong) places it 1.5 m away.
+    roots = np.array([[0.0, 1.0, 2.5], [0.0, 1.0, 2.5], [1.5, 1.0, 2.5]])
+    sensors, bodies, sizes = np.arange(3), np.zeros(3, np.intp), np.full(3, 3.0)
+    index = tracker.associate(0, IDS, sensors, bodies, roots, sizes, everyone, everyone)
+    ids = [tracker.persons[i].person_id for i in index]
+    assert ids[0] == ids[1] != ids[2]
+    tracker.forget_sensor("s2")
+    assert len(tracker.persons) == 2  # this tick's indices stand until the next association
+    # Next tick s2 is uncalibrated: its root is unknown and it is matched by size alone.
+    roots[2] = np.nan
+    calibrated = np.array([True, True, False])
+    index = tracker.associate(TICK_NS, IDS, sensors, bodies, roots, sizes, calibrated, calibrated)
+    assert [p.person_id for p in tracker.persons] == [ids[0]]
+    np.testing.assert_array_equal(index, [0, 0, 0])
