@@ -729,7 +729,7 @@ class RuntimeCalibrator:
             target_w = source_w * np.tile(np.asarray(cfg.joint_weight, dtype=np.float64), persons)
         # joints seen by both, as bit masks per person: their union is the pair's joints, their count (summed over
         # persons) says whether the pair co-observed the frame
-        bits = ((source_w > 0).reshape(n, persons, N_UNIFORM_JOINTS) * _JOINT_BITS).sum(-1)  # (S, P)
+        bits = np.add.reduce((source_w > 0).reshape(n, persons, N_UNIFORM_JOINTS) * _JOINT_BITS, axis=-1)  # (S, P)
         both = bits[target] & bits[source]  # (E, P)
         if persons == 1:
             joint_bits, co_observed = both[:, 0], np.bitwise_count(both[:, 0])
@@ -843,23 +843,23 @@ class RuntimeCalibrator:
         cfg = self.config
         pose = self._s.pose[rows]
         placed = np.isfinite(pose[:, 0, 0])
-        n_placed = int(placed.sum())
+        n_placed = int(np.count_nonzero(placed))
         if n_placed < 2:
             return np.ones_like(weight)
         w = weight
         if n_placed < len(placed):
             pose = np.where(placed[:, None, None], pose, 0.0)
             w = np.where(placed[:, None], weight, 0.0)
-        world = points @ np.swapaxes(pose[:, :3, :3], 1, 2) + pose[:, None, :3, 3]  # (S, N, 3)
-        total_w = w.sum(0)  # (N,)
+        world = points @ pose[:, :3, :3].swapaxes(1, 2) + pose[:, None, :3, 3]  # (S, N, 3)
+        total_w = np.add.reduce(w, axis=0)  # (N,)
         weighted = w[..., None] * world
-        total = weighted.sum(0)  # (N, 3)
+        total = np.add.reduce(weighted, axis=0)  # (N, 3)
         others_w = total_w[None] - w
         has_others = (others_w > 1e-9) & (w > 0)
         offset = world - (total[None] - weighted) / np.where(has_others, others_w, 1.0)[..., None]
         distance = np.where(has_others, np.sqrt(np.einsum("snc,snc->sn", offset, offset)), 0.0)
         w_used = np.where(has_others, w, 0.0)
-        scale = np.sqrt((w_used * distance**2).sum(-1) / np.maximum(w_used.sum(-1), 1e-12))
+        scale = np.sqrt(np.add.reduce(w_used * distance**2, axis=-1) / np.maximum(np.add.reduce(w_used, axis=-1), 1e-12))
         scale = np.maximum(scale, cfg.residual_floor_mm / 1000.0)
         u = np.minimum(distance / (cfg.tukey_c * scale[:, None]), 1.0)
         return np.where(has_others, (1.0 - u * u) ** 2, 1.0)
