@@ -571,9 +571,12 @@ class FusionEngine:
             if len(idx):
                 world_idx = world if every_view else world[idx]
                 person_idx = person_index if every_view else person_index[idx]
-                target = predicted[person_idx]
-                hint = self._facing_hint(world_idx, person_idx, s_of if every_view else s_of[idx], n_persons,
-                                         n_sensors, np.any(np.isfinite(target), axis=(1, 2)), ref_index)  # fmt: skip
+                target = predicted.take(person_idx, axis=0)
+                have_fused: npt.NDArray[np.bool_] = np.isfinite(predicted).any(axis=(1, 2))  # per person: P checks
+                hint = None if have_fused.all() else self._facing_hint(
+                    world_idx, person_idx, s_of if every_view else s_of[idx], n_persons, n_sensors,
+                    have_fused[person_idx], ref_index,
+                )  # fmt: skip
                 every_key = self._tracker.body_keys(sensor_ids, s_of, aligned.body_id)
                 keys = every_key if every_view else [every_key[i] for i in idx.tolist()]
                 mirrored[idx] = self._flip.decide(keys, world_idx, target, consensus_forward=hint, person=person_idx)
