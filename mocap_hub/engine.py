@@ -572,7 +572,7 @@ class FusionEngine:
                 world_idx = world if every_view else world[idx]
                 person_idx = person_index if every_view else person_index[idx]
                 target = predicted.take(person_idx, axis=0)
-                have_fused: npt.NDArray[np.bool_] = np.isfinite(predicted).any(axis=(1, 2))  # per person: P checks
+                have_fused = np.asarray(np.isfinite(predicted).any(axis=(1, 2)), dtype=bool)  # per person: P checks
                 hint = None if have_fused.all() else self._facing_hint(
                     world_idx, person_idx, s_of if every_view else s_of[idx], n_persons, n_sensors,
                     have_fused[person_idx], ref_index,
