@@ -22,8 +22,8 @@ from collections.abc import Mapping
 
 import numpy as np
 import numpy.typing as npt
+from scipy import linalg as scipy_linalg
 from scipy import sparse
-from scipy.sparse import linalg as sparse_linalg
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -392,7 +392,8 @@ def solve_pose_graph(
     free_ids = np.flatnonzero(free)
     # Many sensors: the sums per node by a sparse product and the translations from the normal equations (a
     # graph Laplacian, free x free) rather than np.add.at and a dense (edges x free) least squares, which with
-    # 32 sensors and every pair co-observing cost 2 ms single-threaded and 50 ms threaded on a loaded machine.
+    # 32 sensors and every pair co-observing cost 2 ms single-threaded and 50 ms with the BLAS's threads on the
+    # loaded machine.
     # A handful of sensors keep the dense forms (the same solution to rounding).
     large = len(free_ids) > _LARGE_GRAPH
     if large:
@@ -416,23 +417,31 @@ def solve_pose_graph(
     column[free_ids] = np.arange(len(free_ids))
     rhs = np.einsum("eab,eb->ea", rotations[ei], t_ij_all)
     known = poses[:, :3, 3]
+    solution = None
     if large:
-        # x_j - x_i = rhs_e, the fixed ends moved to the right: (A^T W A) x = A^T W rhs, A the signed incidence
-        signs, rows_of, columns_of = [], [], []
-        for end, sign in ((ej, 1.0), (ei, -1.0)):
-            is_free = column[end] >= 0
-            rhs[~is_free] -= sign * known[end[~is_free]]
-            signs.append(np.full(int(is_free.sum()), sign))
-            rows_of.append(np.flatnonzero(is_free))
-            columns_of.append(column[end][is_free])
-        incidence_sparse = sparse.csr_array(
-            (np.concatenate(signs), (np.concatenate(rows_of), np.concatenate(columns_of))),
-            shape=(len(ei), len(free_ids)),
-        )
-        weighted = incidence_sparse.T.multiply(info[None, :]).tocsr()  # A^T W
-        # (SuperLU, not LAPACK: the BLAS's threads made a 127 x 127 solve cost 200 ms on the loaded machine)
-        solution = sparse_linalg.spsolve((weighted @ incidence_sparse).tocsc(), weighted @ rhs).reshape(-1, 3)
-    else:
+        # x_j - x_i = rhs_e, the fixed ends moved to the right: the normal equations (A^T W A) x = A^T W rhs, A the
+        # signed incidence; A^T W A is a graph Laplacian, positive definite as every free node is reached from a
+        # fixed one, so Cholesky (LAPACK's LU, threaded, cost 28 ms for 127 sensors on the loaded machine)
+        n_free = len(free_ids)
+        ci, cj = column[ei], column[ej]
+        for end, col, sign in ((ej, cj, 1.0), (ei, ci, -1.0)):
+            fixed_end = col < 0
+            rhs[fixed_end] -= sign * known[end[fixed_end]]
+        fi, fj = ci >= 0, cj >= 0
+        both_free = fi & fj
+        index = np.concatenate([cj[fj] * (n_free + 1), ci[fi] * (n_free + 1), cj[both_free] * n_free + ci[both_free],
+                                ci[both_free] * n_free + cj[both_free]])
+        value = np.concatenate([info[fj], info[fi], -info[both_free], -info[both_free]])
+        laplacian = np.bincount(index, value, minlength=n_free * n_free).reshape(n_free, n_free)
+        weighted_rhs = info[:, None] * rhs
+        to_free = np.concatenate([cj[fj], ci[fi]])
+        moved = np.concatenate([weighted_rhs[fj], -weighted_rhs[fi]])
+        gradient = np.stack([np.bincount(to_free, moved[:, k], minlength=n_free) for k in range(3)], axis=-1)
+        try:
+            solution = scipy_linalg.cho_solve(scipy_linalg.cho_factor(laplacian), gradient)
+        except np.linalg.LinAlgError:  # (not reached from the fixed set after all: the least squares below)
+            rhs = np.einsum("eab,eb->ea", rotations[ei], t_ij_all)
+    if solution is None:
         incidence = np.zeros((len(ei), len(free_ids)))
         rows = np.arange(len(ei))
         for end, sign in ((ej, 1.0), (ei, -1.0)):
