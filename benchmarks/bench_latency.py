@@ -165,8 +165,11 @@ async def _client(url: str, latencies_ns: list[int], recording: asyncio.Event, d
                   compression: str | None = "deflate") -> None:
     async with websockets.connect(url, max_size=None, compression=compression) as ws:
         while not done.is_set():
+            # The client's own cost per message is kept small, as it is part of what is measured: no task per
+            # receive (asyncio.wait_for makes one), and text frames as bytes, not decoded to str.
             try:
-                data = await asyncio.wait_for(ws.recv(), 1.0)
+                async with asyncio.timeout(1.0):
+                    data = await ws.recv(decode=False)
             except TimeoutError:
                 continue
             t_recv = time.monotonic_ns()
