@@ -36,7 +36,7 @@ Both feed the same machinery:
 Cadence and cost: frames are stored at most at sample_hz. A stored frame's correspondence moments per sensor pair
 (posegraph.edge_moments: 28 numbers per pair, as labelled and with the source's left and right swapped; a joint
 counts at the geometric mean of the two sensors' weights, times each sensor's Tukey agreement with the other placed
-sensors) are kept for every pair up to max_pairs_per_store pairs (10 sensors), and past that for the pairs with
+sensors) are kept for every pair up to max_pairs_per_store pairs (7 sensors), and past that for the pairs with
 the anchor, the pose graph's tree edges and those next in the re-solve queue (which takes those pairs first, and
 could not take more pairs than that anyway), so the work per frame follows the sensors, not the pairs. A window solve sums per-frame moments and costs
 the same whatever the joints, frames and people under it; frames that do not fit are dropped by their moments. Each update call does one piece of work: a call that stores a frame
@@ -143,13 +143,14 @@ class CalibratorConfig:
     solve_hz: float = 3.0
     locked_solve_hz: float = 1.0
     max_pairs_per_solve: int = 8
-    #: a stored frame keeps the moments of at most this many sensor pairs (all of them up to 10 sensors): past
+    #: a stored frame keeps the moments of at most this many sensor pairs (all of them up to 7 sensors): past
     #: that, the pairs with the anchor and the pose graph's tree edges, then the next ones to re-solve, and the
     #: solves take max_pairs_per_store / (2 lock_frames) pairs a call, those pairs first (see _pairs_to_store).
     #: Measured (benchmarks/bench_calibration.py's ring, 32 sensors, 1 person, 20 mm noise, from unknown poses):
-    #: all sensors locked 2.2 s after the start and 0.2 deg / 9 mm at 28 s, against 13.9 s and 0.19 deg / 8 mm
-    #: storing every pair (8 solves a call, no pairs first); 96 pairs: 1.4 s, 0.19 deg / 7 mm, 20 % more work
-    max_pairs_per_store: int = 48
+    #: all sensors locked 4.4 s after the start, 0.18 deg / 8 mm at 28 s, update p99 0.8 ms; storing every pair
+    #: (8 solves a call, no pairs first): 13.9 s, 0.19 deg / 8 mm, p99 2.2 ms; 48 pairs: 2.2 s, 0.18 deg / 9 mm,
+    #: p99 1.8 ms
+    max_pairs_per_store: int = 24
     irls_iterations: int = 3
     #: Tukey's c as a multiple of the weighted RMS joint residual of the previous round (floored at
     #: residual_floor_mm)
