@@ -788,8 +788,9 @@ class RuntimeCalibrator:
         cfg = self.config
         if len(edge) <= cfg.max_pairs_per_store:
             return None
+        budget = self._pair_budget(len(self._ids))
         overlap = np.flatnonzero(co_observed > 0)
-        if len(overlap) <= cfg.max_pairs_per_store:
+        if len(overlap) <= budget:
             return overlap
         edge = edge[overlap]
         # the queue's order (_solve_due's, past max_pairs_per_store) as one int64 key: the pairs that hold the graph
@@ -797,8 +798,13 @@ class RuntimeCalibrator:
         key = np.maximum(self._e.last_solve_ns[edge], -1) + 1
         key += np.where(self._e.locked[edge], np.int64(1) << 60, 0)
         key += np.where(self._structural(target_rows[overlap], source_rows[overlap], edge), 0, np.int64(1) << 61)
-        budget = cfg.max_pairs_per_store
         return np.sort(overlap[np.argpartition(key, budget - 1)[:budget]])
+
+    def _pair_budget(self, n_sensors: int) -> int:
+        """Pairs a stored frame keeps past max_pairs_per_store: that many, and from 32 sensors on 3 / 4 of the
+        sensor count (128 sensors: 96), so the star of the anchor's pairs is re-solved often enough to lock soon;
+        the work per frame still follows the sensors, not the pairs."""
+        return max(self.config.max_pairs_per_store, 3 * n_sensors // 4)
 
     def _structural(
         self, a: npt.NDArray[np.intp], b: npt.NDArray[np.intp], edge: npt.NDArray[np.intp]
@@ -977,7 +983,7 @@ class RuntimeCalibrator:
         if many:
             # frames are stored for the pairs next in this queue only (_pairs_to_store): taking fewer per call
             # leaves each of them 2 lock_frames frames before its solve
-            budget = min(budget, max(1, cfg.max_pairs_per_store // (2 * cfg.lock_frames)))
+            budget = min(budget, max(1, self._pair_budget(len(self._ids)) // (2 * cfg.lock_frames)))
         a, b, edge = a[due], b[due], edge[due]
         if many:  # ... and the pairs that hold the graph together go first
             order = np.lexsort((self._e.last_solve_ns[edge], self._e.locked[edge], ~self._structural(a, b, edge)))
