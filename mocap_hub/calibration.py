@@ -36,13 +36,15 @@ Both feed the same machinery:
 Cadence and cost: frames are stored at most at sample_hz. A stored frame's correspondence moments per sensor pair
 (posegraph.edge_moments: 28 numbers per pair, as labelled and with the source's left and right swapped; a joint
 counts at the geometric mean of the two sensors' weights, times each sensor's Tukey agreement with the other placed
-sensors) are kept for every pair up to max_pairs_per_store pairs (7 sensors), and past that for the pairs with
-the anchor, the pose graph's tree edges and those next in the re-solve queue (which takes those pairs first, and
-could not take more pairs than that anyway), so the work per frame follows the sensors, not the pairs. A window solve sums per-frame moments and costs
-the same whatever the joints, frames and people under it; frames that do not fit are dropped by their moments. Each update call does one piece of work: a call that stores a frame
-checks it for jumps; a call between two stores re-solves up to max_pairs_per_solve due pairs (converging ones
-first, then the longest unsolved; converging pairs at solve_hz, locked ones at locked_solve_hz), or else the pose
-graph (at most at solve_hz, and only when an edge changed). report() is cached until something changes.
+sensors) are kept for every pair up to max_pairs_per_store pairs (7 sensors). Past that, the solves could not take
+every pair anyway (a few a call), so a frame keeps a budget of pairs (_pair_budget): the anchor's and the pose
+graph's tree edges first, then those next in the re-solve queue, which takes them in the same order; the pose graph
+takes each sensor's best edges; so the work per frame follows the sensors, not the pairs. A window solve sums
+per-frame moments and costs the same whatever the joints, frames and people under it; frames that do not fit are
+dropped by their moments. Each update call does one piece of work: a call that stores a frame checks it for jumps;
+a call between two stores re-solves up to max_pairs_per_solve due pairs (converging ones first, then the longest
+unsolved; converging pairs at solve_hz, locked ones at locked_solve_hz), or else the pose graph (at most at
+solve_hz, and only when an edge changed). report() is cached until something changes.
 
 Times are int ns on the hub clock; points in metres; weights in [0, 1] per joint.
 """
