@@ -779,14 +779,15 @@ class RuntimeCalibrator:
         co_observed: npt.NDArray[np.integer[Any]],
     ) -> npt.NDArray[np.intp] | None:
         """Which of a frame's pairs (E,) get their moments stored: all (None) up to max_pairs_per_store; past that,
-        the edges that place a sensor in the pose graph, and then the pairs next in the re-solve queue (converging
-        before locked, the longest unsolved first, as _solve_due takes them), among those with joints in common.
+        _pair_budget of them: the anchor's and the pose graph's tree edges, then the pairs next in the re-solve
+        queue (converging before locked, the longest unsolved first, as _solve_due takes them), among those with
+        joints in common.
 
-        The solves take at most max_pairs_per_solve pairs per call, so with many sensors a pair is re-solved every
-        few seconds whatever is stored (32 sensors: 496 pairs, 120 solves/s): a frame's moments are worth storing
-        for the pairs whose solve comes next. The queue moves on by the solves, so each pair is stored for the
-        frames before its solve (max_pairs_per_store / max_pairs_per_solve of them) and none for most of the rest;
-        the work per frame follows the budget and the sensors, not the pairs."""
+        The solves take a few pairs per call, so with many sensors a pair is re-solved every few seconds whatever
+        is stored (32 sensors: 496 pairs, 30 solves/s): a frame's moments are worth storing for the pairs whose
+        solve comes next. The queue moves on by the solves (which take _pair_budget / (2 lock_frames) a call), so
+        each pair is stored for the 2 lock_frames frames before its solve and none for most of the rest; the work
+        per frame follows the budget and the sensors, not the pairs."""
         cfg = self.config
         if len(edge) <= cfg.max_pairs_per_store:
             return None
