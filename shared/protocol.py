@@ -9,7 +9,7 @@ A message is a ZeroMQ multipart message of two frames, [type, body] (docs/protoc
 ranges, known enums) and raises only `ProtocolError`, whose `.reason` is one of REJECT_REASONS, so the hub can count
 rejects by reason. Arrays travel as little-endian raw bytes, never as lists of floats and never pickled. A FRAME's
 bodies are packed compactly (quantised angle set of the valid bones, raw joints as small offsets from the root,
-bit-packed flags): see `_bodies_to_wire` for the layout; a one-body frame is at most 388 bytes.
+bit-packed flags): see `_checked_bodies_to_wire` for the layout; a one-body frame is at most 388 bytes.
 
 Versioning: an unknown major is rejected; unknown keys of a known major are ignored, so a minor version may add
 keys (with defaults) without breaking older peers.
@@ -1170,7 +1170,8 @@ def encode(msg: Message) -> list[bytes]:
     Raises ProtocolError (a ValueError) when the message is not valid, by the decoder's own checks, so whatever
     encode() accepts, decode() accepts: a FRAME's bodies are checked on their arrays while they are quantised
     (_bodies_to_wire and decode share _check_body_arrays) and its other fields as decode checks them; every other
-    message's wire map goes through its from_wire. encode never decodes its own output.
+    message's wire map goes through its from_wire. encode never decodes its own output. A usual FRAME (what a
+    node's pipeline or the decoder makes) takes a fast path with the same checks and bytes (_usual_frame_wire).
     """
     if type(msg) is Frame:  # a node sends 30 a second: the usual one skips the generic path's indirections
         wire = _usual_frame_wire(msg)
