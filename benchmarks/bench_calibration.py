@@ -7,7 +7,7 @@ which a busy machine inflates less) at 30 Hz ticks for 3, 8 and
 32 sensors (--sensors: 128 too) on a ring and 1 or 4 people, every sensor seeing everyone (the worst case: every pair co-observes),
 after a 3 s warm-up. Mean, p50, p99 and max in ms, and p99 as a fraction of the 33 ms frame period. Each call
 does one piece of work (mocap_hub.calibration's module docstring): store a frame (15 Hz: every pair's moments up
-to 7 sensors, past that a budget of them) and check it for jumps, or re-solve up to 8 due pairs from their
+to 8 sensors, past that a budget of them) and check it for jumps, or re-solve up to 8 due pairs from their
 moments, or the pose graph.
 
 Accuracy: the simulator's arc3 and ring4 re-posed (pitched up to 20 deg, aimed off centre), actor appearing at

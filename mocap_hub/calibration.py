@@ -36,7 +36,7 @@ Both feed the same machinery:
 Cadence and cost: frames are stored at most at sample_hz. A stored frame's correspondence moments per sensor pair
 (posegraph.edge_moments: 28 numbers per pair, as labelled and with the source's left and right swapped; a joint
 counts at the geometric mean of the two sensors' weights, times each sensor's Tukey agreement with the other placed
-sensors) are kept for every pair up to max_pairs_per_store pairs (7 sensors). Past that, the solves could not take
+sensors) are kept for every pair up to max_pairs_per_store pairs (8 sensors). Past that, the solves could not take
 every pair anyway (a few a call), so a frame keeps a budget of pairs (_pair_budget): the anchor's and the pose
 graph's tree edges first, then those next in the re-solve queue, which takes them in the same order; the pose graph
 takes each sensor's best edges; so the work per frame follows the sensors, not the pairs. A window solve sums
@@ -145,14 +145,14 @@ class CalibratorConfig:
     solve_hz: float = 3.0
     locked_solve_hz: float = 1.0
     max_pairs_per_solve: int = 8
-    #: a stored frame keeps the moments of at most this many sensor pairs (all of them up to 7 sensors): past
-    #: that, the pairs with the anchor and the pose graph's tree edges, then the next ones to re-solve, and the
-    #: solves take max_pairs_per_store / (2 lock_frames) pairs a call, those pairs first (see _pairs_to_store).
-    #: Measured (benchmarks/bench_calibration.py's ring, 32 sensors, 1 person, 20 mm noise, from unknown poses):
-    #: all sensors locked 4.4 s after the start, 0.18 deg / 8 mm at 28 s, update p99 0.8 ms; storing every pair
-    #: (8 solves a call, no pairs first): 13.9 s, 0.19 deg / 8 mm, p99 2.2 ms; 48 pairs: 2.2 s, 0.18 deg / 9 mm,
-    #: p99 1.8 ms
-    max_pairs_per_store: int = 24
+    #: a stored frame keeps the moments of at most this many sensor pairs (all of them up to 8 sensors): past
+    #: that, the pairs with the anchor and the pose graph's tree edges, then the next ones to re-solve (past 37
+    #: sensors 3/4 of the sensor count of them), and the solves take that / (2 lock_frames) pairs a call, those
+    #: pairs first (see _pairs_to_store). Measured (benchmarks/bench_calibration.py's ring, 32 sensors, 1 person,
+    #: 20 mm noise, from unknown poses): all sensors locked 4.4 s after the start, 0.15 deg / 7 mm at 28 s, update
+    #: p99 0.9 ms; storing every pair (8 solves a call, no pairs first): 13.9 s, 0.19 deg / 8 mm, p99 2.2 ms; 48
+    #: pairs: 2.2 s, 0.18 deg / 9 mm, p99 1.8 ms
+    max_pairs_per_store: int = 28
     irls_iterations: int = 3
     #: Tukey's c as a multiple of the weighted RMS joint residual of the previous round (floored at
     #: residual_floor_mm)
@@ -804,9 +804,9 @@ class RuntimeCalibrator:
         return np.sort(overlap[np.argpartition(key, budget - 1)[:budget]])
 
     def _pair_budget(self, n_sensors: int) -> int:
-        """Pairs a stored frame keeps past max_pairs_per_store: that many, and from 32 sensors on 3 / 4 of the
-        sensor count (128 sensors: 96), so the star of the anchor's pairs is re-solved often enough to lock soon;
-        the work per frame still follows the sensors, not the pairs."""
+        """Pairs a stored frame keeps past max_pairs_per_store: that many, or 3 / 4 of the sensor count if more
+        (128 sensors: 96), so the star of the anchor's pairs is re-solved often enough to lock soon; the work per
+        frame still follows the sensors, not the pairs."""
         return max(self.config.max_pairs_per_store, 3 * n_sensors // 4)
 
     def _structural(
