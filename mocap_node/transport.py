@@ -56,6 +56,13 @@ RECONNECT_IVL_MAX_MS = 1000
 # ZMTP heartbeats notice a dead TCP peer (hub host gone without closing) well inside hub_timeout_s.
 ZMTP_HEARTBEAT_IVL_MS = 1000
 ZMTP_HEARTBEAT_TIMEOUT_MS = 3000
+# pyzmq's constants are enums, and arithmetic on them builds a new enum member (microseconds each, at every
+# frame): the link uses them as plain ints.
+_EVENTS = int(zmq.EVENTS)
+_POLLIN = int(zmq.POLLIN)
+_POLLOUT = int(zmq.POLLOUT)
+_NOBLOCK = int(zmq.NOBLOCK)
+_SNDMORE_NOBLOCK = int(zmq.SNDMORE) | _NOBLOCK
 #: Hub messages handled per reader call: a hub flooding the node must not starve the sensor's frame timers.
 _DRAIN_BATCH = 64
 # Rate limit of the warnings about rejected hub messages and failed handshakes.
@@ -263,12 +270,15 @@ class HubLink:
         if self._closed:
             return False
         try:
-            self.socket.send_multipart(protocol.encode(message), flags=zmq.NOBLOCK, copy=True)
+            kind, body = protocol.encode(message)
+            # two sends with plain-int flags: what send_multipart does, without its enum arithmetic per frame
+            self.socket.send(kind, _SNDMORE_NOBLOCK)
+            self.socket.send(body, _NOBLOCK)
             sent = True
         except zmq.Again:
             sent = False
         # The send may have taken the FD's signal of a message that arrived meanwhile: look for one.
-        if self._drain_soon is not None and self._events() & zmq.POLLIN:
+        if self._drain_soon is not None and self._events() & _POLLIN:
             self._drain_soon()
         return sent
 
@@ -387,14 +397,14 @@ class HubLink:
             loop.remove_reader(fd)
 
     def _events(self) -> int:
-        return cast(int, self.socket.get(zmq.EVENTS))
+        return cast(int, self.socket.get(_EVENTS))
 
     def _drain(self) -> None:
         # Reading ZMQ_EVENTS also clears ZMQ_FD's signal, so the reader is not called again for nothing.
-        if self._queue and self._connected and self._events() & zmq.POLLOUT:
+        if self._queue and self._connected and self._events() & _POLLOUT:
             self._flush_queue()  # frames held back by a full socket, which has room again
         for _ in range(_DRAIN_BATCH):
-            if self._closed or not self._events() & zmq.POLLIN:
+            if self._closed or not self._events() & _POLLIN:
                 return
             try:
                 frames = self.socket.recv_multipart(zmq.NOBLOCK)
