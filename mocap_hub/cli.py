@@ -13,12 +13,18 @@ Logging is configured here, to stderr (journald collects it under systemd).
 
 from __future__ import annotations
 
+import os
+
+# The hub's matrices are tiny (3x3 solves, 4x4 poses, a few hundred joints): a BLAS that starts threads for them
+# only competes with the event loop for the cores (small solves ran 10-25x slower on a loaded 2-core machine).
+# Set before numpy is first imported (the subcommands import it); an explicit setting in the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import asyncio
 import importlib
 import json
 import logging
-import os
 import pkgutil
 import socket
 import sys
