@@ -14,9 +14,12 @@ Targets (issue 7): total p99 <= 0.5 ms for 3 sensors, 1.5 ms for 32, on the 2-co
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as mocap-hub runs (mocap_hub/cli.py)
 
 import numpy as np
 
