@@ -12,7 +12,7 @@ sensor per tick; the engine (real, fed on an injected clock) is only the source 
 
 Live (--live-seconds > 0): a HubService (ingest, engine, tick loop; no HTTP) in this process, fed over loopback
 ZeroMQ by bench_latency's simulated nodes (a child process) at 32 sensors x 30 Hz, once per ingest batching gap
-(mocap_hub.ingest.MIN_DRAIN_GAP_NS; 0 is a drain per wake-up, as before batching). Per received frame, in this
+(HubConfig.ingest_batch_ms; 0 is a drain per wake-up, as before batching). Per received frame, in this
 thread's CPU time: the ingest's drains, and everything the event loop thread did outside the engine's tick
 (wake-ups, the loop itself, housekeeping); per tick, the engine's. CPU time, so a loaded machine slows these
 figures less than bench_latency's, though a busy CPU's cold caches still cost some.
@@ -142,8 +142,7 @@ def scenario(n_sensors: int, n_ticks: int, repeat: int) -> None:
 async def live_scenario(n_sensors: int, rate_hz: float, seconds: float, warmup_s: float,
                         gap_ns: int) -> dict[str, float]:
     """HubService fed by simulated nodes over loopback; CPU per frame and per tick over `seconds`."""
-    mocap_hub.ingest.MIN_DRAIN_GAP_NS = gap_ns
-    hub = HubService(HubConfig(zmq_endpoint="tcp://127.0.0.1:0", lost_after_s=5.0))
+    hub = HubService(HubConfig(zmq_endpoint="tcp://127.0.0.1:0", lost_after_s=5.0, ingest_batch_ms=gap_ns / 1e6))
     await hub.start()
     stop, sent = mp.Event(), mp.Value("q", 0)
     senders = mp.Process(target=_senders_main, args=(hub.ingest.endpoint, n_sensors, rate_hz, "v", stop, sent))

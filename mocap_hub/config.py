@@ -58,6 +58,10 @@ class HubConfig:
     record_on_start: bool = False
     #: a sensor silent for this long is marked lost; fusion carries on without it.
     lost_after_s: float = 1.0
+    #: ingest drains in batches: a message arriving this soon after the last drain waits for the next one (its
+    #: receive stamp is late by at most this; clock pongs never wait). Larger saves CPU (the first message of a
+    #: drain costs about twice the others, its code cold); 0 drains on every wake-up. None: 2 ms.
+    ingest_batch_ms: float | None = None
     #: largest accepted HTTP request body (and WebSocket message), bytes; larger requests get 413.
     max_request_bytes: int = 1 << 20
     #: offer WebSocket permessage-deflate to clients that ask for it. Off by default: skeleton messages are small,
@@ -98,6 +102,8 @@ class HubConfig:
         _check(self.calibration_method, self.calibration_method in CALIBRATION_METHODS, "calibration_method",
                f"one of {CALIBRATION_METHODS}")
         _check(self.lost_after_s, 0 < self.lost_after_s <= 60, "lost_after_s", "in (0, 60] s")
+        if self.ingest_batch_ms is not None:
+            _check(self.ingest_batch_ms, 0 <= self.ingest_batch_ms <= 20, "ingest_batch_ms", "in [0, 20] ms")
         _check(self.max_request_bytes, self.max_request_bytes >= 1024, "max_request_bytes", "at least 1024")
         _check(self.log_level, self.log_level.lower() in ("debug", "info", "warning", "error"), "log_level",
                "debug, info, warning or error")

@@ -173,6 +173,7 @@ class Ingest:
 
     engine: receives sensors, clock samples and frames. send: where replies go (identity, message); None to drop
     them (offline replay). on_packet / on_event: recording hooks, called on the event loop; they must not block.
+    min_drain_gap_s: the batching gap (None: MIN_DRAIN_GAP_NS).
     """
 
     def __init__(
@@ -183,6 +184,7 @@ class Ingest:
         now_ns: Callable[[], int] = time.monotonic_ns,
         on_packet: PacketHook | None = None,
         on_event: EventHook | None = None,
+        min_drain_gap_s: float | None = None,
     ) -> None:
         self.engine = engine
         self.sensors: dict[str, SensorState] = {}
@@ -195,6 +197,8 @@ class Ingest:
         self.on_packet = on_packet
         self.on_event = on_event
         self._lost_after_ns = int(lost_after_s * 1e9)
+        #: None: MIN_DRAIN_GAP_NS (read at each use)
+        self._min_drain_gap_ns = None if min_drain_gap_s is None else round(min_drain_gap_s * 1e9)
         self._now_ns = now_ns
         self._ping_id = 0
         self._resend_hello_at: dict[bytes, int] = {}
@@ -317,7 +321,8 @@ class Ingest:
         if self._drain_again is not None:  # pragma: no cover - the callback is off while a drain is scheduled
             return
         now_ns = self._now_ns()
-        wait_ns = 0 if self._last_drain_ns is None else self._last_drain_ns + MIN_DRAIN_GAP_NS - now_ns
+        gap_ns = MIN_DRAIN_GAP_NS if self._min_drain_gap_ns is None else self._min_drain_gap_ns
+        wait_ns = 0 if self._last_drain_ns is None else self._last_drain_ns + gap_ns - now_ns
         if wait_ns <= 0 or self._last_drain_messages >= BATCH_ENOUGH or self._pongs_pending(now_ns):
             self._drain()
             return

@@ -120,8 +120,10 @@ class HubService:
             config.recordings_dir, snapshot=self._snapshot,
             metadata={"config": json.dumps(jsonable(config.redacted()))},
         )
+        batch_ms = getattr(config, "ingest_batch_ms", None)
         self.ingest = Ingest(self.engine, lost_after_s=config.lost_after_s, now_ns=now_ns,
-                             on_packet=self._on_packet, on_event=self._on_event)
+                             on_packet=self._on_packet, on_event=self._on_event,
+                             min_drain_gap_s=None if batch_ms is None else batch_ms / 1e3)
         #: CURVE on the node link when keys are configured (ConfigError now if they are unusable)
         self.security = (IngestSecurity(HubKeys.load(config.keys_dir), on_refused=self._on_refused, now_ns=now_ns)
                          if config.keys_dir else None)

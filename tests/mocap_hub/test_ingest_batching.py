@@ -10,8 +10,11 @@ import pytest
 import zmq
 from test_ingest import live_ingest
 
+from mocap_hub.config import HubConfig, load_config
 from mocap_hub.ingest import Ingest
+from mocap_hub.service import HubService
 from shared import protocol
+from shared.errors import ConfigError
 
 
 async def _until_deferred(ingest: Ingest, timeout_s: float = 5.0) -> None:
@@ -89,3 +92,15 @@ async def test_messages_that_arrive_around_a_command_are_drained_without_the_hou
         assert live.ingest.messages == before
         assert live.ingest.send_command("k1", protocol.CommandName.PAUSE)
         await live.until(lambda: live.ingest.sensors["k1"].node_frames_dropped == 3, timeout_s=2)
+
+
+
+def test_the_hub_setting_sets_the_gap() -> None:
+    """HubConfig.ingest_batch_ms (here from the environment) reaches ingest; out of range is a ConfigError."""
+    config = load_config(config_path=None, environ={"MOCAP_HUB_ZMQ_ENDPOINT": "tcp://127.0.0.1:0",
+                                                    "MOCAP_HUB_INGEST_BATCH_MS": "7.5"})
+    assert config.ingest_batch_ms == 7.5
+    assert HubService(config).ingest._min_drain_gap_ns == 7_500_000
+    assert HubService(HubConfig()).ingest._min_drain_gap_ns is None  # the module default, 2 ms
+    with pytest.raises(ConfigError, match="ingest_batch_ms"):
+        HubConfig(ingest_batch_ms=25.0)
