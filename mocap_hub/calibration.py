@@ -1393,31 +1393,46 @@ class RuntimeCalibrator:
         cached = self._report_cache
         if cached is not None and cached[0] == self._version:
             return list(cached[1])
+        # Every per-sensor number read as Python values in one go, and the poses copied in one block (each
+        # entry's pose a read-only view of it): a report of 32 sensors is a few numpy calls, not a few hundred.
+        s, edges = self._s, self._e
+        n = len(self._ids)
+        poses = s.pose[:n].copy()
+        poses.setflags(write=False)
+        parent = s.parent_edge[:n].tolist()
+        fixed, manual, loaded, state = (s.fixed[:n].tolist(), s.manual[:n].tolist(), s.loaded[:n].tolist(),
+                                        s.state[:n].tolist())  # fmt: skip
+        present = [k for k, sensor_id in enumerate(self._ids) if sensor_id]
+        placing = [parent[k] for k in present]  # the edge that places each sensor, -1 for none
+        # A fixed sensor (the anchor, or one posed by hand) is placed by no edge: it reports its best edge, the
+        # one with the most frames among those with an estimate (the first such, in the order of the others),
+        # all of them found in one (fixed sensors, sensors) table of pair rows.
+        fixed_at = [i for i, k in enumerate(present) if placing[i] < 0 and fixed[k]]
+        if fixed_at and n > 1:
+            mine = np.array([present[i] for i in fixed_at], dtype=np.intp)[:, None]
+            other = np.arange(n)[None, :]
+            valid = other != mine
+            rows = np.where(valid, self._pair_rows(np.minimum(mine, other), np.maximum(mine, other), self._capacity), 0)
+            has = edges.has[rows] & valid
+            best = np.argmax(np.where(has, edges.frames[rows], -1), axis=1)
+            best_row = np.where(has.any(axis=1), rows[np.arange(len(mine)), best], -1).tolist()
+            for i, e in zip(fixed_at, best_row, strict=True):
+                placing[i] = e
+        at = np.maximum(np.array(placing, dtype=np.intp), 0) if len(edges.residual_mm) else np.zeros(0, np.intp)
+        residual, joints, frames = edges.residual_mm[at].tolist(), edges.joints[at].tolist(), edges.frames[at].tolist()
+        if not len(at):  # a single sensor: no edge places it
+            residual, joints, frames = [math.nan] * len(present), [0] * len(present), [0] * len(present)
         out = []
-        for k, sensor_id in enumerate(self._ids):
-            if not sensor_id:
-                continue
-            e = int(self._s.parent_edge[k])
-            if e < 0 and self._s.fixed[k]:  # the anchor: its best edge
-                rows = self._edges_of(k)
-                rows = rows[self._e.has[rows]] if len(rows) else rows
-                e = int(rows[np.argmax(self._e.frames[rows])]) if len(rows) else -1
-            if self._s.manual[k]:
-                method = "manual"
-            elif self._s.loaded[k]:
-                method = "loaded"
-            else:
-                method = self.method
-            pose = self._s.pose[k].copy()
-            pose.setflags(write=False)
+        for i, (k, e) in enumerate(zip(present, placing, strict=True)):
+            method = "manual" if manual[k] else "loaded" if loaded[k] else self.method
             out.append(
                 SensorCalibration(
-                    sensor_id=sensor_id,
-                    state=_STATES[self._s.state[k]],
-                    world_from_sensor=pose,
-                    residual_mm=float(self._e.residual_mm[e]) if e >= 0 else math.nan,
-                    joints_used=int(self._e.joints[e]) if e >= 0 else 0,
-                    frames_used=int(self._e.frames[e]) if e >= 0 else 0,
+                    sensor_id=self._ids[k],
+                    state=_STATES[state[k]],
+                    world_from_sensor=poses[k],
+                    residual_mm=float(residual[i]) if e >= 0 else math.nan,
+                    joints_used=int(joints[i]) if e >= 0 else 0,
+                    frames_used=int(frames[i]) if e >= 0 else 0,
                     method=method,
                 )
             )

@@ -468,3 +468,35 @@ def test_a_sensor_seeing_only_the_back_is_not_placed_half_round_the_actor(motion
     print(f"seed {seed}: b's rotation error {with_test:.1f} deg with the mirrored-frame test, {without:.1f} without")
     assert without > 90.0
     assert with_test < 5.0
+
+
+def test_report_of_fixed_sensors_gives_each_its_best_edge(rng: np.random.Generator) -> None:
+    """A fixed sensor (the anchor, or posed by hand) reports the edge with the most frames among those with an
+    estimate (the first such in the order of the others): report() finds them in one table of pair rows; here
+    against the per-sensor search it replaced, on random edge tables."""
+    cal = RuntimeCalibrator()
+    ids = [f"s{k}" for k in range(9)]
+    for k, sensor_id in enumerate(ids):
+        cal.add_sensor(sensor_id)
+        if k % 2:
+            cal.set(sensor_id, np.eye(4))
+    edges = cal._e
+    for _ in range(20):
+        edges.has[:] = rng.random(len(edges.has)) < 0.4
+        edges.frames[:] = rng.integers(0, 4, len(edges.frames))
+        edges.residual_mm[:] = rng.random(len(edges.residual_mm)) * 100.0
+        edges.joints[:] = rng.integers(0, 20, len(edges.joints))
+        cal._version += 1
+        got = {c.sensor_id: c for c in cal.report()}
+        for k, sensor_id in enumerate(ids):
+            if not (cal._s.fixed[k] and cal._s.parent_edge[k] < 0):
+                continue
+            rows = cal._edges_of(k)
+            rows = rows[edges.has[rows]]
+            if len(rows) == 0:
+                assert got[sensor_id].frames_used == 0 and math.isnan(got[sensor_id].residual_mm)
+                continue
+            e = int(rows[np.argmax(edges.frames[rows])])
+            assert got[sensor_id].frames_used == edges.frames[e]
+            assert got[sensor_id].joints_used == edges.joints[e]
+            assert got[sensor_id].residual_mm == edges.residual_mm[e]
