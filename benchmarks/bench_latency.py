@@ -227,6 +227,8 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
         "drops": sum(s["drops"] for s in totals.values()),
         "tick_cost_ms_p50": status["tick_cost_ms_p50"] or float("nan"),
         "fanout_cost_ms_p50": status["fanout_cost_ms_p50"] or float("nan"),
+        "tick_cost_ms_p99": status.get("tick_cost_ms_p99") or float("nan"),
+        "engine_cost_ms_p99": status.get("engine_cost_ms_p99") or float("nan"),
         "tick_overruns": status["tick_overruns"] - status_before["tick_overruns"],
         "ticks": status["ticks"] - status_before["ticks"],
         "load_average": os.getloadavg()[0],
@@ -326,7 +328,8 @@ def _row_text(row: dict[str, float]) -> str:
             f"tick->client p50 {row['p50_ms']:6.2f} ms p99 {row['p99_ms']:6.2f} ms over {int(row['messages'])} msgs; "
             f"frames sent {int(row['frames_sent'])} received {int(row['frames_received'])} gaps {int(row['drops'])}; "
             f"hub tick p50 {row['tick_cost_ms_p50']:.2f} ms (of which serialise + fan-out "
-            f"{row['fanout_cost_ms_p50']:.2f}); ticks {int(row['ticks'])}, "
+            f"{row['fanout_cost_ms_p50']:.2f}), p99 {row['tick_cost_ms_p99']:.2f} (engine's p99 "
+            f"{row['engine_cost_ms_p99']:.2f}); ticks {int(row['ticks'])}, "
             f"overruns {int(row['tick_overruns'])}; load {row['load_average']:.1f}, waited for a CPU: hub "
             f"{row['runqueue_wait_percent']:.0f}%, clients {row['clients_runqueue_wait_percent']:.0f}% of the time")
     if "cpu_percent" in row:

@@ -380,6 +380,7 @@ class HubService:
     def status(self) -> dict[str, Any]:
         now_ns = self._now_ns()
         costs = np.array(self.tick_cost_ns, dtype=np.float64) / 1e6
+        engine_costs = np.array(self.engine_cost_ns, dtype=np.float64) / 1e6
         fanout = np.array(self.fanout_cost_ns, dtype=np.float64) / 1e6
         try:
             engine_stats = jsonable(self.engine.stats())
@@ -396,6 +397,8 @@ class HubService:
             "tick_errors": self.tick_errors,
             "tick_cost_ms_p50": float(np.median(costs)) if costs.size else None,
             "tick_cost_ms_max": float(costs.max()) if costs.size else None,
+            "tick_cost_ms_p99": float(np.percentile(costs, 99)) if costs.size else None,
+            "engine_cost_ms_p99": float(np.percentile(engine_costs, 99)) if engine_costs.size else None,
             "fanout_cost_ms_p50": float(np.median(fanout)) if fanout.size else None,
             "cpu_s": {"engine_tick": self.engine_cpu_ns / 1e9, "fanout": self.fanout_cpu_ns / 1e9,
                       "ingest": self.ingest.cpu_ns / 1e9},
