@@ -93,6 +93,8 @@ class Status(BaseModel):
     tick_errors: int = Field(description="ticks that raised (logged); the stream carries on")
     tick_cost_ms_p50: float | None
     tick_cost_ms_max: float | None
+    tick_cost_ms_p99: float | None = Field(default=None, description="engine tick plus fan-out, last 300 ticks")
+    engine_cost_ms_p99: float | None = Field(default=None, description="the engine's tick alone, last 300 ticks")
     fanout_cost_ms_p50: float | None = Field(description="serialising, WebSocket hand-off, recording and sinks")
     persons: int
     sensors: dict[str, int] = Field(description="how many sensors are connected, lost, stopped")
