@@ -98,11 +98,11 @@ _USABLE_REFERENCE = (CalibrationState.LOCKED,)
 _POSED = (CalibrationState.LOCKED, CalibrationState.CONVERGING)
 #: ticks with bodies watched before the first reference is chosen
 _REFERENCE_SETTLE_TICKS = 15
-#: an uncalibrated sensor's view feeds the calibration only when its jitter is within this ratio of the
-#: reference's and its own |alpha| below the limit (see _calibration_weights). The limit is side-on: a mirrored
-#: back view claims to face its sensor (|alpha| well below 90), so side views up to 90 deg add no mirrored data,
-#: and they are what calibrates a sensor the actor turns away from first (70 deg held arc3's k1 back to 9-10 s
-#: under the ideal preset)
+#: an uncalibrated sensor's view feeds the calibration when its |alpha| is at least the limit (it admits to
+#: facing away, so it is not mirrored), or when below it, only when its jitter is within this ratio of the
+#: reference's (see _calibration_weights). The limit is side-on: a mirrored back view claims to face its sensor
+#: (|alpha| well below 90), so side views up to 90 deg add no mirrored data, and they are what calibrates a sensor
+#: the actor turns away from first (70 deg held arc3's k1 back to 9-10 s under the ideal preset)
 _UNCALIBRATED_JITTER_RATIO = 1.7
 _UNCALIBRATED_MAX_ALPHA_DEG = 90.0
 _UNCALIBRATED_UNTRACKED_MARGIN = 0.1
@@ -890,7 +890,7 @@ class FusionEngine:
     ) -> FloatArray:
         """(M, 20) calibration weights of the M matched views: tracked joints by the inverse of their error
         variance (1 face-on, 0.16 side-on, 0.23 flip-repaired from behind). Views of uncalibrated sensors count
-        only when they look like views of the front."""
+        only when they look like views of the front, or admit to facing away (then they are not mirrored)."""
         # Tracked joints by the inverse of their error variance (merge.variance_weight), views from the side and,
         # flip-repaired, from behind included at their low weights: they are what links a sensor that sees the
         # actor's front to one that sees the side or back (with cos^2, zero at 90 deg, they gave nothing).
@@ -917,7 +917,13 @@ class FusionEngine:
             for k in unsure.tolist():
                 mine = ref_rows[p_of[ref_rows] == p_of[k]]
                 usable = False
-                if len(mine) and facing[k] < _UNCALIBRATED_MAX_ALPHA_DEG:
+                if len(mine) and facing[k] >= _UNCALIBRATED_MAX_ALPHA_DEG:
+                    # A view that admits to facing away is not mirrored (a mirrored back claims the front,
+                    # SENSORS.md), so its labels are right: seen from behind or from the side past 90 deg, and
+                    # noisy, but weighted as such (and under the ideal preset, exact: ring4's k3 and k4 calibrated
+                    # at 3.8-5.1 s without them, 1.3-3.9 s with them).
+                    usable = True
+                elif len(mine):
                     ref_jitter, ref_untracked = quality[int(mine[0])]
                     usable = bool(
                         quality[k, 0] <= _UNCALIBRATED_JITTER_RATIO * ref_jitter
