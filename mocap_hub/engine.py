@@ -1015,7 +1015,7 @@ class FusionEngine:
         """A posed sensor whose views keep disagreeing with the fused persons (mean joint distance over
         WATCH_RESIDUAL_M) or keep matching no person that another sensor sees too (a share under WATCH_MATCHED)
         for about a second has a wrong pose (typically from views of the back, or it moved): reset it, and when
-        its views disagreed, keep it out of the calibration a while."""
+        its views disagreed and it was not locked, keep it out of the calibration a while."""
         n_sensors = len(sensor_ids)
         bodies = np.bincount(s_of, minlength=n_sensors)
         # A view counts as matched when its person is seen by another sensor too, once any person is: a moved
@@ -1048,12 +1048,16 @@ class FusionEngine:
         for s in np.flatnonzero(bad).tolist():
             log.info("calibration of %s disagrees with the fused persons (%.2f m, %.0f%% matched); reset",
                      sensor_ids[s], state[s, 1], 100 * state[s, 2])  # fmt: skip
+            was_locked = self._calibrator.state(sensor_ids[s]) == CalibrationState.LOCKED
             self._calibrator.reset(sensor_ids[s])
             self._tracker.forget_sensor(sensor_ids[s])  # its bodies may have started a person of their own
             self._report_cache = None
-            if state[s, 1] > _WATCH_RESIDUAL_M:
+            if state[s, 1] > _WATCH_RESIDUAL_M and not was_locked:
                 # views that disagree (typically of the back) stay out a while; views that merely match no one
-                # (a sensor moved) are what re-calibrates it
+                # (a sensor moved) are what re-calibrates it, and so are a locked sensor's: views of the back
+                # rarely lock, and a locked pose that goes wrong is a sensor moved (ring4 typical: k2 moved 0.5 m
+                # at 10 s disagrees by 0.20-0.21 m; kept out 3 s it was placed again at 14.5 s or not at all,
+                # now at 11.8-12.2 s)
                 self._blocked_until[sensor_ids[s]] = t + _COLLISION_BLOCK_NS
             self.rejected_calibrations += 1
             state[s] = 0.0

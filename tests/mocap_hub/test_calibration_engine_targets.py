@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from mocap_hub.evaluation.runner import SimulationSpec, run_simulation
@@ -19,3 +20,19 @@ def test_ring4_ideal_every_sensor_on_target_within_2_s(seed: int) -> None:
     times = {sid: c["time_to_target_s"] for sid, c in summary["calibration"].items()}
     print(times)
     assert all(t is not None and t <= 2.0 for t in times.values()), times
+
+
+def test_ring4_typical_moved_sensor_is_placed_again_within_3_s() -> None:
+    """ring4, typical preset, static actor: k2 moved 0.5 m and turned 15 deg at 10 s sees the actor from the side
+    and back. The pose watchdog resets it; its views must then place it again, not be kept out (as they were for
+    3 s after the reset, which left it uncalibrated for good or until 14.5 s). Within 3 s of the move it is placed
+    within 3 deg and 150 mm (issue 7's 1 deg / 50 mm is not met in typical ring4 even before the move)."""
+    evaluation = run_simulation(SimulationSpec(rig="ring4", scenario="sensor_moved", preset="typical", seed=1,
+                                               duration_s=14.0))  # fmt: skip
+    t_s = evaluation.series["t_s"]
+    k2 = list(evaluation.series["sensor_ids"]).index("k2")
+    after = (t_s >= 13.0) & (t_s < 14.0)
+    rotation_deg = evaluation.series["calibration"]["rotation_deg"][after, k2]
+    translation_mm = evaluation.series["calibration"]["translation_mm"][after, k2]
+    print(f"k2 from 13 s: {rotation_deg.max():.2f} deg, {translation_mm.max():.0f} mm")
+    assert np.all(rotation_deg < 3.0) and np.all(translation_mm < 150.0)
