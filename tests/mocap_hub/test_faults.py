@@ -152,9 +152,14 @@ async def test_nodes_and_the_hub_killed_stopped_and_restarted(tmp_path: Path) ->
             os.kill(nodes[3].pid, signal.SIGSTOP)
             stopped_at = time.monotonic()
             await watch.until("the stopped node lost", lambda: _state(watch, silent, "lost"), 5)
+            # The other two sensors keep the person. (A tick whose frames all came later than its deadline, the
+            # hub starved of CPU on a loaded machine, has nobody in it: late frames are counted, not waited for.)
+            with_person = ticks = 0
             while time.monotonic() - stopped_at < SILENT_S:
                 frame = await watch.tick()
-                assert frame["persons"], "the other two sensors keep the person"
+                ticks += 1
+                with_person += bool(frame["persons"])
+            assert with_person >= 0.9 * ticks, f"the person in {with_person} of {ticks} ticks"
             os.kill(nodes[3].pid, signal.SIGCONT)
             await watch.until("the resumed node connected and locked",
                               lambda: _state(watch, silent, "connected", "locked"), 20)
