@@ -23,7 +23,7 @@ import numbers
 import struct
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, NoReturn, Self, TypeVar
+from typing import Any, ClassVar, NoReturn, Self, TypeVar, cast
 
 import msgpack
 import numpy as np
@@ -1310,3 +1310,164 @@ def decode(frames: Sequence[WireBytes], *, max_size: int = MAX_MESSAGE_BYTES) ->
         _reject("version", f"FRAME: the body layout of protocol {version[0]}.{version[1]} is not supported (1.{MIN_FRAME_MINOR} or later)")
     cls = _MESSAGE_CLASSES[kind]
     return _checked(cls.__name__, lambda: cls.from_wire(wire))
+
+
+def decode_frames(bodies: Sequence[WireBytes], *, max_size: int = MAX_MESSAGE_BYTES) -> list[Frame | ProtocolError]:
+    """decode([b"FRAME", body]) of each FRAME body, as one batch: per body the Frame or the ProtocolError that
+    decode raises for it (the same reason and text), in order.
+
+    The hub drains its socket every few milliseconds and decodes a drain's frames together: the per-body array
+    work (bit masks to bools, units to metres, the limits on rotvecs, raw joints and bone lengths) runs as a few
+    numpy calls over every body of the batch rather than some twenty per body, which on a drain's cold caches cost
+    more than the checks themselves. The checks are _body_if_valid's, on integers and Python floats per body and on
+    the stacked arrays per batch; anything they do not accept (a message in another form, a body out of range, an
+    error to name) is decode's to answer, one message at a time. The decoded bodies' arrays are rows of the batch's
+    arrays (views: one body's row is its own). tests/shared/test_protocol_decode_frames.py pins the equivalence.
+    """
+    results: list[Frame | ProtocolError | None] = [None] * len(bodies)
+    limit = min(_MAX_FRAME_BODY_BYTES, max_size)
+    # per usual message: (index, sensor_id, seq, t_capture_ns, tilt_deg, first body row, number of bodies)
+    usual: list[tuple[int, str, int, int, tuple[float, float] | None, int, int]] = []
+    fields: list[tuple[Any, ...]] = []  # per body row: _usual_body_fields
+    for index, body in enumerate(bodies):
+        envelope = _usual_frame_fields(body, limit)
+        if envelope is not None:
+            maps = envelope[4]
+            rows = [_usual_body_fields(m) for m in maps]
+            if None not in rows and (len(rows) < 2 or len({r[0] for r in rows}) == len(rows)):  # type: ignore[index]
+                usual.append((index, *envelope[:4], len(fields), len(rows)))
+                fields.extend(rows)  # type: ignore[arg-type]
+                continue
+        results[index] = _decoded_or_error(body, max_size)
+    if fields:
+        packets, bad = _usual_bodies(fields)
+    else:
+        packets, bad = [], []
+    for index, sensor_id, seq, t_capture_ns, tilt_deg, first, count in usual:
+        if any(bad[first : first + count]):
+            results[index] = _decoded_or_error(bodies[index], max_size)
+        else:
+            results[index] = Frame(sensor_id, seq, t_capture_ns, tuple(packets[first : first + count]), tilt_deg)
+    return results  # type: ignore[return-value]
+
+
+def _decoded_or_error(body: WireBytes, max_size: int) -> Frame | ProtocolError:
+    try:
+        return cast(Frame, decode([_FRAME_TYPE_BYTES, body], max_size=max_size))  # a FRAME or a ProtocolError
+    except ProtocolError as exc:
+        return exc
+
+
+def _usual_frame_fields(
+    body: Any, limit: int
+) -> tuple[str, int, int, tuple[float, float] | None, list[Any]] | None:
+    """(sensor_id, seq, t_capture_ns, tilt_deg, body maps) of a FRAME body that decode would take in the usual way
+    (bytes within the limit, msgpack, the version, usual types within their limits), else None: then decode
+    answers for it (None does not mean it is bad)."""
+    if type(body) is not bytes or len(body) > limit:
+        return None
+    try:
+        wire = msgpack.unpackb(body, raw=False, strict_map_key=True, use_list=True, max_str_len=limit,
+                               max_bin_len=limit, max_array_len=limit, max_map_len=limit, max_ext_len=0)
+    except Exception:  # decode names what is wrong
+        return None
+    if type(wire) is not dict:
+        return None
+    get = wire.get
+    version, sensor_id, seq, t_capture_ns, tilt, maps = (
+        get("v"), get("sensor_id"), get("seq"), get("t_capture_ns"), get("tilt_deg"), get("bodies"))
+    if not (type(version) is list and len(version) == 2 and version[0] == PROTOCOL_VERSION[0]
+            and type(version[0]) is int and type(version[1]) is int and version[1] >= MIN_FRAME_MINOR
+            and type(sensor_id) is str and sensor_id.isprintable() and 0 < len(sensor_id.encode("utf-8")) <= MAX_ID_BYTES
+            and type(seq) is int and 0 <= seq <= INT64_MAX
+            and type(t_capture_ns) is int and INT64_MIN <= t_capture_ns <= INT64_MAX
+            and type(maps) is list and len(maps) <= MAX_BODIES):
+        return None
+    if tilt is None:
+        return sensor_id, seq, t_capture_ns, None, maps
+    if not (type(tilt) is list and len(tilt) == 2 and type(tilt[0]) is float and type(tilt[1]) is float
+            and -MAX_TILT_DEG[0] <= tilt[0] <= MAX_TILT_DEG[0] and -MAX_TILT_DEG[1] <= tilt[1] <= MAX_TILT_DEG[1]):
+        return None  # NaN fails the comparisons; an infinity lies outside the limits
+    return sensor_id, seq, t_capture_ns, (tilt[0], tilt[1]), maps
+
+
+def _usual_body_fields(body: Any) -> tuple[Any, ...] | None:
+    """The checks of _body_if_valid that run on integers and Python floats, for one body map: (body_id, root xyz,
+    valid bits, rv, st, raw bits, required raw bits, raw, bl, alpha_deg, beta_deg), or None where it would refuse."""
+    if type(body) is not dict:
+        return None
+    get = body.get
+    body_id, root_bytes, valid_bits, rv, st, raw_bits, raw_bytes, bl, ab = (
+        get("id"), get("root"), get("ok"), get("rv"), get("st"), get("rm"), get("raw"), get("bl"), get("ab"))
+    if not (type(body_id) is int and 0 <= body_id <= UINT64_MAX
+            and type(valid_bits) is int and 0 <= valid_bits <= _BONES_MASK
+            and type(raw_bits) is int and 0 <= raw_bits <= _JOINTS_MASK and not raw_bits & _ROOT_BIT
+            and type(root_bytes) is bytes and len(root_bytes) == 12
+            and type(rv) is bytes and len(rv) == 6 * valid_bits.bit_count()
+            and type(st) is bytes and len(st) == _STATUS_BYTES
+            and type(raw_bytes) is bytes and len(raw_bytes) == 6 * raw_bits.bit_count()
+            and type(bl) is bytes and len(bl) == 2 * N_BONES
+            and type(ab) is bytes and len(ab) == 4):
+        return None
+    facts = 0
+    for position, byte in enumerate(st):
+        facts |= _STATUS_FACTS[position][byte]
+    if facts >> _BAD_STATUS_BIT or valid_bits & facts:  # a status of 3; a valid angle on an untracked joint
+        return None
+    angle_joints = _ROOT_BIT | _ANGLE_JOINTS_LOW[valid_bits & 0x3FF] | _ANGLE_JOINTS_HIGH[valid_bits >> _HALF_BONES]
+    required_bits = facts >> _KNOWN_SHIFT & _JOINTS_MASK & ~angle_joints
+    if required_bits & ~raw_bits:  # a joint with no angle and a known status travels raw
+        return None
+    root = _ROOT_STRUCT.unpack(root_bytes)
+    x, y, z = root
+    if not (-MAX_COORDINATE_M <= x <= MAX_COORDINATE_M and -MAX_COORDINATE_M <= y <= MAX_COORDINATE_M
+            and -MAX_COORDINATE_M <= z <= MAX_COORDINATE_M):  # False for NaN too
+        return None
+    alpha_units, beta_units = _ANGLES_STRUCT.unpack(ab)
+    if not (-_MAX_ANGLE_UNITS <= alpha_units <= _MAX_ANGLE_UNITS or alpha_units == ANGLE_NAN) or not (
+            -_MAX_ANGLE_UNITS <= beta_units <= _MAX_ANGLE_UNITS or beta_units == ANGLE_NAN):
+        return None
+    return (body_id, root, valid_bits, rv, st, raw_bits, required_bits, raw_bytes, bl,
+            math.nan if alpha_units == ANGLE_NAN else alpha_units / ANGLE_UNITS_PER_DEG,
+            math.nan if beta_units == ANGLE_NAN else beta_units / ANGLE_UNITS_PER_DEG)
+
+
+def _usual_bodies(fields: list[tuple[Any, ...]]) -> tuple[list[BodyPacket], list[bool]]:
+    """_body_if_valid's array checks and arrays over B bodies that passed _usual_body_fields: the packets (rows of
+    (B, ...) arrays, the same values as _body_if_valid's) and per body whether it fails a check (its packet is then
+    not to be used)."""
+    n = len(fields)
+    body_ids, roots, valid_bits, rvs, sts, raw_bits, required_bits, raws, bls, alphas, betas = zip(*fields, strict=True)
+    length_units = np.frombuffer(b"".join(bls), dtype="<u2").reshape(n, N_BONES)
+    bone_length = length_units / BONE_LENGTH_UNITS_PER_M
+    bone_length[length_units == BONE_LENGTH_NAN] = np.nan
+    bad = np.fmax.reduce(bone_length, axis=1) > MAX_BONE_LENGTH_M  # fmax skips NaN: not measured passes
+    valid = (np.array(valid_bits, dtype=np.int64)[:, None] >> _BONE_BITS & 1).astype(bool)
+    rotvec = np.zeros((n, N_BONES, 3))
+    rv = b"".join(rvs)
+    if rv:
+        rotvec[valid] = np.frombuffer(rv, dtype="<i2").reshape(-1, 3) / ROTVEC_UNITS_PER_RAD
+        # the bones without an angle are zeros, inside both limits; int16 units are never NaN
+        bad |= (np.abs(rotvec).reshape(n, -1).max(axis=1) > MAX_ROTVEC_RAD) | (
+            _rotation_rad(rotvec).max(axis=1) > MAX_ROTVEC_RAD)
+    root = np.array(roots)
+    raw_bytes = b"".join(raws)
+    if raw_bytes:
+        raw_mask = (np.array(raw_bits, dtype=np.int64)[:, None] >> _JOINT_BITS & 1).astype(bool)
+        offset_units = np.zeros((n, N_UNIFORM_JOINTS, 3), dtype=np.int32)  # abs(-32768) fits
+        offset_units[raw_mask] = np.frombuffer(raw_bytes, dtype="<i2").reshape(-1, 3)
+        # the joints not sent are offsets of 0, so the root itself: inside both limits (checked on each body)
+        bad |= np.abs(offset_units).reshape(n, -1).max(axis=1) > _MAX_RAW_OFFSET_UNITS
+        joints = root[:, None, :] + offset_units / RAW_UNITS_PER_M  # the checked path's expression, value for value
+        bad |= np.abs(joints).reshape(n, -1).max(axis=1) > MAX_COORDINATE_M
+        # a later minor version may send more raw joints than this one needs; keep exactly the documented ones
+        required = (np.array(required_bits, dtype=np.int64)[:, None] >> _JOINT_BITS & 1).astype(bool)
+        raw = np.where(required[..., None], joints, np.nan)
+    else:
+        raw = np.full((n, N_UNIFORM_JOINTS, 3), np.nan)
+    status = _STATUS_OF_BYTE[np.frombuffer(b"".join(sts), dtype=np.uint8)].reshape(n, N_UNIFORM_JOINTS)
+    packets = [
+        BodyPacket(body_ids[i], root[i], rotvec[i], valid[i], raw[i], status[i], bone_length[i], alphas[i], betas[i])
+        for i in range(n)
+    ]
+    return packets, bad.tolist()
