@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from itertools import compress
 from typing import Any
@@ -71,9 +72,73 @@ def nan_to_none(values: npt.ArrayLike, decimals: int) -> list[Any]:
     return nested
 
 
+#: lower-case names of the calibration states met so far (a handful of enum members): looked up, not rebuilt per sensor
+_STATE_NAMES: dict[object, str] = {}
+
+
 def _state_name(state: object) -> str:
-    name = getattr(state, "name", None)
-    return name.lower() if isinstance(name, str) else str(state)
+    try:
+        return _STATE_NAMES[state]
+    except (KeyError, TypeError):  # TypeError: an unhashable stand-in (tests); not cached
+        name = getattr(state, "name", None)
+        text = name.lower() if isinstance(name, str) else str(state)
+        if len(_STATE_NAMES) < 64 and getattr(state, "__hash__", None) is not None:
+            _STATE_NAMES[state] = text
+        return text
+
+
+def _rounded(values: npt.NDArray[np.float64], scale: npt.NDArray[np.float64] | float) -> npt.NDArray[np.float64]:
+    """np.round(values, d) with scale = 10.0 ** d (per element if an array): numpy rounds by exactly this
+    multiply, rint and divide, so several fields with different decimals round in one pass, bit for bit the same."""
+    rounded = np.multiply(values, scale)
+    np.rint(rounded, out=rounded)
+    np.true_divide(rounded, scale, out=rounded)
+    return rounded
+
+
+def _lists_or_none(rounded: npt.NDArray[np.float64]) -> list[Any]:
+    """rounded (already rounded, any shape but 0-d) as nested lists with NaN as None (nan_to_none's conversion)."""
+    nan = np.isnan(rounded)
+    if not nan.any():
+        return rounded.tolist()
+    values_or_none = rounded.astype(object)
+    values_or_none[nan] = None
+    return values_or_none.tolist()
+
+
+class _CalibrationLists:
+    """The sensors' rounded transforms and residuals as lists, kept while the calibration report is the same.
+
+    The engine reports the calibration afresh only every few ticks, and each report's world_from_sensor arrays
+    are read-only views of a private copy: the same array objects hold the same numbers. Converting 32 sensors'
+    4x4 transforms was a third of a skeleton message's cost; now it happens when the report changes. Writable
+    arrays (stand-ins in tests) are never trusted to stay the same.
+    """
+
+    def __init__(self) -> None:
+        self._calibrations: tuple[Any, ...] = ()
+        self._poses: tuple[Any, ...] = ()
+        self._lists: tuple[list[Any], list[Any], list[str]] = ([], [], [])
+
+    def get(self, views: Sequence[Any]) -> tuple[list[Any], list[Any], list[str]]:
+        """(per view: world_from_sensor as 4x4 lists rounded to 6 decimals, residual_mm rounded to 2, state name)."""
+        calibrations = tuple(v.calibration for v in views)
+        poses = tuple(c.world_from_sensor for c in calibrations)
+        if (len(poses) == len(self._poses)
+                and all(a is b for a, b in zip(calibrations, self._calibrations, strict=True))
+                and all(a is b for a, b in zip(poses, self._poses, strict=True))):
+            return self._lists
+        stacked = np.stack([np.asarray(p, dtype=np.float64) for p in poses])
+        transforms = nan_to_none(stacked, 6)
+        residuals = nan_to_none(np.array([c.residual_mm for c in calibrations], dtype=np.float64), 2)
+        states = [_state_name(c.state) for c in calibrations]
+        lists = (transforms, residuals, states)
+        if all(isinstance(p, np.ndarray) and not p.flags.writeable for p in poses):
+            self._calibrations, self._poses, self._lists = calibrations, poses, lists
+        return lists
+
+
+_calibration_lists = _CalibrationLists()
 
 
 def hello_message(format: str = "json", sensors: bool = False, output_rate_hz: float | None = None) -> dict[str, Any]:
@@ -92,28 +157,17 @@ def hello_message(format: str = "json", sensors: bool = False, output_rate_hz: f
 def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str, Any]:
     """One engine.FusedTick as a schema-1.0 skeleton message (plain lists, ints, floats, strings, None).
 
-    Array fields are rounded and converted once per tick for all sensors together: this runs every tick.
+    This runs every tick, so array fields are rounded and converted a few numpy calls per tick: every person's
+    numbers in one array, all sensors' angles in another, the calibration only when the engine's report changed.
+    Nothing in the message is shared with another message (callers may change theirs).
     """
     views = tick.sensors
     sensor_ids = [view.sensor_id for view in views]
     n_joints = len(UNIFORM.joint_names)
-    persons = []
-    for person in tick.persons:
-        sources = np.asarray(person.sources, dtype=bool).reshape(n_joints, len(sensor_ids)).tolist()
-        persons.append({
-            "id": int(person.person_id),
-            "joints_m": nan_to_none(person.joints_m, 5),
-            "status": np.asarray(person.status, dtype=np.int64).tolist(),
-            "confidence": nan_to_none(person.confidence, 3),
-            "sources": [list(compress(sensor_ids, row)) for row in sources],
-            "lead_sensor": person.lead_sensor,
-            "reference_sensor": person.reference_sensor,
-            "bone_length_m": nan_to_none(person.bone_length_m, 4),
-        })
-    transforms = (nan_to_none(np.stack([np.asarray(v.calibration.world_from_sensor, dtype=np.float64)
-                                        for v in views]), 6) if views else [])
-    angles = nan_to_none(np.array([(v.alpha_deg, v.beta_deg, v.calibration.residual_mm) for v in views],
-                                  dtype=np.float64).reshape(len(views), 3), 2)
+    persons = _person_entries(tick.persons, sensor_ids, n_joints)
+    transforms, residuals, states = _calibration_lists.get(views) if views else ([], [], [])
+    angles = (_lists_or_none(_rounded(np.array([(v.alpha_deg, v.beta_deg) for v in views], dtype=np.float64), 100.0))
+              if views else [])
     skeletons: list[list[dict[str, Any]]] = [[] for _ in views]
     if with_skeletons and views:
         # All sensors' skeletons converted in one pass, then dealt back to their sensors.
@@ -128,9 +182,8 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
                             for j, p in zip(all_joints[start:end], all_persons[start:end], strict=True)]
             start = end
     sensors = []
-    for view, world_from_sensor, (alpha_deg, beta_deg, residual_mm), view_skeletons in zip(
-            views, transforms, angles, skeletons, strict=True):
-        calibration = view.calibration
+    for view, world_from_sensor, (alpha_deg, beta_deg), residual_mm, state, view_skeletons in zip(
+            views, transforms, angles, residuals, states, skeletons, strict=True):
         entry: dict[str, Any] = {
             "id": view.sensor_id,
             "alpha_deg": alpha_deg,
@@ -141,10 +194,11 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
             "reference": bool(view.reference),
             "mirrored": bool(view.mirrored),
             "calibration": {
-                "state": _state_name(calibration.state),
+                "state": state,
                 "residual_mm": residual_mm,
             },
-            "world_from_sensor": world_from_sensor,
+            # the cached rows copied: a message is the caller's to change
+            "world_from_sensor": [*map(list.copy, world_from_sensor)],
         }
         if with_skeletons:
             entry["skeletons"] = view_skeletons
@@ -157,6 +211,55 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
         "persons": persons,
         "sensors": sensors,
     }
+
+
+def _person_entries(persons: Sequence[Any], sensor_ids: list[str], n_joints: int) -> list[dict[str, Any]]:
+    """The persons of a tick as message entries: all their rounded numbers from one array, one pass."""
+    if not persons:
+        return []
+    n_bones = len(BONE_PARENT)
+    fields = [(np.asarray(p.joints_m, dtype=np.float64), np.asarray(p.confidence, dtype=np.float64),
+               np.asarray(p.bone_length_m, dtype=np.float64)) for p in persons]
+    if any(j.shape != (n_joints, 3) or c.shape != (n_joints,) or b.shape != (n_bones,) for j, c, b in fields):
+        numbers = [(nan_to_none(j, 5), nan_to_none(c, 3), nan_to_none(b, 4)) for j, c, b in fields]  # odd shapes
+    else:
+        width = 4 * n_joints + n_bones
+        flat = np.concatenate([a.reshape(-1) for f in fields for a in f]).reshape(len(persons), width)
+        rounded = _rounded(flat, _person_scale(n_joints, n_bones))
+        if np.isnan(rounded).any():  # a person's unknown joints: each field boxes its NaN as None
+            numbers = [(_lists_or_none(row[:3 * n_joints].reshape(n_joints, 3)),
+                        _lists_or_none(row[3 * n_joints:4 * n_joints]), _lists_or_none(row[4 * n_joints:]))
+                       for row in rounded]
+        else:
+            numbers = [(row[:3 * n_joints].reshape(n_joints, 3).tolist(), row[3 * n_joints:4 * n_joints].tolist(),
+                        row[4 * n_joints:].tolist()) for row in rounded]
+    entries = []
+    for person, (joints_m, confidence, bone_length_m) in zip(persons, numbers, strict=True):
+        sources = np.asarray(person.sources, dtype=bool).reshape(n_joints, len(sensor_ids)).tolist()
+        entries.append({
+            "id": int(person.person_id),
+            "joints_m": joints_m,
+            "status": np.asarray(person.status, dtype=np.int64).tolist(),
+            "confidence": confidence,
+            "sources": [list(compress(sensor_ids, row)) for row in sources],
+            "lead_sensor": person.lead_sensor,
+            "reference_sensor": person.reference_sensor,
+            "bone_length_m": bone_length_m,
+        })
+    return entries
+
+
+_PERSON_SCALES: dict[tuple[int, int], npt.NDArray[np.float64]] = {}
+
+
+def _person_scale(n_joints: int, n_bones: int) -> npt.NDArray[np.float64]:
+    """10 ** decimals per number of a person's row: joints_m (3 per joint) 5, confidence 3, bone_length_m 4."""
+    scale = _PERSON_SCALES.get((n_joints, n_bones))
+    if scale is None:
+        scale = np.concatenate([np.full(3 * n_joints, 1e5), np.full(n_joints, 1e3), np.full(n_bones, 1e4)])
+        scale.setflags(write=False)
+        scale = _PERSON_SCALES[(n_joints, n_bones)] = scale
+    return scale
 
 
 def encode(message: dict[str, Any], format: str) -> str | bytes:
