@@ -917,13 +917,14 @@ class FusionEngine:
             for k in unsure.tolist():
                 mine = ref_rows[p_of[ref_rows] == p_of[k]]
                 usable = False
-                if len(mine) and facing[k] >= _UNCALIBRATED_MAX_ALPHA_DEG:
+                if len(mine) and abs(alpha[k]) >= _UNCALIBRATED_MAX_ALPHA_DEG:
                     # A view that admits to facing away is not mirrored (a mirrored back claims the front,
                     # SENSORS.md), so its labels are right: seen from behind or from the side past 90 deg, and
                     # noisy, but weighted as such (and under the ideal preset, exact: ring4's k3 and k4 calibrated
-                    # at 3.8-5.1 s without them, 1.3-3.9 s with them).
+                    # at 3.8-5.1 s without them, 1.3-3.9 s with them). Its shoulders must say so: the hips' beta
+                    # of a body half out of view swings wildly (arc3's moved anchor, re-placed 0.3 s later)
                     usable = True
-                elif len(mine):
+                elif len(mine) and facing[k] < _UNCALIBRATED_MAX_ALPHA_DEG:
                     ref_jitter, ref_untracked = quality[int(mine[0])]
                     usable = bool(
                         quality[k, 0] <= _UNCALIBRATED_JITTER_RATIO * ref_jitter
