@@ -31,7 +31,7 @@ from mocap_hub.config import HubConfig
 from mocap_hub.ingest import Ingest
 from mocap_hub.recording import Recorder, RecordingManager
 from mocap_hub.security import HubKeys, IngestSecurity, warn_posture
-from mocap_hub.ws import SkeletonBroadcaster, encode_json, tick_message
+from mocap_hub.ws import SkeletonBroadcaster, tick_json
 
 log = logging.getLogger(__name__)
 
@@ -265,7 +265,8 @@ class HubService:
             self._recording_failed(recorder)
             recorder = None
         if recorder is not None:
-            message = encode_json(tick_message(tick, self.seq, with_skeletons=True))
+            # the JSON with every sensor's skeletons, as a viewer client gets it: built once if one is connected
+            message = self.broadcaster.encoded.get(("json", True)) or tick_json(tick, self.seq, with_skeletons=True)
             recorder.write_fused(self._now_ns(), t_tick_ns, self.seq, message)
         for sink in self.sinks:
             try:

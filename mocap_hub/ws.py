@@ -161,10 +161,26 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
     numbers in one array, all sensors' angles in another, the calibration only when the engine's report changed.
     Nothing in the message is shared with another message (callers may change theirs).
     """
+    return _message(tick, seq, with_skeletons, arrays=False)
+
+
+def tick_json(tick: Any, seq: int, with_skeletons: bool = False) -> bytes:
+    """encode_json(tick_message(tick, seq, with_skeletons)), the same bytes, without building the number lists.
+
+    orjson writes a float64 array exactly as the list of its floats (the same shortest form; NaN as null, as the
+    schema's None), so the rounded arrays go to it as they are: a person's joints, confidence and bone lengths and
+    every sensor's skeletons are not turned into hundreds of Python lists and floats each tick (nor collected).
+    """
+    return encode_json(_message(tick, seq, with_skeletons, arrays=True))
+
+
+def _message(tick: Any, seq: int, with_skeletons: bool, arrays: bool) -> dict[str, Any]:
+    """tick_message's dict; with `arrays`, for orjson only: rounded float64 arrays (NaN for None) in place of
+    nested lists, and the cached calibration lists shared, not copied (the dict never leaves tick_json)."""
     views = tick.sensors
     sensor_ids = [view.sensor_id for view in views]
     n_joints = len(UNIFORM.joint_names)
-    persons = _person_entries(tick.persons, sensor_ids, n_joints)
+    persons = _person_entries(tick.persons, sensor_ids, n_joints, arrays)
     transforms, residuals, states = _calibration_lists.get(views) if views else ([], [], [])
     angles = (_lists_or_none(_rounded(np.array([(v.alpha_deg, v.beta_deg) for v in views], dtype=np.float64), 100.0))
               if views else [])
@@ -172,7 +188,8 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
     if with_skeletons and views:
         # All sensors' skeletons converted in one pass, then dealt back to their sensors.
         joints = [np.asarray(v.joints_world_m, dtype=np.float64).reshape(-1, n_joints, 3) for v in views]
-        all_joints = nan_to_none(np.concatenate(joints), 5)
+        rounded_joints = _rounded(np.concatenate(joints), 1e5)
+        all_joints: Any = rounded_joints if arrays else _skeleton_lists(rounded_joints)
         all_persons = np.concatenate([np.asarray(v.person_of_body, dtype=np.int64).reshape(-1)
                                       for v in views]).tolist()
         start = 0
@@ -198,7 +215,7 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
                 "residual_mm": residual_mm,
             },
             # the cached rows copied: a message is the caller's to change
-            "world_from_sensor": [*map(list.copy, world_from_sensor)],
+            "world_from_sensor": world_from_sensor if arrays else [*map(list.copy, world_from_sensor)],
         }
         if with_skeletons:
             entry["skeletons"] = view_skeletons
@@ -213,8 +230,24 @@ def tick_message(tick: Any, seq: int, with_skeletons: bool = False) -> dict[str,
     }
 
 
-def _person_entries(persons: Sequence[Any], sensor_ids: list[str], n_joints: int) -> list[dict[str, Any]]:
-    """The persons of a tick as message entries: all their rounded numbers from one array, one pass."""
+def _skeleton_lists(rounded: npt.NDArray[np.float64]) -> list[Any]:
+    """(B, J, 3) rounded skeletons as B nested lists, NaN as None. An uncalibrated sensor's bodies are all NaN
+    (the viewer asks for every sensor's skeletons): those are written as None lists directly, instead of boxing
+    every number of every body as an object array first."""
+    nan_count = np.isnan(rounded).sum(axis=(1, 2))
+    if not nan_count.any():
+        return rounded.tolist()
+    unknown = ((None, None, None),) * rounded.shape[1]  # rows copied into fresh lists for each body
+    full = 3 * rounded.shape[1]
+    return [rounded[b].tolist() if count == 0 else list(map(list, unknown)) if count == full
+            else _lists_or_none(rounded[b])
+            for b, count in enumerate(nan_count.tolist())]
+
+
+def _person_entries(persons: Sequence[Any], sensor_ids: list[str], n_joints: int,
+                    arrays: bool = False) -> list[dict[str, Any]]:
+    """The persons of a tick as message entries: all their rounded numbers from one array, one pass (with
+    `arrays`, left as rounded float64 arrays for orjson, see tick_json)."""
     if not persons:
         return []
     n_bones = len(BONE_PARENT)
@@ -226,7 +259,10 @@ def _person_entries(persons: Sequence[Any], sensor_ids: list[str], n_joints: int
         width = 4 * n_joints + n_bones
         flat = np.concatenate([a.reshape(-1) for f in fields for a in f]).reshape(len(persons), width)
         rounded = _rounded(flat, _person_scale(n_joints, n_bones))
-        if np.isnan(rounded).any():  # a person's unknown joints: each field boxes its NaN as None
+        if arrays:
+            numbers = [(row[:3 * n_joints].reshape(n_joints, 3), row[3 * n_joints:4 * n_joints], row[4 * n_joints:])
+                       for row in rounded]
+        elif np.isnan(rounded).any():  # a person's unknown joints: each field boxes its NaN as None
             numbers = [(_lists_or_none(row[:3 * n_joints].reshape(n_joints, 3)),
                         _lists_or_none(row[3 * n_joints:4 * n_joints]), _lists_or_none(row[4 * n_joints:]))
                        for row in rounded]
@@ -398,6 +434,8 @@ class SkeletonBroadcaster:
         self.clients: set[SkeletonClient] = set()
         self.published = 0
         self.output_rate_hz: float | None = None
+        #: the last published tick's encodings by (format, sensors), the variants some client asked for
+        self.encoded: dict[tuple[str, bool], bytes] = {}
         #: write ticks straight to the connections that allow it (direct_connection; HubConfig.ws_direct_fanout)
         self.direct_fanout = True
 
@@ -412,20 +450,18 @@ class SkeletonBroadcaster:
 
     def publish(self, tick: Any, seq: int) -> None:
         if not self.clients:
+            self.encoded = {}
             return
         self.published += 1
-        messages: dict[bool, dict[str, Any]] = {}
-        encoded: dict[tuple[str, bool], bytes] = {}
+        encoded = self.encoded = {}
         payloads: dict[tuple[str, bool], str | bytes] = {}
         frames: dict[tuple[str, bool], bytes] = {}
         for client in self.clients:
             key = (client.format, client.sensors)
             data = encoded.get(key)
             if data is None:
-                message = messages.get(client.sensors)
-                if message is None:
-                    message = messages[client.sensors] = tick_message(tick, seq, client.sensors)
-                data = encoded[key] = encode_bytes(message, client.format)
+                data = encoded[key] = (tick_json(tick, seq, client.sensors) if client.format == "json" else
+                                       encode_bytes(tick_message(tick, seq, client.sensors), client.format))
             if client.direct is not None:
                 frame = frames.get(key)
                 if frame is None:

@@ -13,7 +13,15 @@ import pytest
 
 from mocap_hub.calibration import CalibrationState, SensorCalibration
 from mocap_hub.engine import FusedPerson, FusedTick, SensorView
-from mocap_hub.ws import SCHEMA_VERSION, _rounded, encode_bytes, nan_to_none, tick_message
+from mocap_hub.ws import (
+    SCHEMA_VERSION,
+    SkeletonBroadcaster,
+    _rounded,
+    encode_bytes,
+    nan_to_none,
+    tick_json,
+    tick_message,
+)
 from shared.topology import UNIFORM
 
 N_JOINTS = len(UNIFORM.joint_names)
@@ -87,6 +95,8 @@ def _tick(rng: np.random.Generator, calibrations: list[SensorCalibration], t_ns:
         joints = rng.normal(0, 1, (bodies, N_JOINTS, 3))
         if calibration.state is CalibrationState.UNCALIBRATED:
             joints[:] = np.nan
+        elif bodies and rng.random() < 0.3:  # a body with unknown joints
+            joints[0, rng.random(N_JOINTS) < 0.3] = np.nan
         seen = bodies > 0
         views.append(SensorView(
             f"k{s}", float(rng.uniform(-180, 180)) if seen else math.nan, float(rng.uniform(-90, 90)) if seen else math.nan,
@@ -109,6 +119,23 @@ def test_message_is_the_reference_conversion(n_sensors: int, writable: bool) -> 
             assert got == want
             for format in ("json", "msgpack"):
                 assert encode_bytes(got, format) == encode_bytes(want, format)
+            assert tick_json(tick, k, with_skeletons) == encode_bytes(want, "json")
+
+
+def test_broadcaster_sends_each_variant_as_the_reference_encodes_it() -> None:
+    rng = np.random.default_rng(99)
+    broadcaster = SkeletonBroadcaster()
+    clients = {(format, sensors): broadcaster.add(format, sensors)
+               for format in ("json", "msgpack") for sensors in (False, True)}
+    calibrations = _calibrations(rng, 4, writable=False)
+    for k in range(10):
+        tick = _tick(rng, calibrations, k)
+        broadcaster.publish(tick, k)
+        for (format, sensors), client in clients.items():
+            want = encode_bytes(reference_tick_message(tick, k, sensors), format)
+            got = client.slot._item
+            assert (got.encode() if isinstance(got, str) else got) == want
+            assert broadcaster.encoded[(format, sensors)] == want
 
 
 def test_a_message_shares_nothing_with_the_next() -> None:
