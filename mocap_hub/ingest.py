@@ -46,6 +46,10 @@ HOUSEKEEPING_PERIOD_NS = 20_000_000
 #: that are slow to validate must not stall the ticks)
 MAX_DRAIN_BATCH = 4096
 MAX_DRAIN_NS = 5_000_000
+#: a drain receives this many messages (or what is queued), then handles them, the FRAMEs decoded together
+#: (protocol.decode_frames: a batch's per-body array work is a few numpy calls, not some twenty per body); the
+#: time budget above is checked between chunks
+DRAIN_CHUNK = 16
 #: a drain due sooner than this after the last one ended waits for it: messages that arrive close together are
 #: taken in one wake-up. A frame's receive stamp (its hub arrival time, which the clock model's arrival
 #: envelope reads as per-second minima) is late by at most this; the engine's tick already holds arrivals back by
@@ -88,6 +92,7 @@ SEQ_RESTART_GAP = 1000
 #: resend_hello requests to one unknown peer at most this often
 RESEND_HELLO_PERIOD_NS = 500_000_000
 WARNING_PERIOD_NS = 5_000_000_000
+_FRAME_TYPE = protocol.MessageType.FRAME.value
 
 PacketHook = Callable[[int, bytes, bytes, bytes], None]
 """(t_hub_recv_ns, identity, type, body): every received message, as wire bytes, before decoding."""
@@ -366,29 +371,40 @@ class Ingest:
         cpu0_ns = time.thread_time_ns()
         now_ns = self._now_ns
         drain_until_ns = now_ns() + MAX_DRAIN_NS
-        receive = self.receive
         messages0 = self.messages
+        budget = MAX_DRAIN_BATCH
+        taken = 0
         self._draining = True
         try:
-            for count in range(MAX_DRAIN_BATCH):
+            while taken < budget:
+                # Received DRAIN_CHUNK at a time and then handled, so that the chunk's frames decode together
+                # (protocol.decode_frames); each keeps its own receive stamp, taken as it is received.
+                chunk: list[tuple[list[bytes], int, str | None]] = []
+                empty = False
                 try:
-                    if self._peer_keys:
-                        parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
-                        peer_key = str(parts[0].get("User-Id"))
-                        receive([p.bytes for p in parts], now_ns(), peer_key)
-                    else:
-                        receive(raw.recv_multipart(zmq.NOBLOCK), now_ns())
-                except zmq.Again:
+                    for _ in range(min(DRAIN_CHUNK, budget - taken)):
+                        try:
+                            if self._peer_keys:
+                                parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
+                                peer_key = str(parts[0].get("User-Id"))
+                                chunk.append(([p.bytes for p in parts], now_ns(), peer_key))
+                            else:
+                                chunk.append((raw.recv_multipart(zmq.NOBLOCK), now_ns(), None))
+                        except zmq.Again:
+                            empty = True
+                            break
+                        except zmq.ZMQError:
+                            raise
+                        except Exception:  # as a bug in handling one message (see _receive_chunk)
+                            self._count_internal()
+                finally:  # a ZMQError other than Again goes on up, after what was received is handled
+                    taken += len(chunk)
+                    self._receive_chunk(chunk)
+                if empty:
                     self._last_drain_ns = now_ns()
                     self._watch(True)
                     return
-                except zmq.ZMQError:
-                    raise
-                except Exception:  # a bug in handling one message must not stop the drain chain or kill run()
-                    self.rejects["internal"] += 1
-                    if self._warn_due("internal"):
-                        log.exception("ingest failed on a message (counted as 'internal')")
-                if count % 16 == 15 and now_ns() >= drain_until_ns:
+                if now_ns() >= drain_until_ns:
                     break
             self._last_drain_ns = now_ns()
             self._watch(False)
@@ -397,6 +413,40 @@ class Ingest:
             self._draining = False
             self._last_drain_messages = self.messages - messages0
             self.cpu_ns += time.thread_time_ns() - cpu0_ns
+
+    def _receive_chunk(self, chunk: list[tuple[list[bytes], int, str | None]]) -> None:
+        """receive() each message of a drain's chunk, in order, with the FRAMEs of known peers decoded together
+        first (their decoding does not depend on what the messages before them do; a peer unknown or with another
+        key costs no decoding, as in handle)."""
+        decoded: list[protocol.Message | ProtocolError | None] = [None] * len(chunk)
+        try:
+            batch: list[int] = []
+            sensors = self.sensors
+            for index, (frames, _, peer_key) in enumerate(chunk):
+                if len(frames) == 3 and frames[1] == _FRAME_TYPE:
+                    try:
+                        sensor = sensors.get(frames[0].decode("utf-8"))
+                    except UnicodeDecodeError:
+                        continue
+                    if sensor is not None and sensor.peer_key == peer_key:
+                        batch.append(index)
+            if batch:
+                for index, result in zip(batch, protocol.decode_frames([chunk[i][0][2] for i in batch]), strict=True):
+                    decoded[index] = result
+        except Exception:  # a bug in the batch must not cost its messages: each decodes on its own below
+            decoded = [None] * len(chunk)
+            if self._warn_due("internal"):
+                log.exception("ingest's batched decode failed; decoding one by one")
+        for (frames, t_hub_recv_ns, peer_key), message in zip(chunk, decoded, strict=True):
+            try:
+                self._receive(frames, t_hub_recv_ns, peer_key, message)
+            except Exception:  # a bug in handling one message must not stop the drain chain or kill run()
+                self._count_internal()
+
+    def _count_internal(self) -> None:
+        self.rejects["internal"] += 1
+        if self._warn_due("internal"):
+            log.exception("ingest failed on a message (counted as 'internal')")
 
     def _send(self, identity: bytes, message: protocol.Message) -> bool:
         if self._raw is None:
@@ -413,6 +463,12 @@ class Ingest:
     # --- per message ------------------------------------------------------------------------------------------
     def receive(self, frames: list[bytes], t_hub_recv_ns: int, peer_key: str | None = None) -> None:
         """One ROUTER message [identity, type, body] received at t_hub_recv_ns (peer_key: its CURVE key)."""
+        self._receive(frames, t_hub_recv_ns, peer_key, None)
+
+    def _receive(self, frames: list[bytes], t_hub_recv_ns: int, peer_key: str | None,
+                 decoded: protocol.Message | ProtocolError | None) -> None:
+        """receive(), with the body's decoding done already (decoded: protocol.decode's message or error) or not
+        (None)."""
         self.messages += 1
         if len(frames) != 3:
             self._reject(None, "multipart", "message with %d parts, want 3", len(frames))
@@ -420,11 +476,16 @@ class Ingest:
         identity, kind, body = frames
         if self.on_packet is not None:
             self.on_packet(t_hub_recv_ns, identity, kind, body)
-        self.handle(identity, kind, body, t_hub_recv_ns, peer_key)
+        self._handle(identity, kind, body, t_hub_recv_ns, peer_key, decoded)
 
     def handle(self, identity: bytes, kind: bytes, body: bytes, t_hub_recv_ns: int,
                peer_key: str | None = None) -> None:
         """Decode and act on one message from the peer `identity` (peer_key: its CURVE key, if any)."""
+        self._handle(identity, kind, body, t_hub_recv_ns, peer_key, None)
+
+    def _handle(self, identity: bytes, kind: bytes, body: bytes, t_hub_recv_ns: int, peer_key: str | None,
+                decoded: protocol.Message | ProtocolError | None) -> None:
+        """handle(), with the body decoded already (decoded: protocol.decode's answer for [kind, body]) or not."""
         try:
             sensor_id = identity.decode("utf-8")
         except UnicodeDecodeError:
@@ -438,11 +499,15 @@ class Ingest:
             self._reject(sensor, "claim", "message for sensor %r with key %s; it belongs to key %s",
                          sensor_id, peer_key or "none", sensor.peer_key or "none")
             return
-        try:
-            message = protocol.decode([kind, body])
-        except ProtocolError as exc:
-            self._reject(sensor, exc.reason, "rejected message from %r: %s", sensor_id, exc)
+        if decoded is None:
+            try:
+                decoded = protocol.decode([kind, body])
+            except ProtocolError as exc:
+                decoded = exc
+        if isinstance(decoded, ProtocolError):
+            self._reject(sensor, decoded.reason, "rejected message from %r: %s", sensor_id, decoded)
             return
+        message = decoded
         if isinstance(message, protocol.Hello):
             self._on_hello(identity, sensor_id, message, (kind, body), t_hub_recv_ns, peer_key)
             return

@@ -1339,12 +1339,9 @@ def decode_frames(bodies: Sequence[WireBytes], *, max_size: int = MAX_MESSAGE_BY
                 fields.extend(rows)  # type: ignore[arg-type]
                 continue
         results[index] = _decoded_or_error(body, max_size)
-    if fields:
-        packets, bad = _usual_bodies(fields)
-    else:
-        packets, bad = [], []
+    packets = _usual_bodies(fields) if fields else []
     for index, sensor_id, seq, t_capture_ns, tilt_deg, first, count in usual:
-        if any(bad[first : first + count]):
+        if packets is None:  # a body out of range somewhere in the batch: decode names it, and answers the rest
             results[index] = _decoded_or_error(bodies[index], max_size)
         else:
             results[index] = Frame(sensor_id, seq, t_capture_ns, tuple(packets[first : first + count]), tilt_deg)
@@ -1393,7 +1390,9 @@ def _usual_frame_fields(
 
 def _usual_body_fields(body: Any) -> tuple[Any, ...] | None:
     """The checks of _body_if_valid that run on integers and Python floats, for one body map: (body_id, root xyz,
-    valid bits, rv, st, raw bits, required raw bits, raw, bl, alpha_deg, beta_deg), or None where it would refuse."""
+    the valid bits and raw mask as 8 bytes, rv, st, raw mask, raw joints sent, raw, bl, alpha_deg, beta_deg), or
+    None where it would refuse or where the body sends more raw joints than required (a later minor version's:
+    decode keeps exactly the documented ones)."""
     if type(body) is not dict:
         return None
     get = body.get
@@ -1416,7 +1415,7 @@ def _usual_body_fields(body: Any) -> tuple[Any, ...] | None:
         return None
     angle_joints = _ROOT_BIT | _ANGLE_JOINTS_LOW[valid_bits & 0x3FF] | _ANGLE_JOINTS_HIGH[valid_bits >> _HALF_BONES]
     required_bits = facts >> _KNOWN_SHIFT & _JOINTS_MASK & ~angle_joints
-    if required_bits & ~raw_bits:  # a joint with no angle and a known status travels raw
+    if required_bits != raw_bits:  # a joint with no angle and a known status travels raw; more is decode's
         return None
     root = _ROOT_STRUCT.unpack(root_bytes)
     x, y, z = root
@@ -1427,47 +1426,51 @@ def _usual_body_fields(body: Any) -> tuple[Any, ...] | None:
     if not (-_MAX_ANGLE_UNITS <= alpha_units <= _MAX_ANGLE_UNITS or alpha_units == ANGLE_NAN) or not (
             -_MAX_ANGLE_UNITS <= beta_units <= _MAX_ANGLE_UNITS or beta_units == ANGLE_NAN):
         return None
-    return (body_id, root, valid_bits, rv, st, raw_bits, required_bits, raw_bytes, bl,
+    return (body_id, root, (valid_bits | raw_bits << 32).to_bytes(8, "little"), rv, st, raw_bits,
+            raw_bits.bit_count(), raw_bytes, bl,
             math.nan if alpha_units == ANGLE_NAN else alpha_units / ANGLE_UNITS_PER_DEG,
             math.nan if beta_units == ANGLE_NAN else beta_units / ANGLE_UNITS_PER_DEG)
 
 
-def _usual_bodies(fields: list[tuple[Any, ...]]) -> tuple[list[BodyPacket], list[bool]]:
-    """_body_if_valid's array checks and arrays over B bodies that passed _usual_body_fields: the packets (rows of
-    (B, ...) arrays, the same values as _body_if_valid's) and per body whether it fails a check (its packet is then
-    not to be used)."""
+def _usual_bodies(fields: list[tuple[Any, ...]]) -> list[BodyPacket] | None:
+    """_body_if_valid's array checks and arrays over B bodies that passed _usual_body_fields (each with exactly
+    its required raw joints): the packets, rows of (B, ...) arrays holding _body_if_valid's values, or None when
+    a body of the batch fails a check (its message is then decode's to answer, and so are the others'). Each
+    check is one reduction over the whole batch: on a drain's cold caches, every numpy call costs microseconds.
+    """
     n = len(fields)
-    body_ids, roots, valid_bits, rvs, sts, raw_bits, required_bits, raws, bls, alphas, betas = zip(*fields, strict=True)
+    body_ids, roots, valid_bits, rvs, sts, _raw_bits, raw_counts, raws, bls, alphas, betas = zip(*fields, strict=True)
     length_units = np.frombuffer(b"".join(bls), dtype="<u2").reshape(n, N_BONES)
     bone_length = length_units / BONE_LENGTH_UNITS_PER_M
     bone_length[length_units == BONE_LENGTH_NAN] = np.nan
-    bad = np.fmax.reduce(bone_length, axis=1) > MAX_BONE_LENGTH_M  # fmax skips NaN: not measured passes
-    valid = (np.array(valid_bits, dtype=np.int64)[:, None] >> _BONE_BITS & 1).astype(bool)
+    if np.fmax.reduce(bone_length, axis=None) > MAX_BONE_LENGTH_M:  # fmax skips NaN: not measured passes
+        return None
+    # the valid bits and raw masks of every body, as bools: (B, 2, 32), little-endian bit order
+    masks = np.unpackbits(np.frombuffer(b"".join(valid_bits), dtype=np.uint8).reshape(n, 2, 4), axis=-1,
+                          bitorder="little").view(np.bool_)
+    valid = masks[:, 0, :N_BONES]
     rotvec = np.zeros((n, N_BONES, 3))
     rv = b"".join(rvs)
     if rv:
-        rotvec[valid] = np.frombuffer(rv, dtype="<i2").reshape(-1, 3) / ROTVEC_UNITS_PER_RAD
-        # the bones without an angle are zeros, inside both limits; int16 units are never NaN
-        bad |= (np.abs(rotvec).reshape(n, -1).max(axis=1) > MAX_ROTVEC_RAD) | (
-            _rotation_rad(rotvec).max(axis=1) > MAX_ROTVEC_RAD)
+        sent = np.frombuffer(rv, dtype="<i2").reshape(-1, 3) / ROTVEC_UNITS_PER_RAD
+        # int16 units are never NaN, so max() is the whole check
+        if np.abs(sent).max() > MAX_ROTVEC_RAD or _rotation_rad(sent).max() > MAX_ROTVEC_RAD:
+            return None
+        rotvec[valid] = sent
     root = np.array(roots)
+    raw = np.full((n, N_UNIFORM_JOINTS, 3), np.nan)
     raw_bytes = b"".join(raws)
     if raw_bytes:
-        raw_mask = (np.array(raw_bits, dtype=np.int64)[:, None] >> _JOINT_BITS & 1).astype(bool)
-        offset_units = np.zeros((n, N_UNIFORM_JOINTS, 3), dtype=np.int32)  # abs(-32768) fits
-        offset_units[raw_mask] = np.frombuffer(raw_bytes, dtype="<i2").reshape(-1, 3)
-        # the joints not sent are offsets of 0, so the root itself: inside both limits (checked on each body)
-        bad |= np.abs(offset_units).reshape(n, -1).max(axis=1) > _MAX_RAW_OFFSET_UNITS
-        joints = root[:, None, :] + offset_units / RAW_UNITS_PER_M  # the checked path's expression, value for value
-        bad |= np.abs(joints).reshape(n, -1).max(axis=1) > MAX_COORDINATE_M
-        # a later minor version may send more raw joints than this one needs; keep exactly the documented ones
-        required = (np.array(required_bits, dtype=np.int64)[:, None] >> _JOINT_BITS & 1).astype(bool)
-        raw = np.where(required[..., None], joints, np.nan)
-    else:
-        raw = np.full((n, N_UNIFORM_JOINTS, 3), np.nan)
+        offset_units = np.frombuffer(raw_bytes, dtype="<i2").reshape(-1, 3).astype(np.int32)  # abs(-32768) fits
+        if np.abs(offset_units).max() > _MAX_RAW_OFFSET_UNITS:
+            return None
+        # the checked path's expression, value for value, with each raw joint's own body's root
+        joints = root.repeat(raw_counts, axis=0) + offset_units / RAW_UNITS_PER_M
+        if np.abs(joints).max() > MAX_COORDINATE_M:  # finite: checked roots plus int16 offsets
+            return None
+        raw[masks[:, 1, :N_UNIFORM_JOINTS]] = joints  # body by body, joint by joint: the order they travel in
     status = _STATUS_OF_BYTE[np.frombuffer(b"".join(sts), dtype=np.uint8)].reshape(n, N_UNIFORM_JOINTS)
-    packets = [
+    return [
         BodyPacket(body_ids[i], root[i], rotvec[i], valid[i], raw[i], status[i], bone_length[i], alphas[i], betas[i])
         for i in range(n)
     ]
-    return packets, bad.tolist()
