@@ -252,6 +252,19 @@ class HubService:
 
     def tick_once(self, t_tick_ns: int) -> Any:
         """Fuse at t_tick_ns and fan the result out."""
+        # No cyclic collection between the tick's time and the last client's write: one falling there (a tick
+        # allocates enough to trigger some 1 in 15 at 32 sensors, 0.1-0.4 ms each) was latency; the collector
+        # runs on the first allocation after, with the frames on their way. Only if it was on (a test may own it).
+        collecting = gc.isenabled()
+        if collecting:
+            gc.disable()
+        try:
+            return self._tick_once(t_tick_ns)
+        finally:
+            if collecting:
+                gc.enable()
+
+    def _tick_once(self, t_tick_ns: int) -> Any:
         t0_ns, cpu0_ns = self._now_ns(), time.thread_time_ns()
         tick = self.engine.tick(t_tick_ns)
         t_engine_ns, cpu_engine_ns = self._now_ns(), time.thread_time_ns()
