@@ -1,7 +1,7 @@
 """Hub latency and CPU on loopback: what the hub adds beyond the alignment deadline, and what it costs.
 
     .venv/bin/python benchmarks/bench_latency.py [--seconds 8] [--warmup 3] [--quick] [--sensors 3 32]
-        [--clients 1 10 100] [--skip-loss]
+        [--clients 1 10 100] [--skip-loss] [--client-processes 1]
 
 A real hub process (`python -m mocap_hub serve`, ports chosen by the hub) is fed by simulated nodes: ZeroMQ
 DEALERs in a child process, one per sensor, each sending a FRAME (one standing body, packed once; only seq and
@@ -13,7 +13,8 @@ and subtracts the tick's own time `t_tick_ns`. A frame sent before a tick's alig
 tick, so this is the latency from a node's send to a client's receive beyond the deadline: engine tick, JSON
 serialisation, fan-out and the WebSocket hop. The clients offer permessage-deflate as browsers do, unless
 --no-deflate: a hub that accepts it compresses every message once per client. (Clients read only the message head, so 100 of them in one Python
-process do not measure their own JSON parsing.) p50 and p99 over `--seconds` after `--warmup`.
+process do not measure their own JSON parsing; still, one process receives the 100 copies of a tick one after
+another, some 30 us each: --client-processes N spreads them over N child processes.) p50 and p99 over `--seconds` after `--warmup`.
 
 CPU: the hub process's user + system time (/proc/PID/stat) over the window, as % of one core and per tick, in
 every run (the target is for 32 sensors x 30 Hz with one client), split by the hub's own thread-CPU accounts (/api/status cpu_s) into the engine's tick and
@@ -179,8 +180,27 @@ async def _client(url: str, latencies_ns: list[int], recording: asyncio.Event, d
                 latencies_ns.append(t_recv - int(match.group(1)))
 
 
+def _clients_main(url: str, clients: int, compression: str | None, recording: Any, done: Any, results: Any) -> None:
+    """Clients in a child process (--client-processes): latencies back through `results` once `done` is set."""
+
+    async def run() -> list[int]:
+        latencies: list[list[int]] = [[] for _ in range(clients)]
+        recording_now, done_now = asyncio.Event(), asyncio.Event()
+        tasks = [asyncio.create_task(_client(url, lat, recording_now, done_now, compression)) for lat in latencies]
+        while not done.is_set():  # mirror the parent's process-shared events into this loop's
+            if recording.is_set() != recording_now.is_set():
+                (recording_now.set if recording.is_set() else recording_now.clear)()
+            await asyncio.sleep(0.01)
+        done_now.set()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return [t for lat in latencies for t in lat]
+
+    results.put(asyncio.run(run()))
+
+
 async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seconds: float, warmup: float,
-                    prefix: str, measure_cpu: bool = False, compression: str | None = "deflate") -> dict[str, float]:
+                    prefix: str, measure_cpu: bool = False, compression: str | None = "deflate",
+                    client_processes: int = 1) -> dict[str, float]:
     stop = mp.Event()
     sent = mp.Value("q", 0)
     senders = mp.Process(target=_senders_main, args=(hub.zmq, n_sensors, rate_hz, prefix, stop, sent))
@@ -188,7 +208,19 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
     latencies: list[list[int]] = [[] for _ in range(clients)]
     recording, done = asyncio.Event(), asyncio.Event()
     url = hub.http.replace("http://", "ws://") + "/ws/skeleton"
-    tasks = [asyncio.create_task(_client(url, lat, recording, done, compression)) for lat in latencies]
+    children: list[mp.Process] = []
+    if client_processes > 1:  # the clients spread over child processes; this one only drives the run
+        shared_recording, shared_done = mp.Event(), mp.Event()
+        results: Any = mp.Queue()
+        shares = [clients // client_processes + (k < clients % client_processes) for k in range(client_processes)]
+        children = [mp.Process(target=_clients_main, args=(url, n, compression, shared_recording, shared_done,
+                                                           results)) for n in shares if n]
+        for child in children:
+            child.start()
+        tasks = [asyncio.create_task(_mirror(recording, done, shared_recording, shared_done, results, latencies,
+                                             len(children)))]
+    else:
+        tasks = [asyncio.create_task(_client(url, lat, recording, done, compression)) for lat in latencies]
     try:
         async with httpx.AsyncClient(base_url=hub.http, timeout=10) as http:
             await asyncio.sleep(warmup)
@@ -215,6 +247,8 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
     finally:
         done.set()
         await asyncio.gather(*tasks, return_exceptions=True)
+        for child in children:
+            child.join(10)
         stop.set()
         senders.join(10)
     all_ns = np.concatenate([np.array(lat, dtype=np.int64) for lat in latencies]) if any(latencies) else np.zeros(1)
@@ -256,6 +290,19 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
     return result
 
 
+async def _mirror(recording: asyncio.Event, done: asyncio.Event, shared_recording: Any, shared_done: Any,
+                  results: Any, latencies: list[list[int]], children: int) -> None:
+    """Hand this loop's recording/done events to the client processes; collect their latencies at the end."""
+    while not done.is_set():
+        if recording.is_set() != shared_recording.is_set():
+            (shared_recording.set if recording.is_set() else shared_recording.clear)()
+        await asyncio.sleep(0.01)
+    shared_recording.clear()
+    shared_done.set()
+    for _ in range(children):
+        latencies[0].extend(await asyncio.to_thread(results.get, True, 30))
+
+
 async def main_async(args: argparse.Namespace) -> int:
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -269,7 +316,8 @@ async def main_async(args: argparse.Namespace) -> int:
             for clients in client_counts:
                 row = await _scenario(hub, n_sensors, 30.0, clients, args.seconds, args.warmup,
                                       prefix=f"s{n_sensors}c{clients}-", measure_cpu=True,
-                                      compression=compression)
+                                      compression=compression,
+                                      client_processes=min(args.client_processes, clients))
                 rows.append(row)
                 print(_row_text(row), flush=True)
         finally:
@@ -351,6 +399,9 @@ def main() -> int:
     parser.add_argument("--skip-loss", action="store_true", help="skip the 32 x 60 Hz frame-loss run")
     parser.add_argument("--no-deflate", action="store_true",
                         help="clients refuse permessage-deflate (browsers offer it; what a hub that declines costs)")
+    parser.add_argument("--client-processes", type=int, default=1,
+                        help="spread the WebSocket clients over this many child processes (default 1: all in this "
+                             "one, whose own receiving then adds to the latency of the later clients at 100)")
     parser.add_argument("--log-dir", default="/tmp/mocap-bench-latency", help="hub logs and the JSON figures")
     args = parser.parse_args()
     with contextlib.suppress(KeyboardInterrupt):
