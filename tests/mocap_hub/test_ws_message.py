@@ -87,6 +87,8 @@ def _tick(rng: np.random.Generator, calibrations: list[SensorCalibration], t_ns:
         if rng.random() < 0.5:  # unknown joints
             joints[rng.random(N_JOINTS) < 0.2] = np.nan
             confidence[rng.random(N_JOINTS) < 0.1] = np.nan
+        if rng.random() < 0.2:  # infinities are null in JSON too
+            joints[int(rng.integers(N_JOINTS)), 0] = np.inf * rng.choice([-1, 1])
         persons.append(FusedPerson(p + 7, joints, rng.integers(0, 3, N_JOINTS).astype(np.int8), confidence,
                                    rng.random((N_JOINTS, n_sensors)) < 0.4, "k0" if p else None, "k0", bones))
     views = []
