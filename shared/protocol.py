@@ -566,8 +566,10 @@ def _body_if_valid(body: Any) -> BodyPacket | None:
     rotvec = np.zeros((N_BONES, 3))
     if valid_bits:
         sent = np.frombuffer(rv, dtype="<i2").reshape(-1, 3) / ROTVEC_UNITS_PER_RAD
-        # int16 units are never NaN, so max() is the whole check
-        if np.abs(sent).max() > MAX_ROTVEC_RAD or _rotation_rad(sent).max() > MAX_ROTVEC_RAD:
+        # int16 units are never NaN, so max() is the whole check. _body_if_valid's check of each component is
+        # implied: a component over MAX_ROTVEC_RAD is at least 3.1426 (units of 0.1 mrad), a rotation angle of at
+        # least that, far more than rounding's few ulps above the limit.
+        if _rotation_rad(sent).max() > MAX_ROTVEC_RAD:
             return None
         rotvec[valid] = sent
     raw = np.full((N_UNIFORM_JOINTS, 3), np.nan)
@@ -1432,6 +1434,9 @@ def _usual_body_fields(body: Any) -> tuple[Any, ...] | None:
             math.nan if beta_units == ANGLE_NAN else beta_units / ANGLE_UNITS_PER_DEG)
 
 
+_MAX_RAW_OFFSET_M_DIVIDED = _MAX_RAW_OFFSET_UNITS / RAW_UNITS_PER_M
+
+
 def _usual_bodies(fields: list[tuple[Any, ...]]) -> list[BodyPacket] | None:
     """_body_if_valid's array checks and arrays over B bodies that passed _usual_body_fields (each with exactly
     its required raw joints): the packets, rows of (B, ...) arrays holding _body_if_valid's values, or None when
@@ -1453,19 +1458,23 @@ def _usual_bodies(fields: list[tuple[Any, ...]]) -> list[BodyPacket] | None:
     rv = b"".join(rvs)
     if rv:
         sent = np.frombuffer(rv, dtype="<i2").reshape(-1, 3) / ROTVEC_UNITS_PER_RAD
-        # int16 units are never NaN, so max() is the whole check
-        if np.abs(sent).max() > MAX_ROTVEC_RAD or _rotation_rad(sent).max() > MAX_ROTVEC_RAD:
+        # int16 units are never NaN, so max() is the whole check. _body_if_valid's check of each component is
+        # implied: a component over MAX_ROTVEC_RAD is at least 3.1426 (units of 0.1 mrad), a rotation angle of at
+        # least that, far more than rounding's few ulps above the limit.
+        if _rotation_rad(sent).max() > MAX_ROTVEC_RAD:
             return None
         rotvec[valid] = sent
     root = np.array(roots)
     raw = np.full((n, N_UNIFORM_JOINTS, 3), np.nan)
     raw_bytes = b"".join(raws)
     if raw_bytes:
-        offset_units = np.frombuffer(raw_bytes, dtype="<i2").reshape(-1, 3).astype(np.int32)  # abs(-32768) fits
-        if np.abs(offset_units).max() > _MAX_RAW_OFFSET_UNITS:
+        # int16 units to metres are exact in float64 and the division rounds monotonically, so the limit on the
+        # units holds exactly when it holds on the metres (the limit divided alike); and root + offset_m is the
+        # checked path's expression, value for value, with each raw joint's own body's root
+        offset_m = np.frombuffer(raw_bytes, dtype="<i2").reshape(-1, 3) / RAW_UNITS_PER_M
+        if np.abs(offset_m).max() > _MAX_RAW_OFFSET_M_DIVIDED:
             return None
-        # the checked path's expression, value for value, with each raw joint's own body's root
-        joints = root.repeat(raw_counts, axis=0) + offset_units / RAW_UNITS_PER_M
+        joints = root.repeat(raw_counts, axis=0) + offset_m
         if np.abs(joints).max() > MAX_COORDINATE_M:  # finite: checked roots plus int16 offsets
             return None
         raw[masks[:, 1, :N_UNIFORM_JOINTS]] = joints  # body by body, joint by joint: the order they travel in

@@ -145,3 +145,15 @@ def test_a_body_refused_by_the_batch_checks_takes_decodes_answer_alone() -> None
     assert isinstance(got[0], ProtocolError) and got[0].reason == "value"
     assert all(isinstance(f, Frame) for f in got[1:])
     assert protocol._body_if_valid(wires[0]["bodies"][0]) is None
+
+
+def test_the_batch_limits_in_metres_are_the_limits_in_units_for_every_int16() -> None:
+    units = np.arange(-32768, 32768, dtype=np.int16)
+    # raw offsets: the batch checks metres against the limit divided alike; decode checks the units
+    np.testing.assert_array_equal(np.abs(units / protocol.RAW_UNITS_PER_M) > protocol._MAX_RAW_OFFSET_M_DIVIDED,
+                                  np.abs(units.astype(np.int32)) > protocol._MAX_RAW_OFFSET_UNITS)
+    # rotvecs: a component over the limit makes a rotation over it, so the batch checks the rotation alone
+    component = units / protocol.ROTVEC_UNITS_PER_RAD
+    over = component[np.abs(component) > protocol.MAX_ROTVEC_RAD]
+    alone = np.stack([over, np.zeros_like(over), np.zeros_like(over)], axis=-1)
+    assert (protocol._rotation_rad(alone) > protocol.MAX_ROTVEC_RAD).all()
