@@ -221,6 +221,7 @@ class Ingest:
         self._last_drain_messages = 0
         self._pongs_due = 0
         self._pongs_due_until_ns = 0
+        self._sends = 0  # sends tried, so a drain knows whether its handling sent anything
 
     # --- the socket -----------------------------------------------------------------------------------------
     def bind(self, ctx: zmq.asyncio.Context, endpoint: str,
@@ -399,7 +400,13 @@ class Ingest:
                             self._count_internal()
                 finally:  # a ZMQError other than Again goes on up, after what was received is handled
                     taken += len(chunk)
+                    sends0 = self._sends
                     self._receive_chunk(chunk)
+                # A reply sent while handling the chunk (a HELLO's ack, a resend_hello) may have taken in the
+                # descriptor's signal of messages that arrived after the Again: ask the socket, as _look_again does
+                # (without this a flood from unknown peers drained at the housekeeping's pace).
+                if empty and self._sends != sends0 and int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+                    empty = False
                 if empty:
                     self._last_drain_ns = now_ns()
                     self._watch(True)
@@ -451,6 +458,7 @@ class Ingest:
     def _send(self, identity: bytes, message: protocol.Message) -> bool:
         if self._raw is None:
             return False
+        self._sends += 1
         try:
             self._raw.send_multipart([identity, *protocol.encode(message)], zmq.NOBLOCK)
         except zmq.Again:
