@@ -71,10 +71,10 @@ MAX_ZMQ_MESSAGE_BYTES = 1 << 16
 #: sensor) a starved hub still decoded frames too old for any tick (a quarter of them "late") and got pongs back
 #: over 2 s late. 64 is 2 s at 30 Hz.
 RCVHWM_PER_PEER = 64
-#: the kernel's receive buffer per node connection, behind the pipe above: Linux starts one at 128 KiB (over 400
-#: one-body frames, 14 s of a 30 Hz sensor) and may grow it to megabytes. 32 KiB holds 0.5 to 3.5 s of a sensor
-#: (six bodies to one) and is far above what a 30 or 60 Hz stream needs in flight.
-RCVBUF_BYTES = 32 * 1024
+#: The kernel's receive buffer per connection is left at its default (128 KiB, grown by Linux as needed). A
+#: 32 KiB one (tried to hold fewer stale frames behind the pipe) made a flooded connection trickle once ZeroMQ
+#: stopped reading it at the high-water mark: the 100k-message fuzz then drained at ~50 messages/s in about one run
+#: of four (test_fuzz_ingest timed out), none of twelve without it.
 #: A dead connection (node host powered off, cable pulled) is dropped by TCP itself: keepalive probes after 1 s
 #: of silence, and a TCP user timeout (ZMQ_TCP_MAXRT) of 3 s on unacknowledged data, the hub's clock pings. Not
 #: ZMTP heartbeats: with a receive high-water mark, a hub that falls behind stops reading a full pipe, so it
@@ -234,7 +234,6 @@ class Ingest:
         socket = ctx.socket(zmq.ROUTER)
         socket.setsockopt(zmq.LINGER, 0)
         socket.setsockopt(zmq.RCVHWM, RCVHWM_PER_PEER)
-        socket.setsockopt(zmq.RCVBUF, RCVBUF_BYTES)
         socket.setsockopt(zmq.SNDHWM, 1000)
         socket.setsockopt(zmq.MAXMSGSIZE, MAX_ZMQ_MESSAGE_BYTES)
         # A dead connection must go within seconds: while it lingered, its identity would lock the restarted node
