@@ -517,13 +517,10 @@ def _bits_array(bits: int, n: int) -> npt.NDArray[np.bool_]:
                          bitorder="little").view(np.bool_)
 
 
-def _body_if_valid(body: Any) -> BodyPacket | None:
-    """One body map as a BodyPacket if it passes every check of _checked_bodies_from_wire, else None.
-
-    The checks are those of _check_body_arrays and _check_raw_offsets, on what travels: the status and validity
-    rules on bit masks (_STATUS_FACTS), the limits on the integer units where dividing by the unit is exact
-    (bone lengths, angles), and on floats as the checked path computes them where it is not (rotvecs, raw joints).
-    """
+def _body_fields(body: Any) -> tuple[Any, ...] | None:
+    """The checks on one body map's keys, types, sizes and status bytes that _body_if_valid and
+    _usual_body_fields share: (body_id, root_bytes, valid_bits, rv, st, raw_bits, raw_bytes, bl, ab,
+    required_bits), or None where they refuse. required_bits: the joints that must travel raw."""
     if type(body) is not dict:
         return None
     get = body.get
@@ -546,6 +543,20 @@ def _body_if_valid(body: Any) -> BodyPacket | None:
         return None
     angle_joints = _ROOT_BIT | _ANGLE_JOINTS_LOW[valid_bits & 0x3FF] | _ANGLE_JOINTS_HIGH[valid_bits >> _HALF_BONES]
     required_bits = facts >> _KNOWN_SHIFT & _JOINTS_MASK & ~angle_joints
+    return body_id, root_bytes, valid_bits, rv, st, raw_bits, raw_bytes, bl, ab, required_bits
+
+
+def _body_if_valid(body: Any) -> BodyPacket | None:
+    """One body map as a BodyPacket if it passes every check of _checked_bodies_from_wire, else None.
+
+    The checks are those of _check_body_arrays and _check_raw_offsets, on what travels: the status and validity
+    rules on bit masks (_STATUS_FACTS), the limits on the integer units where dividing by the unit is exact
+    (bone lengths, angles), and on floats as the checked path computes them where it is not (rotvecs, raw joints).
+    """
+    fields = _body_fields(body)
+    if fields is None:
+        return None
+    body_id, root_bytes, valid_bits, rv, st, raw_bits, raw_bytes, bl, ab, required_bits = fields
     if required_bits & ~raw_bits:  # a joint with no angle and a known status travels raw
         return None
     x, y, z = _ROOT_STRUCT.unpack(root_bytes)
@@ -1395,28 +1406,10 @@ def _usual_body_fields(body: Any) -> tuple[Any, ...] | None:
     the valid bits and raw mask as 8 bytes, rv, st, raw mask, raw joints sent, raw, bl, alpha_deg, beta_deg), or
     None where it would refuse or where the body sends more raw joints than required (a later minor version's:
     decode keeps exactly the documented ones)."""
-    if type(body) is not dict:
+    fields = _body_fields(body)
+    if fields is None:
         return None
-    get = body.get
-    body_id, root_bytes, valid_bits, rv, st, raw_bits, raw_bytes, bl, ab = (
-        get("id"), get("root"), get("ok"), get("rv"), get("st"), get("rm"), get("raw"), get("bl"), get("ab"))
-    if not (type(body_id) is int and 0 <= body_id <= UINT64_MAX
-            and type(valid_bits) is int and 0 <= valid_bits <= _BONES_MASK
-            and type(raw_bits) is int and 0 <= raw_bits <= _JOINTS_MASK and not raw_bits & _ROOT_BIT
-            and type(root_bytes) is bytes and len(root_bytes) == 12
-            and type(rv) is bytes and len(rv) == 6 * valid_bits.bit_count()
-            and type(st) is bytes and len(st) == _STATUS_BYTES
-            and type(raw_bytes) is bytes and len(raw_bytes) == 6 * raw_bits.bit_count()
-            and type(bl) is bytes and len(bl) == 2 * N_BONES
-            and type(ab) is bytes and len(ab) == 4):
-        return None
-    facts = 0
-    for position, byte in enumerate(st):
-        facts |= _STATUS_FACTS[position][byte]
-    if facts >> _BAD_STATUS_BIT or valid_bits & facts:  # a status of 3; a valid angle on an untracked joint
-        return None
-    angle_joints = _ROOT_BIT | _ANGLE_JOINTS_LOW[valid_bits & 0x3FF] | _ANGLE_JOINTS_HIGH[valid_bits >> _HALF_BONES]
-    required_bits = facts >> _KNOWN_SHIFT & _JOINTS_MASK & ~angle_joints
+    body_id, root_bytes, valid_bits, rv, st, raw_bits, raw_bytes, bl, ab, required_bits = fields
     if required_bits != raw_bits:  # a joint with no angle and a known status travels raw; more is decode's
         return None
     root = _ROOT_STRUCT.unpack(root_bytes)
