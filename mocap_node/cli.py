@@ -10,10 +10,15 @@ MOCAP_NODE_CONFIG). Precedence: flag > environment > file > default.
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread unless the environment says otherwise (as mocap-hub): the node's arrays are a few dozen joints,
+# and BLAS threads would only compete with the sensor loop. Set before numpy is first imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import asyncio
 import logging
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
