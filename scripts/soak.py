@@ -165,7 +165,10 @@ async def soak(args: argparse.Namespace) -> int:
                     return 1
                 await asyncio.sleep(0.1)  # the hub writes the file once it listens
             info = json.loads(ports.read_text())
-            specs = [f"sim:{rig}/{k + 1}?preset=typical&seed={k}&scenario=walk" for k in range(args.sensors)]
+            # One seed for every sensor: the simulated sources of one rig, scenario, preset and seed watch the same
+            # actor (mocap_node.sources.simulated); a seed per sensor gave each its own room, which the hub could
+            # never fuse (no person, tens of thousands of late frames).
+            specs = [f"sim:{rig}/{k + 1}?preset=typical&seed=1&scenario=walk" for k in range(args.sensors)]
             for start in range(0, len(specs), SENSORS_PER_FARM):
                 processes.append(subprocess.Popen(
                     [sys.executable, __file__, "--farm", info["zmq"], *specs[start:start + SENSORS_PER_FARM]],
