@@ -20,6 +20,7 @@ Pure and deterministic: every time is passed in, nothing reads a clock. Times ar
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -31,6 +32,8 @@ import numpy.typing as npt
 from shared.errors import ClockError
 
 _NS_PER_S = 1_000_000_000
+#: The arrival envelope is refitted about this many times per window of buckets (every bucket while it is short).
+ARRIVAL_FITS_PER_WINDOW = 30
 
 
 @dataclass(frozen=True)
@@ -66,14 +69,14 @@ class ClockConfig:
     ping_interval_s: float = 0.5
 
 
-_PAIRS: dict[int, npt.NDArray[np.intp]] = {}  # N -> flat indices of the pairs i < j in an (N, N) array
-
-
+@functools.lru_cache(maxsize=4)
 def _pairs(n: int) -> npt.NDArray[np.intp]:
-    pairs = _PAIRS.get(n)
-    if pairs is None:
-        i, j = np.triu_indices(n, k=1)
-        pairs = _PAIRS[n] = i * n + j
+    """(N (N - 1) / 2,) flat indices of the pairs i < j in an (N, N) array, read-only. A few sizes are kept: a full
+    arrival window holds about the same number of buckets from fit to fit, and every size from 5 to 300 kept (the
+    cache was unbounded) held 36 MiB once a sensor's window had filled, a soak's "memory growth" after warm-up."""
+    i, j = np.triu_indices(n, k=1)
+    pairs = i * n + j
+    pairs.setflags(write=False)
     return pairs
 
 
@@ -134,6 +137,8 @@ class ClockModel:
     def _restart(self) -> None:
         self._pings: deque[tuple[int, int, int]] = deque(maxlen=self.config.max_pings)  # (t_mid_hub, theta, rtt)
         self._buckets: deque[tuple[int, int]] = deque()  # (t_hub_recv, hub_recv - capture) per-bucket minima
+        self._closed_buckets = 0
+        self._refit_phase = 0
         self._bad_pings: list[tuple[int, int, int]] = []
         self._bad_arrivals = 0
         self._theta_base = 0
@@ -224,8 +229,15 @@ class ClockModel:
             if lag < buckets[-1][1]:
                 buckets[-1] = (t_recv, lag)
             return
-        # A bucket just closed: refit the envelope over the closed ones, then open the new bucket.
-        self._fit_arrivals()
+        # A bucket just closed: refit the envelope over the closed ones, then open the new bucket. Once the window
+        # is long, not at every close: a full window's fit costs about 0.8 ms, and 32 sensors closing theirs in the
+        # same second held one tick up by 25 ms. Each sensor refits at its own phase (from its first lag, so
+        # deterministic), about ARRIVAL_FITS_PER_WINDOW times per window.
+        if not buckets:
+            self._refit_phase = (lag // 1_000_000) % 1000
+        self._closed_buckets += 1
+        if (self._closed_buckets + self._refit_phase) % max(1, len(buckets) // ARRIVAL_FITS_PER_WINDOW) == 0:
+            self._fit_arrivals()
         self._buckets.append((t_recv, lag))
         horizon = t_recv - int(self.config.arrival_window_s * _NS_PER_S)
         while self._buckets and self._buckets[0][0] < horizon:
