@@ -50,26 +50,29 @@ import websockets  # noqa: E402
 import zmq  # noqa: E402
 import zmq.asyncio  # noqa: E402
 
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_fusion import LOOP_FRAMES, _ring, pack_ring_frames  # noqa: E402
+
 from mocap_hub.cli import READY_PREFIX  # noqa: E402
 from shared import protocol  # noqa: E402
-from shared.packets import pack_body  # noqa: E402
 
-# A person standing 2 m in front of each sensor and facing it (+Y up, +Z out of the sensor, so the actor's left,
-# ShoulderLeft joints 4-7 and HipLeft joints 12-15, is at -X), uniform joint order. A copy of
-# tests/mocap_hub/skeletons.STANDING_M: benchmarks do not import tests. (The copy here before showed the actor's
-# back to the sensor, left at +X, which the engine reads as facing away at 180 degrees.)
-STANDING_M = np.array([
-    [0.00, 0.95, 2.0], [0.00, 1.15, 2.0], [0.00, 1.45, 2.0], [0.00, 1.65, 2.0],
-    [-0.18, 1.40, 2.0], [-0.22, 1.15, 2.0], [-0.24, 0.92, 2.0], [-0.25, 0.85, 2.0],
-    [0.18, 1.40, 2.0], [0.22, 1.15, 2.0], [0.24, 0.92, 2.0], [0.25, 0.85, 2.0],
-    [-0.10, 0.90, 2.0], [-0.11, 0.50, 2.0], [-0.12, 0.08, 2.0], [-0.12, 0.03, 1.9],
-    [0.10, 0.90, 2.0], [0.11, 0.50, 2.0], [0.12, 0.08, 2.0], [0.12, 0.03, 1.9],
-])  # fmt: skip
+#: after the warm-up, how long to wait for every sensor's calibration to lock before measuring anyway
+LOCK_TIMEOUT_S = 20.0
 TICK_TIME = re.compile(rb'"t_tick_ns":(\d+)')
 CLOCK_TICKS_PER_S = os.sysconf("SC_CLK_TCK")
 
 
 # --- the simulated nodes (child process) -------------------------------------------------------------------------
+def ring_frames(n_sensors: int) -> list[list[tuple[protocol.BodyPacket, ...]]]:
+    """What each of n sensors on a ring sees of one actor at the centre, turning (bench_fusion's set-up: 3 m, wider
+    past 23 sensors to keep 0.8 m between them; LOOP_FRAMES frames each, packed once, 10 mm of noise). Each sensor
+    sends its own view, so the hub's runtime calibration places and locks them as a real rig's; one body packed
+    once for every sensor (as this benchmark sent before) put every sensor in one place, and the engine rejected
+    those calibrations (sensors within 0.6 m) and re-solved them on every tick, a state no real rig is in."""
+    poses = _ring(n_sensors, radius_m=max(3.0, 0.8 * n_sensors / (2 * np.pi)))
+    return pack_ring_frames(poses, 1, np.random.default_rng(7))
+
+
 def _senders_main(endpoint: str, n_sensors: int, rate_hz: float, prefix: str, stop: Any,
                   sent: Any) -> None:
     asyncio.run(_senders(endpoint, n_sensors, rate_hz, prefix, stop, sent))
@@ -78,7 +81,7 @@ def _senders_main(endpoint: str, n_sensors: int, rate_hz: float, prefix: str, st
 async def _senders(endpoint: str, n_sensors: int, rate_hz: float, prefix: str, stop: Any,
                    sent: Any) -> None:
     ctx = zmq.asyncio.Context()
-    body = pack_body(0, STANDING_M, np.full(20, 2, dtype=np.int8))
+    packed = ring_frames(n_sensors)
     sockets = []
     for i in range(n_sensors):
         sensor_id = f"{prefix}{i:02d}"
@@ -108,7 +111,7 @@ async def _senders(endpoint: str, n_sensors: int, rate_hz: float, prefix: str, s
             if delay > 0:
                 await asyncio.sleep(delay)
             seq += 1
-            frame = protocol.Frame(sensor_id, seq, time.monotonic_ns(), (body,))
+            frame = protocol.Frame(sensor_id, seq, time.monotonic_ns(), packed[index][seq % LOOP_FRAMES])
             await socket.send_multipart(protocol.encode(frame))
             with sent.get_lock():
                 sent.value += 1
@@ -224,6 +227,14 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
     try:
         async with httpx.AsyncClient(base_url=hub.http, timeout=10) as http:
             await asyncio.sleep(warmup)
+            # Measured once the runtime calibration holds every sensor (LOCKED), as a rig in use does.
+            locked, lock_deadline = 0, time.monotonic() + LOCK_TIMEOUT_S
+            while time.monotonic() < lock_deadline:
+                calibration = (await http.get("/api/calibration")).json()
+                locked = sum(c["state"] == "locked" for c in calibration if c["sensor_id"].startswith(prefix))
+                if locked == n_sensors:
+                    break
+                await asyncio.sleep(0.5)
             cpu_before, wall_before, wait_before = hub.cpu_s(), time.monotonic(), hub.runqueue_wait_s()
             clients_wait_before = _own_runqueue_wait_s()
             status_before = (await http.get("/api/status")).json()
@@ -256,7 +267,7 @@ async def _scenario(hub: Hub, n_sensors: int, rate_hz: float, clients: int, seco
     result = {
         "sensors": n_sensors, "rate_hz": rate_hz, "clients": clients,
         "p50_ms": float(np.percentile(all_ns, 50)) / 1e6, "p99_ms": float(np.percentile(all_ns, 99)) / 1e6,
-        "messages": int(all_ns.size), "sensors_seen": len(totals),
+        "messages": int(all_ns.size), "sensors_seen": len(totals), "sensors_locked": locked,
         "frames_sent": int(sent.value), "frames_received": received,
         "drops": sum(s["drops"] for s in totals.values()),
         "tick_cost_ms_p50": status["tick_cost_ms_p50"] or float("nan"),
@@ -311,17 +322,19 @@ async def main_async(args: argparse.Namespace) -> int:
     compression = None if args.no_deflate else "deflate"
     print(f"clients {'refuse' if args.no_deflate else 'offer'} permessage-deflate", flush=True)
     for n_sensors in args.sensors:
-        hub = Hub(log_dir / f"hub-{n_sensors}.log")
-        try:
-            for clients in client_counts:
+        for clients in client_counts:
+            # A hub of its own per run: the sensors of the run before would linger, lost, and the new ones
+            # calibrate from nothing beside them.
+            hub = Hub(log_dir / f"hub-{n_sensors}x{clients}.log")
+            try:
                 row = await _scenario(hub, n_sensors, 30.0, clients, args.seconds, args.warmup,
                                       prefix=f"s{n_sensors}c{clients}-", measure_cpu=True,
                                       compression=compression,
                                       client_processes=min(args.client_processes, clients))
-                rows.append(row)
-                print(_row_text(row), flush=True)
-        finally:
-            hub.stop()
+            finally:
+                hub.stop()
+            rows.append(row)
+            print(_row_text(row), flush=True)
     loss = None
     if not args.skip_loss:
         hub = Hub(log_dir / "hub-32x60.log")
@@ -372,7 +385,8 @@ async def main_async(args: argparse.Namespace) -> int:
 
 
 def _row_text(row: dict[str, float]) -> str:
-    text = (f"{int(row['sensors']):2d} sensors @ {row['rate_hz']:g} Hz, {int(row['clients']):3d} clients: "
+    text = (f"{int(row['sensors']):2d} sensors @ {row['rate_hz']:g} Hz ({int(row['sensors_locked'])} locked), "
+            f"{int(row['clients']):3d} clients: "
             f"tick->client p50 {row['p50_ms']:6.2f} ms p99 {row['p99_ms']:6.2f} ms over {int(row['messages'])} msgs; "
             f"frames sent {int(row['frames_sent'])} received {int(row['frames_received'])} gaps {int(row['drops'])}; "
             f"hub tick p50 {row['tick_cost_ms_p50']:.2f} ms (of which serialise + fan-out "
