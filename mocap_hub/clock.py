@@ -88,7 +88,8 @@ def _median(values: npt.NDArray[np.float64]) -> float:
     if not n:
         return float("nan")
     k = n // 2
-    part = np.partition(values, k)
+    part = values.copy()  # np.partition's own steps, without its wrapper's cost
+    part.partition(k)
     if n % 2:
         return float(part[k])
     return float((part[:k].max() + part[k]) / 2.0)
@@ -101,16 +102,20 @@ def _theil_sen(x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> tuple[
     the residuals' MAD scale over the spread of x, as for least squares.
     """
     # Every pair's differences, x[j] - x[i] for i < j: one (N, N) subtraction then one gather (the arrivals' fit
-    # has up to 300 points, 44850 pairs, once a second per sensor).
-    pairs = _pairs(len(x))
+    # has up to 300 points, 44850 pairs, once a second per sensor). The medians are _median's (np.median's numbers
+    # at a fraction of its cost: the ping fit runs at every pong, 64 a second at 32 sensors), the mean is np.mean's
+    # sum over the count.
+    n = len(x)
+    pairs = _pairs(n)
     dx = (x - x[:, None]).take(pairs)
     dy = (y - y[:, None]).take(pairs)
     keep = dx != 0
     slope = _median(dy / dx if keep.all() else dy[keep] / dx[keep])
-    intercept = float(np.median(y - slope * x))
-    residual = y - slope * x - intercept
-    scale = 1.4826 * float(np.median(np.abs(residual)))
-    spread = float(np.sum((x - x.mean()) ** 2))
+    fitted = y - slope * x
+    intercept = _median(fitted)
+    scale = 1.4826 * _median(np.abs(fitted - intercept))
+    centred = x - np.add.reduce(x) / n
+    spread = float(np.add.reduce(centred * centred))
     return slope, intercept, scale / np.sqrt(spread) if spread > 0 else np.inf
 
 
@@ -136,6 +141,10 @@ class ClockModel:
 
     def _restart(self) -> None:
         self._pings: deque[tuple[int, int, int]] = deque(maxlen=self.config.max_pings)  # (t_mid_hub, theta, rtt)
+        # The same samples as int64 rows, the deque's last len(_pings) rows before _ping_end: _fit reads them
+        # without converting a deque of tuples at every pong (room for as many again, then the rows move down).
+        self._ping_rows = np.empty((2 * max(1, self.config.max_pings), 3), dtype=np.int64)
+        self._ping_end = 0
         self._buckets: deque[tuple[int, int]] = deque()  # (t_hub_recv, hub_recv - capture) per-bucket minima
         self._closed_buckets = 0
         self._refit_phase = 0
@@ -202,7 +211,7 @@ class ClockModel:
                     self._jump()
                 return
         self._bad_pings.clear()
-        self._pings.append(sample)
+        self._append_ping(sample)
         self._fit()
 
     def add_arrival(self, t_capture_node_ns: int, t_hub_recv_ns: int) -> None:
@@ -248,10 +257,21 @@ class ClockModel:
         self.jumps += 1
         self._drift_prior = self._drift
         self._restart()
-        for t_mid, theta, rtt in log_pings:  # the inconsistent pings are the first of the new clock
-            self._pings.append((t_mid, theta, rtt))
+        for sample in log_pings:  # the inconsistent pings are the first of the new clock
+            self._append_ping(sample)
         if self._pings:
             self._fit()
+
+    def _append_ping(self, sample: tuple[int, int, int]) -> None:
+        """Append to _pings and to its rows (first: a number beyond int64 raises here, with both unchanged)."""
+        rows, end = self._ping_rows, self._ping_end
+        if end == len(rows):
+            held = len(self._pings)
+            rows[:held] = rows[end - held : end]
+            end = held
+        rows[end] = sample
+        self._ping_end = end + 1
+        self._pings.append(sample)
 
     # --- fitting -----------------------------------------------------------------------------------------------
     def _fit(self) -> None:
@@ -260,7 +280,7 @@ class ClockModel:
         horizon = newest - int(cfg.window_s * _NS_PER_S)
         while self._pings and self._pings[0][0] < horizon:
             self._pings.popleft()
-        samples = np.array(self._pings, dtype=np.int64)  # (N, 3): t_mid, theta, rtt
+        samples = self._ping_rows[self._ping_end - len(self._pings) : self._ping_end]  # (N, 3): t_mid, theta, rtt
         if not self._has_model:
             self._theta_base = int(samples[0, 1])
         rtt = samples[:, 2]
@@ -274,7 +294,7 @@ class ClockModel:
             self._drift_from_pings = (slope, max(slope_error, 1e-8))
         drift = self._combined_drift()
         self._drift = drift
-        self._offset_rel_ns = float(np.median(y - drift * x))
+        self._offset_rel_ns = _median(y - drift * x)
         self._t_ref_ns = int(newest)
         self._has_model = True
         self._mapping = None

@@ -9,7 +9,7 @@ import itertools
 import numpy as np
 import pytest
 
-from mocap_hub.clock import _median, _theil_sen
+from mocap_hub.clock import ClockConfig, ClockModel, _median, _theil_sen
 
 
 def _plain_theil_sen(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
@@ -67,3 +67,62 @@ def test_a_long_run_keeps_few_pair_tables_and_refits_at_its_own_phase() -> None:
     window_fits = clock_module.ARRIVAL_FITS_PER_WINDOW * 200 / 300
     assert all(0.8 * window_fits <= len(s) <= 1.2 * window_fits for s in late), [len(s) for s in late]
     assert len(set(late[0]) & set(late[1]) & set(late[2])) < len(late[0]) / 2
+
+
+def _reference_ping_fit(model: ClockModel) -> None:
+    """ClockModel._fit as first written (np.median, np.mean, the deque of pings converted at every fit), kept to
+    pin that the fit written for speed (_median, the pings' int64 rows) gives the same numbers."""
+    cfg = model.config
+    pings = model._pings
+    newest = pings[-1][0]
+    horizon = newest - int(cfg.window_s * 1e9)
+    while pings and pings[0][0] < horizon:
+        pings.popleft()
+    samples = np.array(pings, dtype=np.int64)
+    if not model._has_model:
+        model._theta_base = int(samples[0, 1])
+    rtt = samples[:, 2]
+    n_keep = max(min(cfg.min_fit_samples, len(rtt)), int(np.ceil(cfg.low_rtt_fraction * len(rtt))))
+    chosen = np.sort(np.argsort(rtt, kind="stable")[:n_keep])
+    x = (samples[chosen, 0] - newest).astype(np.float64)
+    y = (samples[chosen, 1] - model._theta_base).astype(np.float64)
+    if len(chosen) >= 4 and x.max() - x.min() >= cfg.min_drift_span_s * 1e9:
+        slope, _, slope_error = _plain_theil_sen(x, y)
+        model._drift_from_pings = (slope, max(slope_error, 1e-8))
+    model._drift = model._combined_drift()
+    model._offset_rel_ns = float(np.median(y - model._drift * x))
+    model._t_ref_ns = int(newest)
+    model._has_model = True
+    model._mapping = None
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_ping_fit_gives_the_first_fits_numbers(seed: int) -> None:
+    """Seeded ping streams (fast then 2 Hz, jittery round trips, pongs out of order, clock jumps, more pings than
+    max_pings, gaps past the window, arrivals between): after every ping, the model's drift, offset, reference time
+    and mapped times equal those of the fit as first written, exactly."""
+    rng = np.random.default_rng(seed)
+    config = ClockConfig(max_pings=int(rng.integers(8, 40)), window_s=float(rng.uniform(5.0, 20.0)))
+    fast, reference = ClockModel(config), ClockModel(config)
+    reference._fit = lambda: _reference_ping_fit(reference)  # type: ignore[method-assign]
+    drift, offset_ns, t_ns = float(rng.uniform(-50e-6, 50e-6)), int(rng.integers(-10**9, 10**9)), 0
+    for k in range(600):
+        t_ns += int(rng.uniform(0.05e9, 0.6e9)) + (int(30e9) if k == 300 else 0)  # one gap longer than the window
+        if k in (150, 420):
+            offset_ns += int(rng.choice([-1, 1]) * rng.uniform(0.1e9, 3e9))  # the node clock steps
+        rtt_ns = int(2e5 + rng.exponential(3e5)) if rng.random() > 0.1 else int(rng.uniform(5e6, 50e6))
+        t2 = round(t_ns * (1 + drift)) + offset_ns + rtt_ns // 2
+        t3 = t2 + int(rng.integers(10_000, 100_000))
+        t4 = t_ns + rtt_ns + (t3 - t2)
+        for model in (fast, reference):
+            model.add_ping(t_ns, t2, t3, t4)
+            if k % 3 == 0:
+                model.add_arrival(t2 - 1_000_000, t_ns - 500_000)
+        assert fast.jumps == reference.jumps
+        assert fast._drift == reference._drift
+        assert fast._offset_rel_ns == reference._offset_rel_ns
+        assert fast._drift_from_pings == reference._drift_from_pings
+        assert (fast.t_ref_hub_ns, fast.offset_ns, fast.n_samples) == (
+            reference.t_ref_hub_ns, reference.offset_ns, reference.n_samples)
+        assert fast.hub_from_node(t2) == reference.hub_from_node(t2)
+    assert fast.jumps >= 2 and fast._drift_from_pings is not None
