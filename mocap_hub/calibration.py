@@ -815,7 +815,11 @@ class RuntimeCalibrator:
         """(E,) the pairs that place sensors with many of them: with the world anchor (a star that places every
         sensor that co-observes it, in one step) and the edges of the pose graph's tree."""
         parents = self._s.parent_edge[: len(self._ids)]
-        tree = np.isin(edge, parents[parents >= 0])
+        # a table over the edge rows rather than np.isin (the same answer in three numpy calls instead of a dozen:
+        # this runs on every stored frame and every solve past max_pairs_per_store)
+        is_parent = np.zeros(len(self._e.locked), dtype=bool)
+        is_parent[parents[parents >= 0]] = True
+        tree = is_parent[edge]
         return tree if self._anchor is None else tree | (a == self._anchor) | (b == self._anchor)
 
     def _store_pairs(self, rows: npt.NDArray[np.intp]) -> tuple[npt.NDArray[np.intp], ...]:

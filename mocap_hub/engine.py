@@ -74,7 +74,9 @@ FloatArray = npt.NDArray[np.float64]
 
 #: the stages timed in every tick (stats()["stage_cost"]): CPU time of the calling thread, which a busy machine
 #: inflates far less than wall time; "output" updates the persons' state (velocity, bone-length estimate) and
-#: builds the FusedPerson and SensorView records; "total" is the whole tick
+#: builds the FusedPerson and SensorView records; "total" is the whole tick. The thread's CPU clock is read at
+#: the tick's start and end only (a system call here, 2-20 us each, where the wall clock is 0.3 us): each stage
+#: is its share of the tick's wall time times the tick's CPU time
 STAGES = ("alignment", "persons", "flip_repair", "ranking", "calibration", "merge", "smoothing", "output", "total")
 MERGE_MODES = ("weighted", "table")
 _STAGE_HISTORY = 1024
@@ -299,8 +301,11 @@ class FusionEngine:
         self._views_order: tuple[tuple[int, bytes, bytes], npt.NDArray[np.intp], list[int], npt.NDArray[np.intp], bool] | None
         self._views_order = None
         self._uncalibrated: dict[str, SensorCalibration] = {}
+        # _sensor_views' report entry per sensor: (the report, the sensor ids, the entries)
+        self._views_calibrations: tuple[object, list[str], list[SensorCalibration]] | None = None
         self._default_bones = default_bone_lengths()
-        self._stage_ns = np.zeros((_STAGE_HISTORY, len(STAGES)), dtype=np.int64)
+        # per tick: each stage's wall time, the tick's CPU time ("total"), then the tick's wall time
+        self._stage_ns = np.zeros((_STAGE_HISTORY, len(STAGES) + 1), dtype=np.int64)
         self._ticks = 0
         self._frames = 0
         self._unknown_frames = 0
@@ -472,8 +477,9 @@ class FusionEngine:
         t_tick = int(self._now_ns() if t_tick_hub_ns is None else t_tick_hub_ns)
         cfg = self._config
         t = t_tick - self.render_delay_ns()
-        clock = time.thread_time_ns
-        stage = np.zeros(len(STAGES), dtype=np.int64)
+        clock = time.perf_counter_ns
+        stage = np.zeros(len(STAGES) + 1, dtype=np.int64)
+        cpu0 = time.thread_time_ns()
         t0 = clock()
 
         # 1. Alignment.
@@ -748,7 +754,8 @@ class FusionEngine:
         )  # fmt: skip
         t8 = clock()
         stage[7] = t8 - t7
-        stage[8] = t8 - t0
+        stage[8] = time.thread_time_ns() - cpu0
+        stage[9] = t8 - t0
         self._stage_ns[self._ticks % _STAGE_HISTORY] = stage
         self._ticks += 1
         self._maybe_save(t, report)
@@ -775,10 +782,16 @@ class FusionEngine:
         # 32 sensors a report costs half a millisecond.
         cached = self._report_cache
         report = list(cached.values()) if cached is not None else self._calibrator.report()
-        posed = [c for c in report if c.state in _POSED and np.all(np.isfinite(c.world_from_sensor))]
+        candidates = [c for c in report if c.state in _POSED]
+        if len(candidates) < 2:
+            return
+        # every candidate's pose checked in one array (rather than a check and a copy per sensor)
+        poses = np.array([c.world_from_sensor for c in candidates])  # (C, 4, 4)
+        finite = np.isfinite(poses).all(axis=(1, 2))
+        posed = [c for c, ok in zip(candidates, finite.tolist(), strict=True) if ok]
         if len(posed) < 2:
             return
-        positions = np.array([c.world_from_sensor[:3, 3] for c in posed])
+        positions = poses[finite, :3, 3]
         distance = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
         np.fill_diagonal(distance, np.inf)
         anchor = self._calibrator.world_anchor
@@ -1104,27 +1117,28 @@ class FusionEngine:
         first_alpha, first_beta = alpha[firsts].tolist(), beta[firsts].tolist()
         first_ru, first_rl = rank_upper[firsts].tolist(), rank_lower[firsts].tolist()
         lead_set = set(lead[lead >= 0].tolist())
-        views = []
+        cached = self._views_calibrations
+        if cached is None or cached[0] is not report or cached[1] != sensor_ids:
+            # each sensor's report entry, looked up once per refreshed report rather than once per sensor a tick
+            calibrations = [report.get(sensor_id) or self._no_calibration(sensor_id) for sensor_id in sensor_ids]
+            cached = self._views_calibrations = (report, list(sensor_ids), calibrations)
+        calibrations = cached[2]
+        views: list[SensorView] = []
+        append = views.append
+        # (positional arguments, in SensorView's field order: a third cheaper than keywords, 32 views a tick)
         for s, sensor_id in enumerate(sensor_ids):
             start, stop = starts[s], starts[s + 1]
-            calibration = report.get(sensor_id) or self._no_calibration(sensor_id)
-            seen = stop > start
-            views.append(
-                SensorView(
-                    sensor_id=sensor_id,
-                    alpha_deg=first_alpha[s] if seen else math.nan,
-                    beta_deg=first_beta[s] if seen else math.nan,
-                    rank_upper=first_ru[s] if seen else 4,
-                    rank_lower=first_rl[s] if seen else 4,
-                    lead=s in lead_set,
-                    reference=sensor_id == reference,
-                    mirrored=any_mirrored[s],
-                    calibration=calibration,
-                    joints_world_m=world_sorted[start:stop],
-                    person_of_body=pid_sorted[start:stop],
-                    body_ids=body_sorted[start:stop],
-                )
-            )
+            if stop > start:
+                append(SensorView(
+                    sensor_id, first_alpha[s], first_beta[s], first_ru[s], first_rl[s], s in lead_set,
+                    sensor_id == reference, any_mirrored[s], calibrations[s], world_sorted[start:stop],
+                    pid_sorted[start:stop], body_sorted[start:stop],
+                ))  # fmt: skip
+            else:
+                append(SensorView(
+                    sensor_id, math.nan, math.nan, 4, 4, s in lead_set, sensor_id == reference, any_mirrored[s],
+                    calibrations[s], world_sorted[start:stop], pid_sorted[start:stop], body_sorted[start:stop],
+                ))  # fmt: skip
         return tuple(views)
 
     def _no_calibration(self, sensor_id: str) -> SensorCalibration:
@@ -1157,7 +1171,7 @@ class FusionEngine:
         n = min(self._ticks, _STAGE_HISTORY)
         cost: dict[str, dict[str, float]] = {}
         if n:
-            recent = self._stage_ns[:n] / 1e6
+            recent = self.stage_costs_ns() / 1e6
             for k, name in enumerate(STAGES):
                 cost[name] = {
                     "p50_ms": float(np.percentile(recent[:, k], 50)),
@@ -1190,4 +1204,9 @@ class FusionEngine:
     def stage_costs_ns(self) -> FloatArray:
         """(ticks, len(STAGES)) the per-stage cost of the last ticks, ns (for benchmarks)."""
         n = min(self._ticks, _STAGE_HISTORY)
-        return self._stage_ns[:n].astype(np.float64)
+        recorded = self._stage_ns[:n].astype(np.float64)
+        total = STAGES.index("total")
+        costs = recorded[:, : len(STAGES)]
+        # the stages' wall times scaled to the tick's CPU time (see STAGES)
+        costs[:, :total] *= (recorded[:, total] / np.maximum(recorded[:, -1], 1.0))[:, None]
+        return costs

@@ -121,6 +121,18 @@ def test_smoothing_reduces_jitter(rng: np.random.Generator) -> None:
     assert jitter(True) < jitter(False)
 
 
+def test_stage_costs_split_the_tick_cpu_time(rng: np.random.Generator) -> None:
+    # The stages are shares of the tick's wall time scaled to its CPU time (engine.STAGES): they add up to it.
+    room, _ = _run(EngineConfig(render_delay_s=0.01), rng, ticks=12)
+    costs = room.engine.stage_costs_ns()
+    total = STAGES.index("total")
+    assert costs.shape == (12, len(STAGES))
+    assert (costs >= 0).all() and (costs[:, total] > 0).all()
+    np.testing.assert_allclose(costs[:, :total].sum(axis=1), costs[:, total], rtol=1e-9)
+    stats = room.engine.stats()["stage_cost"]
+    assert stats["total"]["p50_ms"] == pytest.approx(float(np.percentile(costs[:, total], 50)) / 1e6)
+
+
 def test_stats_configure_and_sensor_lifecycle(rng: np.random.Generator, tmp_path: Path) -> None:
     path = tmp_path / "calibration.json"
     room, _ = _run(EngineConfig(render_delay_s=0.01, calibration_path=str(path)), rng, ticks=10)
