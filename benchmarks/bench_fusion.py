@@ -1,6 +1,6 @@
 """Fusion engine cost per output tick, by stage, for 3, 8, 32 and 128 sensors with 1 and 4 people.
 
-    .venv/bin/python benchmarks/bench_fusion.py [--ticks 300] [--sensors 3,8,32,128] [--people 1,4]
+    .venv/bin/python benchmarks/bench_fusion.py [--ticks 300] [--sensors 3,8,32,128] [--people 1,4] [--live]
 
 Set-up: S sensors on a ring (3 m, wider past 23 sensors to keep 0.8 m between them) looking at the centre, calibrated by hand (mocap_hub.engine.set_calibration: the
 calibrator still runs its per-tick update, whose cost is its own), P actors standing 0.8 m apart near the centre
@@ -9,6 +9,14 @@ replayed with fresh sequence numbers and times, 30 Hz, hub-clock synced, then `t
 Per stage (mocap_hub.engine.STAGES: CPU time of the thread inside tick, which the load of a shared machine inflates far less than wall time): p50 and p99 in ms; the total's p99 also as a
 fraction of the 33.3 ms frame period; and the cost of push_frame per frame (outside the tick: decode-side work).
 Targets (issue 7): total p99 <= 0.5 ms for 3 sensors, 1.5 ms for 32, on the 2-core machine.
+
+--live: the work of the live hub as bench_latency feeds it: no poses by hand (the runtime calibration places and
+locks every sensor), the sensors' frames staggered over the period (pushed in capture order between the ticks),
+the default adaptive render delay, and the ticks measured once every sensor is locked. About the same work per
+tick as without --live (32 x 1: a median 349-370 Python calls a tick either way, and a py-spy profile of the live
+hub's tick splits over the functions as this one's does, each within a few points): the live hub's tick costs
+more because each call costs more there (ingest, the event loop and the senders between ticks leave the caches
+cold) and because its tick_cost is wall time, which includes waiting for a CPU.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from mocap_hub.calibration import CalibrationState
 from mocap_hub.engine import STAGES, EngineConfig, FusionEngine
 from shared import protocol
 from shared.packets import pack_bodies
@@ -82,7 +91,9 @@ def pack_ring_frames(
     return packed
 
 
-def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator, live: bool = False) -> dict[str, np.ndarray]:
+    if live:
+        return bench_live(n_sensors, n_people, ticks, rng)
     engine = FusionEngine(EngineConfig(render_delay_s=0.0))
     # At least 0.8 m between neighbours: the engine resets a calibration that puts two sensors within 0.6 m
     # (mocap_hub.engine._COLLISION_M), so a crowded ring would measure mostly reset sensors.
@@ -109,11 +120,46 @@ def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator) -
     return {"stages": costs, "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
 
 
+def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator,
+               lock_timeout_ticks: int = 3000) -> dict[str, np.ndarray]:
+    """bench() as the live hub runs (see --live in the module docstring)."""
+    engine = FusionEngine(EngineConfig())
+    poses = _ring(n_sensors, radius_m=max(3.0, 0.8 * n_sensors / (2 * np.pi)))
+    ids = [f"s{i:03d}" for i in range(n_sensors)]
+    for sensor_id in ids:
+        engine.add_sensor(protocol.Hello(f"node-{sensor_id}", sensor_id, "simulated", "uniform", "bench"))
+        for k in range(4):
+            t = k * 1_000_000
+            engine.clock_sample(sensor_id, t, t + 400_000, t + 410_000, t + 810_000)
+    packed = pack_ring_frames(poses, n_people, rng)
+    phase_ns = [s * PERIOD_NS // n_sensors for s in range(n_sensors)]  # staggered like free-running sensors
+    push_ns: list[int] = []
+    locked_at: int | None = None
+    k = 0
+    while locked_at is None or k - locked_at < ticks:
+        if locked_at is None and k >= lock_timeout_ticks:
+            raise SystemExit(f"{n_sensors} sensors x {n_people}: not every sensor locked in {k} ticks")
+        t = 10 * PERIOD_NS + k * PERIOD_NS
+        for s, sensor_id in enumerate(ids):
+            t_capture = t - PERIOD_NS + phase_ns[s]
+            frame = protocol.Frame(sensor_id, k, t_capture, packed[s][k % LOOP_FRAMES])
+            t0 = time.thread_time_ns()
+            engine.push_frame(frame, t_capture + 500_000)
+            push_ns.append(time.thread_time_ns() - t0)
+        engine.tick(t + 1_000_000)
+        k += 1
+        if locked_at is None and all(c.state == CalibrationState.LOCKED for c in engine.calibration()):
+            locked_at = k
+    costs = engine.stage_costs_ns()[-ticks:] / 1e6
+    return {"stages": costs, "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=300)
     parser.add_argument("--sensors", default="3,8,32,128")
     parser.add_argument("--people", default="1,4")
+    parser.add_argument("--live", action="store_true", help="runtime calibration and staggered frames, as the live hub")
     args = parser.parse_args()
     rng = np.random.default_rng(7)
     period_ms = PERIOD_NS / 1e6
@@ -124,13 +170,14 @@ def main() -> None:
     for _ in range(20000):
         a + a
     print(f"reference: one numpy add of (3, 19, 3) arrays costs {(time.thread_time_ns() - t0) / 20000 / 1e3:.2f} us")
-    print(f"fusion cost per tick, ms (p50 / p99); {args.ticks} ticks after a 1 s warm-up")
+    after = "every sensor locked (--live)" if args.live else "a 1 s warm-up"
+    print(f"fusion cost per tick, ms (p50 / p99); {args.ticks} ticks after {after}")
     header = "S   P  " + "  ".join(f"{name:>15s}" for name in STAGES) + "  p99/period  push/frame p50"
     print(header)
     for n_sensors in (int(v) for v in args.sensors.split(",")):
         for n_people in (int(v) for v in args.people.split(",")):
             ticks = args.ticks if n_sensors <= 32 else max(60, args.ticks // 3)
-            result = bench(n_sensors, n_people, ticks, rng)
+            result = bench(n_sensors, n_people, ticks, rng, live=args.live)
             stages = result["stages"]
             cells = "  ".join(
                 f"{np.percentile(stages[:, k], 50):6.3f} /{np.percentile(stages[:, k], 99):7.3f}" for k in range(len(STAGES))
