@@ -7,7 +7,7 @@ hub's own code paths alone, in CPU time (time.process_time), best of --repeat pa
 busy machine: per FRAME, Ingest.handle (decode, checks, per-sensor bookkeeping) with the engine's push_frame
 timed apart; per tick, the skeleton message (tick_message) and its JSON and msgpack encodings, and the hand-off
 to 1, 10 and 100 clients' latest-wins slots. Not included: the socket and event-loop work (receiving, the
-WebSocket sends), which bench_latency's hub CPU covers. The frames are bench_latency's standing body, one per
+WebSocket sends), which bench_latency's hub CPU covers. The frames are bench_latency's (each sensor's own view of one actor on a ring), one per
 sensor per tick; the engine (real, fed on an injected clock) is only the source of realistic ticks here.
 
 Live (--live-seconds > 0): a HubService (ingest, engine, tick loop; no HTTP) in this process, fed over loopback
@@ -32,7 +32,6 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-import numpy as np  # noqa: E402
 
 import mocap_hub.ingest  # noqa: E402
 from mocap_hub.config import HubConfig  # noqa: E402
@@ -41,10 +40,10 @@ from mocap_hub.ingest import Ingest  # noqa: E402
 from mocap_hub.service import HubService  # noqa: E402
 from mocap_hub.ws import SkeletonBroadcaster, encode, tick_message  # noqa: E402
 from shared import protocol  # noqa: E402
-from shared.packets import pack_body  # noqa: E402
 
 sys.path.insert(0, str(REPO / "benchmarks"))
-from bench_latency import STANDING_M, _senders_main  # noqa: E402
+from bench_fusion import LOOP_FRAMES  # noqa: E402
+from bench_latency import _senders_main, ring_frames  # noqa: E402
 
 PERIOD_NS = 33_333_333
 
@@ -67,14 +66,15 @@ def scenario(n_sensors: int, n_ticks: int, repeat: int) -> None:
         kind, body = protocol.encode(protocol.Hello(f"node-{identity.decode()}", identity.decode(), "simulated",
                                                     "uniform", "bench", 30.0))
         ingest.handle(identity, kind, body, 0)
-    packet = pack_body(0, STANDING_M, np.full(20, 2, dtype=np.int8))
+    packed = ring_frames(n_sensors)  # each sensor's own view of one actor on a ring, as bench_latency sends
 
     def frames_of(first_seq: int, ticks: int = n_ticks) -> list[tuple[bytes, bytes, bytes, int]]:
         messages = []
         for k in range(ticks):
             for i, identity in enumerate(identities):
                 t_ns = (first_seq + k) * PERIOD_NS + i * PERIOD_NS // n_sensors
-                kind, body = protocol.encode(protocol.Frame(identity.decode(), first_seq + k, t_ns, (packet,)))
+                bodies = packed[i][(first_seq + k) % LOOP_FRAMES]
+                kind, body = protocol.encode(protocol.Frame(identity.decode(), first_seq + k, t_ns, bodies))
                 messages.append((identity, kind, body, t_ns))
         return messages
 

@@ -6,6 +6,8 @@ drain takes all queued messages without awaiting between them (one await per mes
 MIN_DRAIN_GAP_NS of the last drain waits for the next one (at 32 sensors x 30 Hz nearly every frame was a
 wake-up of its own), the tick loop drains right before each tick, and while clock pongs are due every arrival is
 drained at once, so no round trip is stretched; after a large drain (a backlog, a flood) the next starts at once.
+A drain that took messages looks again at the gap's end (a timer, the reader off) and only one that finds nothing
+turns the reader back on: the same batches, with one wake-up each instead of two.
 Decoding is shared.protocol's; bad input is dropped and counted by reason, with a rate-limited warning.
 
 `Ingest.handle()` is the whole per-message logic and needs no socket, so a recording replays through it offline.
@@ -359,8 +361,10 @@ class Ingest:
 
         When the budget runs out with messages left, the rest is drained from a callback scheduled behind what
         is ready now (the tick loop among them), so a flood never stalls the ticks. The descriptor is
-        edge-triggered, so a drain always ends on zmq.Again (and the reader callback on) or with that callback
-        scheduled (and the reader callback off: one chain of drains, never several side by side).
+        edge-triggered, so a drain always ends on zmq.Again, or with the next drain scheduled and the reader
+        callback off (one chain of drains, never several side by side): the rest of a budget, or, when it took
+        messages (fewer than BATCH_ENOUGH), a look at the gap's end. A drain that finds nothing, or ends while
+        pongs are due, turns the reader callback on.
         """
         if self._drain_again is not None:  # called by the reader or the housekeeping while one was scheduled:
             self._drain_again.cancel()  # one drain at a time, or they would multiply and starve the ticks
@@ -407,8 +411,21 @@ class Ingest:
                 if empty and self._sends != sends0 and int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
                     empty = False
                 if empty:
-                    self._last_drain_ns = now_ns()
-                    self._watch(True)
+                    end_ns = self._last_drain_ns = now_ns()
+                    loop = self._loop
+                    gap_ns = MIN_DRAIN_GAP_NS if self._min_drain_gap_ns is None else self._min_drain_gap_ns
+                    took = self.messages - messages0
+                    if 0 < took < BATCH_ENOUGH and gap_ns > 0 and loop is not None and self._fd is not None \
+                            and not self._pongs_pending(end_ns):
+                        # Messages came: more are likely within the gap, and the reader would only defer them to
+                        # its end (_on_readable), so look then, without the reader (its wake-up, the socket's
+                        # EVENTS and the reader's removal and return cost as much as a frame's decoding). The
+                        # same batches as the reader's, one wake-up each; a look that finds nothing turns the
+                        # reader back on.
+                        self._watch(False)
+                        self._drain_again = loop.call_later(gap_ns / 1e9, self._drain)
+                    else:
+                        self._watch(True)
                     return
                 if now_ns() >= drain_until_ns:
                     break

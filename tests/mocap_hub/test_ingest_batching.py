@@ -24,6 +24,13 @@ async def _until_deferred(ingest: Ingest, timeout_s: float = 5.0) -> None:
             await asyncio.sleep(0.001)  # ok-sleep: polls ingest's own state, under a timeout
 
 
+async def _until_watching(ingest: Ingest, timeout_s: float = 5.0) -> None:
+    """Until a drain has found the socket empty and turned the reader callback back on."""
+    async with asyncio.timeout(timeout_s):
+        while not (ingest._watching and ingest._drain_again is None):
+            await asyncio.sleep(0.001)  # ok-sleep: polls ingest's own state, under a timeout
+
+
 async def test_a_message_close_behind_a_drain_waits_for_the_batch_and_drain_now_takes_it(
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr("mocap_hub.ingest.HOUSEKEEPING_PERIOD_NS", 60_000_000_000)  # no pings, no look-agains
@@ -39,6 +46,11 @@ async def test_a_message_close_behind_a_drain_waits_for_the_batch_and_drain_now_
         live.ingest.drain_now()  # what the tick loop does right before a tick
         assert live.ingest.messages == before + 1
         assert live.ingest.sensors["k1"].node_frames_dropped == 4
+        # It took a message: the next look is at the gap's end, with the reader still off; a drain that finds
+        # nothing (here drain_now again, or that look) turns the reader back on.
+        assert live.ingest._drain_again is not None and not live.ingest._watching
+        live.ingest.drain_now()
+        assert live.ingest.messages == before + 1
         assert live.ingest._drain_again is None and live.ingest._watching
 
 
@@ -50,12 +62,16 @@ async def test_a_deferred_batch_is_drained_when_its_time_comes(monkeypatch: pyte
         monkeypatch.setattr("mocap_hub.ingest.MIN_DRAIN_GAP_NS", 300_000_000)
         for seq in range(1, 4):
             await node.send(protocol.Heartbeat("k1", seq, frames_dropped=seq))
-        # Nothing but the scheduled drain can take them (the housekeeping sleeps for a minute); and later messages
-        # still wake the reader once it is back on.
+        # Nothing but the scheduled drain can take them (the housekeeping sleeps for a minute). It took messages,
+        # so it looks again at the gap's end, the reader off; a message meanwhile waits for that look.
         await live.until(lambda: live.ingest.sensors["k1"].node_frames_dropped == 3)
-        await node.send(protocol.Heartbeat("k1", 4, frames_dropped=9))
+        assert live.ingest._drain_again is not None and not live.ingest._watching
+        await node.send(protocol.Heartbeat("k1", 4, frames_dropped=5))
+        await live.until(lambda: live.ingest.sensors["k1"].node_frames_dropped == 5)
+        # The look after that one finds nothing and turns the reader back on, and later messages wake it.
+        await _until_watching(live.ingest)
+        await node.send(protocol.Heartbeat("k1", 5, frames_dropped=9))
         await live.until(lambda: live.ingest.sensors["k1"].node_frames_dropped == 9)
-        assert live.ingest._watching
 
 
 async def test_a_pong_is_drained_at_once_while_pongs_are_due(monkeypatch: pytest.MonkeyPatch) -> None:
