@@ -1428,6 +1428,11 @@ def _usual_body_fields(body: Any) -> tuple[Any, ...] | None:
 
 
 _MAX_RAW_OFFSET_M_DIVIDED = _MAX_RAW_OFFSET_UNITS / RAW_UNITS_PER_M
+#: (65536,) float64, read-only: a bone length's wire units in metres (units / BONE_LENGTH_UNITS_PER_M, as the
+#: checked path divides), NaN for BONE_LENGTH_NAN
+_BONE_LENGTH_M_OF_UNITS = np.arange(1 << 16) / BONE_LENGTH_UNITS_PER_M
+_BONE_LENGTH_M_OF_UNITS[BONE_LENGTH_NAN] = np.nan
+_BONE_LENGTH_M_OF_UNITS.setflags(write=False)
 
 
 def _usual_bodies(fields: list[tuple[Any, ...]]) -> list[BodyPacket] | None:
@@ -1438,17 +1443,18 @@ def _usual_bodies(fields: list[tuple[Any, ...]]) -> list[BodyPacket] | None:
     """
     n = len(fields)
     body_ids, roots, valid_bits, rvs, sts, _raw_bits, raw_counts, raws, bls, alphas, betas = zip(*fields, strict=True)
-    length_units = np.frombuffer(b"".join(bls), dtype="<u2").reshape(n, N_BONES)
-    bone_length = length_units / BONE_LENGTH_UNITS_PER_M
-    bone_length[length_units == BONE_LENGTH_NAN] = np.nan
+    # units to metres by table: the quotient _body_if_valid computes, and NaN for the not-measured code, in one call
+    bone_length = _BONE_LENGTH_M_OF_UNITS.take(np.frombuffer(b"".join(bls), dtype="<u2").reshape(n, N_BONES))
     if np.fmax.reduce(bone_length, axis=None) > MAX_BONE_LENGTH_M:  # fmax skips NaN: not measured passes
         return None
-    # the valid bits and raw masks of every body, as bools: (B, 2, 32), little-endian bit order
-    masks = np.unpackbits(np.frombuffer(b"".join(valid_bits), dtype=np.uint8).reshape(n, 2, 4), axis=-1,
-                          bitorder="little").view(np.bool_)
-    valid = masks[:, 0, :N_BONES]
-    rotvec = np.zeros((n, N_BONES, 3))
-    rv = b"".join(rvs)
+    rv, raw_bytes = b"".join(rvs), b"".join(raws)
+    whole = len(rv) == 6 * N_BONES * n  # every angle of every body sent (bodies wholly in view)
+    if whole and not raw_bytes:
+        valid = np.ones((n, N_BONES), dtype=np.bool_)
+    else:  # the valid bits and raw masks of every body, as bools: (B, 2, 32), little-endian bit order
+        masks = np.unpackbits(np.frombuffer(b"".join(valid_bits), dtype=np.uint8).reshape(n, 2, 4), axis=-1,
+                              bitorder="little").view(np.bool_)
+        valid = masks[:, 0, :N_BONES]
     if rv:
         sent = np.frombuffer(rv, dtype="<i2").reshape(-1, 3) / ROTVEC_UNITS_PER_RAD
         # int16 units are never NaN, so max() is the whole check. _body_if_valid's check of each component is
@@ -1456,10 +1462,15 @@ def _usual_bodies(fields: list[tuple[Any, ...]]) -> list[BodyPacket] | None:
         # least that, far more than rounding's few ulps above the limit.
         if _rotation_rad(sent).max() > MAX_ROTVEC_RAD:
             return None
-        rotvec[valid] = sent
+        if whole:  # no scatter
+            rotvec = sent.reshape(n, N_BONES, 3)
+        else:
+            rotvec = np.zeros((n, N_BONES, 3))
+            rotvec[valid] = sent
+    else:
+        rotvec = np.zeros((n, N_BONES, 3))
     root = np.array(roots)
     raw = np.full((n, N_UNIFORM_JOINTS, 3), np.nan)
-    raw_bytes = b"".join(raws)
     if raw_bytes:
         # int16 units to metres are exact in float64 and the division rounds monotonically, so the limit on the
         # units holds exactly when it holds on the metres (the limit divided alike); and root + offset_m is the

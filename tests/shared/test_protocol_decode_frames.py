@@ -157,3 +157,41 @@ def test_the_batch_limits_in_metres_are_the_limits_in_units_for_every_int16() ->
     over = component[np.abs(component) > protocol.MAX_ROTVEC_RAD]
     alone = np.stack([over, np.zeros_like(over), np.zeros_like(over)], axis=-1)
     assert (protocol._rotation_rad(alone) > protocol.MAX_ROTVEC_RAD).all()
+
+
+def test_the_bone_length_table_is_the_checked_paths_quotient_for_every_uint16() -> None:
+    units = np.arange(1 << 16, dtype=np.uint16)
+    want = np.where(units == protocol.BONE_LENGTH_NAN, np.nan, units / protocol.BONE_LENGTH_UNITS_PER_M)
+    got = protocol._BONE_LENGTH_M_OF_UNITS.take(units)
+    assert np.array_equal(got, want, equal_nan=True) and np.isnan(got[protocol.BONE_LENGTH_NAN])
+    assert not protocol._BONE_LENGTH_M_OF_UNITS.flags.writeable
+
+
+def _whole_body(rng: np.random.Generator, body_id: int) -> protocol.BodyPacket:
+    """random_body with every joint tracked and every angle valid (a body wholly in view): no raw joints."""
+    body = random_body(rng, body_id)
+    rotvec = body.rotvec.copy()
+    axis = rng.normal(size=(protocol.N_BONES, 3))
+    rotvec[~body.valid] = axis[~body.valid] / np.linalg.norm(axis[~body.valid], axis=-1, keepdims=True)
+    return protocol.BodyPacket(body_id, body.root_m, rotvec, np.ones(protocol.N_BONES, dtype=bool),
+                               np.full((20, 3), np.nan), np.full(20, 2, dtype=np.int8), body.bone_length_m,
+                               body.alpha_deg, body.beta_deg)
+
+
+def test_batches_of_whole_bodies_alone_and_mixed_decode_as_decode_does() -> None:
+    """The batch takes its rotvecs whole when every body sends every angle, and scatters them otherwise."""
+    rng = np.random.default_rng(95)
+    for case in range(60):
+        mixed = case % 2 == 1
+        batch = []
+        for seq in range(int(rng.integers(1, 8))):
+            n_bodies = int(rng.integers(1, 4))
+            bodies = tuple(random_body(rng, i) if mixed and rng.random() < 0.3 else _whole_body(rng, i)
+                           for i in range(n_bodies))
+            batch.append(encode(Frame(f"s{seq}", seq, 1000 + seq, bodies))[1])
+        got = decode_frames(batch)
+        assert _assert_same(got, _decode_each(batch)) == {"ok": len(batch), "rejected": 0}
+        frames = [f for f in got if isinstance(f, Frame)]
+        assert all(b.root_m.base is not None for f in frames for b in f.bodies)  # the batch path answered
+        if not mixed:
+            assert all(b.valid.all() for f in frames for b in f.bodies)
