@@ -7,7 +7,9 @@ MIN_DRAIN_GAP_NS of the last drain waits for the next one (at 32 sensors x 30 Hz
 wake-up of its own), the tick loop drains right before each tick, and while clock pongs are due every arrival is
 drained at once, so no round trip is stretched; after a large drain (a backlog, a flood) the next starts at once.
 A drain that took messages looks again at the gap's end (a timer, the reader off) and only one that finds nothing
-turns the reader back on: the same batches, with one wake-up each instead of two.
+turns the reader back on: the same batches, with one wake-up each instead of two. Received FRAMEs wait, each
+with its own receive stamp, until HANDLE_BATCH of them, another kind of message, the socket's going quiet, the
+housekeeping or the tick: the engine gets the same calls in the same order, in larger decode batches.
 Decoding is shared.protocol's; bad input is dropped and counted by reason, with a rate-limited warning.
 
 `Ingest.handle()` is the whole per-message logic and needs no socket, so a recording replays through it offline.
@@ -52,6 +54,12 @@ MAX_DRAIN_NS = 5_000_000
 #: (protocol.decode_frames: a batch's per-body array work is a few numpy calls, not some twenty per body); the
 #: time budget above is checked between chunks
 DRAIN_CHUNK = 16
+#: FRAMEs received wait, each with its receive stamp, until this many are waiting, and are then handled together
+#: (a larger batch for decode_frames, and the handling code warm across it); any other message (a pong, a HELLO)
+#: is handled at once with the frames before it, in order. The tick loop's drain_now, the housekeeping and a drain
+#: that finds nothing take them too, so a frame waits at most until the next tick (or housekeeping). The engine gets the
+#: same calls in the same order with the same stamps, only later (by at most a tick).
+HANDLE_BATCH = 16
 #: a drain due sooner than this after the last one ended waits for it: messages that arrive close together are
 #: taken in one wake-up. A frame's receive stamp (its hub arrival time, which the clock model's arrival
 #: envelope reads as per-second minima) is late by at most this; the engine's tick already holds arrivals back by
@@ -224,6 +232,8 @@ class Ingest:
         self._pongs_due = 0
         self._pongs_due_until_ns = 0
         self._sends = 0  # sends tried, so a drain knows whether its handling sent anything
+        #: received FRAMEs not handled yet (HANDLE_BATCH), in order: (frames, t_hub_recv_ns, peer_key)
+        self._waiting: list[tuple[list[bytes], int, str | None]] = []
 
     # --- the socket -----------------------------------------------------------------------------------------
     def bind(self, ctx: zmq.asyncio.Context, endpoint: str,
@@ -287,6 +297,7 @@ class Ingest:
             self._drain()  # what was queued before the callback was in place
             while True:
                 await asyncio.sleep(HOUSEKEEPING_PERIOD_NS / 1e9)
+                self.handle_waiting()  # a sensor's frames waiting must count before silence is judged
                 now_ns = self._now_ns()
                 self.housekeeping(now_ns)
                 if self._pongs_pending(now_ns) and self._drain_again is not None:
@@ -307,7 +318,22 @@ class Ingest:
         """Receive and handle what has arrived, now (the tick loop calls it right before each tick, so a frame that
         came in before the tick is fused in it, whatever batch it was waiting for)."""
         if not self._draining:
-            self._drain()
+            self._drain(handle_all=True)
+
+    def handle_waiting(self) -> None:
+        """Handle the received FRAMEs that wait for a batch (HANDLE_BATCH), now."""
+        if self._waiting and not self._draining:
+            cpu0_ns = time.thread_time_ns()
+            self._draining = True
+            try:
+                self._handle_waiting()
+            finally:
+                self._draining = False
+                self.cpu_ns += time.thread_time_ns() - cpu0_ns
+
+    def _handle_waiting(self) -> None:
+        waiting, self._waiting = self._waiting, []
+        self._receive_chunk(waiting)
 
     def _watch(self, on: bool) -> None:
         """Add or remove the reader callback on the socket's descriptor (only while run() owns it)."""
@@ -356,8 +382,9 @@ class Ingest:
         if int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
             self._on_readable()
 
-    def _drain(self) -> None:
-        """Receive and handle every queued message, up to MAX_DRAIN_BATCH messages or MAX_DRAIN_NS.
+    def _drain(self, handle_all: bool = False) -> None:
+        """Receive and handle every queued message, up to MAX_DRAIN_BATCH messages or MAX_DRAIN_NS; FRAMEs wait
+        for a batch of HANDLE_BATCH, unless handle_all or the socket was empty (then every one is handled).
 
         When the budget runs out with messages left, the rest is drained from a callback scheduled behind what
         is ready now (the tick loop among them), so a flood never stalls the ticks. The descriptor is
@@ -375,7 +402,6 @@ class Ingest:
         cpu0_ns = time.thread_time_ns()
         now_ns = self._now_ns
         drain_until_ns = now_ns() + MAX_DRAIN_NS
-        messages0 = self.messages
         budget = MAX_DRAIN_BATCH
         taken = 0
         self._draining = True
@@ -404,26 +430,35 @@ class Ingest:
                 finally:  # a ZMQError other than Again goes on up, after what was received is handled
                     taken += len(chunk)
                     sends0 = self._sends
-                    self._receive_chunk(chunk)
-                # A reply sent while handling the chunk (a HELLO's ack, a resend_hello) may have taken in the
-                # descriptor's signal of messages that arrived after the Again: ask the socket, as _look_again does
-                # (without this a flood from unknown peers drained at the housekeeping's pace).
+                    waiting = self._waiting
+                    waiting.extend(chunk)
+                    # a batch's worth, the caller's wish, a ZMQError on its way up, or a message other than a
+                    # FRAME: handle what waits, in order
+                    if (len(waiting) >= HANDLE_BATCH or handle_all or not empty
+                            or any(len(m[0]) != 3 or m[0][1] != _FRAME_TYPE for m in chunk)):
+                        self._handle_waiting()
+                look = False
+                if empty:
+                    end_ns = now_ns()
+                    gap_ns = MIN_DRAIN_GAP_NS if self._min_drain_gap_ns is None else self._min_drain_gap_ns
+                    # Messages came: more are likely within the gap, and the reader would only defer them to its
+                    # end (_on_readable), so look then, without the reader (its wake-up, the socket's EVENTS and
+                    # the reader's removal and return cost as much as a frame's decoding). The same batches as the
+                    # reader's, one wake-up each; a look that finds nothing turns the reader back on.
+                    look = (0 < taken < BATCH_ENOUGH and gap_ns > 0 and self._loop is not None
+                            and self._fd is not None and not self._pongs_pending(end_ns))
+                    if not look and self._waiting:
+                        self._handle_waiting()  # no drain is scheduled that would take them
+                # A reply sent while handling (a HELLO's ack, a resend_hello) may have taken in the descriptor's
+                # signal of messages that arrived after the Again: ask the socket, as _look_again does (without
+                # this a flood from unknown peers drained at the housekeeping's pace).
                 if empty and self._sends != sends0 and int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
                     empty = False
                 if empty:
-                    end_ns = self._last_drain_ns = now_ns()
-                    loop = self._loop
-                    gap_ns = MIN_DRAIN_GAP_NS if self._min_drain_gap_ns is None else self._min_drain_gap_ns
-                    took = self.messages - messages0
-                    if 0 < took < BATCH_ENOUGH and gap_ns > 0 and loop is not None and self._fd is not None \
-                            and not self._pongs_pending(end_ns):
-                        # Messages came: more are likely within the gap, and the reader would only defer them to
-                        # its end (_on_readable), so look then, without the reader (its wake-up, the socket's
-                        # EVENTS and the reader's removal and return cost as much as a frame's decoding). The
-                        # same batches as the reader's, one wake-up each; a look that finds nothing turns the
-                        # reader back on.
+                    self._last_drain_ns = end_ns
+                    if look and self._loop is not None:
                         self._watch(False)
-                        self._drain_again = loop.call_later(gap_ns / 1e9, self._drain)
+                        self._drain_again = self._loop.call_later(gap_ns / 1e9, self._drain)
                     else:
                         self._watch(True)
                     return
@@ -434,7 +469,7 @@ class Ingest:
             self._drain_again = asyncio.get_running_loop().call_soon(self._drain)
         finally:
             self._draining = False
-            self._last_drain_messages = self.messages - messages0
+            self._last_drain_messages = taken
             self.cpu_ns += time.thread_time_ns() - cpu0_ns
 
     def _receive_chunk(self, chunk: list[tuple[list[bytes], int, str | None]]) -> None:

@@ -37,10 +37,11 @@ async def test_a_message_close_behind_a_drain_waits_for_the_batch_and_drain_now_
     async with live_ingest() as live:
         node = live.node("k1")
         await node.join()
+        await _until_watching(live.ingest)  # the look after the join's drain found nothing: the reader is on
         monkeypatch.setattr("mocap_hub.ingest.MIN_DRAIN_GAP_NS", 5_000_000_000)  # from the join's drain on
         before = live.ingest.messages
         await node.send(protocol.Heartbeat("k1", 1, frames_dropped=4))
-        await _until_deferred(live.ingest)
+        await _until_deferred(live.ingest)  # the reader saw it and put the drain off to the gap's end
         # Within the gap: the message waits, and the reader is off (a readable descriptor would fire every pass).
         assert live.ingest.messages == before and not live.ingest._watching
         live.ingest.drain_now()  # what the tick loop does right before a tick
@@ -120,3 +121,40 @@ def test_the_hub_setting_sets_the_gap() -> None:
     assert HubService(HubConfig()).ingest._min_drain_gap_ns is None  # the module default, 2 ms
     with pytest.raises(ConfigError, match="ingest_batch_ms"):
         HubConfig(ingest_batch_ms=25.0)
+
+
+async def test_frames_wait_for_a_batch_and_reach_the_engine_in_the_order_and_with_the_stamps_they_came(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """FRAMEs wait (HANDLE_BATCH) and other messages do not, yet the engine gets every call in receive order: 60
+    frames with a clock pong after every 7th, their receive stamps in order and each before the frame was handled;
+    every frame taken, none left waiting once the socket is quiet (no housekeeping, no tick here)."""
+    monkeypatch.setattr("mocap_hub.ingest.HOUSEKEEPING_PERIOD_NS", 60_000_000_000)  # no pings of the hub's own
+    async with live_ingest() as live:
+        node = live.node("k1")
+        await node.join()
+        calls: list[tuple[str, int, int, int]] = []  # (what, seq or t1, t_hub_recv_ns, handled at)
+        push_frame, clock_sample = live.engine.push_frame, live.engine.clock_sample
+
+        def pushed(frame: protocol.Frame, t_hub_recv_ns: int) -> None:
+            calls.append(("frame", frame.seq, t_hub_recv_ns, time.monotonic_ns()))
+            push_frame(frame, t_hub_recv_ns)
+
+        def sampled(sensor_id: str, t1: int, t2: int, t3: int, t4: int) -> None:
+            calls.append(("pong", t1, t4, time.monotonic_ns()))
+            clock_sample(sensor_id, t1, t2, t3, t4)
+
+        monkeypatch.setattr(live.engine, "push_frame", pushed)
+        monkeypatch.setattr(live.engine, "clock_sample", sampled)
+        sent: list[tuple[str, int]] = []
+        for seq in range(1, 61):
+            await node.send(protocol.Frame("k1", seq, 1_000_000 * seq))
+            sent.append(("frame", seq))
+            if seq % 7 == 0:
+                t1 = time.monotonic_ns()
+                await node.send(protocol.ClockPong("k1", seq, t1, t1 + 1000, t1 + 2000))
+                sent.append(("pong", t1))
+        await live.until(lambda: len(calls) == len(sent))
+        assert [(what, key) for what, key, _, _ in calls] == sent
+        stamps = [t for _, _, t, _ in calls]
+        assert stamps == sorted(stamps) and all(t <= handled for _, _, t, handled in calls)
+        assert live.ingest.sensors["k1"].frames == 60 and not live.ingest._waiting
