@@ -310,6 +310,7 @@ class Ingest:
             if self._drain_again is not None:
                 self._drain_again.cancel()
                 self._drain_again = None
+            self.handle_waiting()  # frames received are never dropped unhandled, even at shutdown
             self._watch(False)
             self._fd = None
             self._loop = None
