@@ -102,10 +102,19 @@ def _flags(args: argparse.Namespace) -> dict[str, object]:
     return {name: getattr(args, name) for name in FIELDS if getattr(args, name, None) is not None}
 
 
-def _listening_socket(host: str, port: int) -> socket.socket:
+def listening_socket(host: str, port: int, send_buffer_bytes: int | None = None) -> socket.socket:
+    """The HTTP/WebSocket listening socket (port 0: the system picks one), set up as `serve` uses it.
+
+    send_buffer_bytes: SO_SNDBUF, which accepted connections inherit (None: the system's default).
+    """
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # IPPROTO_TCP named, not 0: asyncio turns Nagle's algorithm off (TCP_NODELAY) only on sockets whose proto says
+    # TCP, and an accepted socket takes the listener's. With proto 0 every WebSocket client's tick waited, now and
+    # then, for the ACK of the one before (6-10 ms on loopback, about 1 message in 50).
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if send_buffer_bytes is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
     try:
         sock.bind((host, port))
     except OSError:
@@ -128,7 +137,7 @@ async def _serve_async(config: HubConfig) -> None:
 
     from mocap_hub.api import create_app
 
-    sock = _listening_socket(config.http_host, config.http_port)
+    sock = listening_socket(config.http_host, config.http_port)
     host, port = sock.getsockname()[:2]
     http_url = f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -19,6 +18,7 @@ import zmq.asyncio
 from skeletons import STANDING_M, TRACKED
 
 from mocap_hub.api import create_app
+from mocap_hub.cli import listening_socket
 from mocap_hub.config import HubConfig
 from mocap_hub.engine import FusionEngine
 from mocap_hub.service import HubService
@@ -110,11 +110,7 @@ async def running_hub(tmp_path: Any, send_buffer_bytes: int | None = None,
     service.add_sink(watcher)
     started = asyncio.Event()
     app = create_app(config, service=service, on_started=lambda _hub: started.set())
-    sock = socket.socket()
-    if send_buffer_bytes is not None:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
-    sock.bind(("127.0.0.1", 0))
-    sock.listen(128)
+    sock = listening_socket("127.0.0.1", 0, send_buffer_bytes)  # as `mocap-hub serve` listens
     port = sock.getsockname()[1]
     server = uvicorn.Server(uvicorn.Config(app, log_config=None, access_log=False, lifespan="on",
                                            ws_per_message_deflate=config.ws_compression))

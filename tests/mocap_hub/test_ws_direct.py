@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -77,3 +78,16 @@ async def test_a_client_with_permessage_deflate_or_with_the_direct_fanout_off_ke
             node.close()
             ctx.destroy(linger=0)
     assert [m["type"] for m in messages] == ["hello"] + ["skeleton"] * 5
+
+
+async def test_a_clients_connection_has_nagles_algorithm_off(tmp_path: Path) -> None:
+    """The hub's listening socket says TCP (mocap_hub.cli.listening_socket), so asyncio sets TCP_NODELAY on each
+    accepted connection. With proto 0 it did not, and about one tick in 50 waited for the ACK of the one before:
+    6-10 ms more on loopback, the 3-sensor latency benchmark's p99 (13-15 ms against the tick's own 5)."""
+    async with running_hub(tmp_path) as hub, \
+            websockets.connect(f"{hub.ws_url}/ws/skeleton", compression=None) as ws:
+        await asyncio.wait_for(ws.recv(), 10)  # the hello: the client is registered by now
+        connections = [c.direct for c in hub.service.broadcaster.clients]
+        assert len(connections) == 1 and connections[0] is not None
+        sock = connections[0].transport.get_extra_info("socket")
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
