@@ -1,6 +1,7 @@
 """The clock fit's robust line (Theil-Sen) against its plain definition: every pair's slope by loops, numpy's
-median. The fit runs once a second per sensor over up to 300 arrival minima, so it is written for speed (one
-subtraction table, one partition); these cases pin that it gives the same numbers."""
+median. The arrival fit runs over up to 300 arrival minima per sensor (every second while its window fills, about
+every 10 s once it is full) and the ping fit at every pong, so it is written for speed (one subtraction table, one
+partition); these cases pin that it gives the same numbers."""
 
 from __future__ import annotations
 
