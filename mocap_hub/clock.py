@@ -103,8 +103,8 @@ def _theil_sen(x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> tuple[
     """
     # Every pair's differences, x[j] - x[i] for i < j: one (N, N) subtraction then one gather (the arrivals' fit
     # has up to 300 points, 44850 pairs, about every 10 s per sensor once its window is full). The medians are
-    # _median's (np.median's numbers at a fraction of its cost: the ping fit runs at every pong, 64 a second at 32 sensors), the mean is np.mean's
-    # sum over the count.
+    # _median's (np.median's numbers at a fraction of its cost: the ping fit runs at every pong, 64 a second at
+    # 32 sensors), the mean is np.mean's sum over the count.
     n = len(x)
     pairs = _pairs(n)
     dx = (x - x[:, None]).take(pairs)
