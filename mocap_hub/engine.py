@@ -304,8 +304,10 @@ class FusionEngine:
         # _sensor_views' report entry per sensor: (the report, the sensor ids, the entries)
         self._views_calibrations: tuple[object, list[str], list[SensorCalibration]] | None = None
         self._default_bones = default_bone_lengths()
-        # per tick: each stage's wall time, the tick's CPU time ("total"), then the tick's wall time
-        self._stage_ns = np.zeros((_STAGE_HISTORY, len(STAGES) + 1), dtype=np.int64)
+        # per tick: each stage's wall time, the tick's CPU time ("total"), the tick's wall time, then the CPU time
+        # up to its output (without the learning that finish_tick runs)
+        self._stage_ns = np.zeros((_STAGE_HISTORY, len(STAGES) + 2), dtype=np.int64)
+        self._learn: Callable[[], None] | None = None
         self._ticks = 0
         self._frames = 0
         self._unknown_frames = 0
@@ -331,6 +333,7 @@ class FusionEngine:
 
     def configure(self, **changes: object) -> EngineConfig:
         """Change settings while running; ValueError for an unknown setting or a bad value."""
+        self.finish_tick()
         known = {f.name for f in dataclasses.fields(EngineConfig)}
         unknown = sorted(set(changes) - known)
         if unknown:
@@ -355,6 +358,7 @@ class FusionEngine:
     # --- sensors and input -------------------------------------------------------------------------------------
     def add_sensor(self, hello: protocol.Hello) -> None:
         """Register a sensor from its HELLO (again on a repeated HELLO: the clock restarts, calibration stays)."""
+        self.finish_tick()
         existing = self._sensors.get(hello.sensor_id)
         if existing is not None:
             existing.hello = hello
@@ -370,6 +374,7 @@ class FusionEngine:
         self._report_cache = None
 
     def remove_sensor(self, sensor_id: str) -> None:
+        self.finish_tick()
         if sensor_id not in self._sensors:
             return
         del self._sensors[sensor_id]
@@ -412,6 +417,7 @@ class FusionEngine:
         except ClockError:
             t_hub = int(t_hub_recv_ns)  # no clock sample yet: the frame is at least this old
         if frame.tilt_deg is not None and frame.tilt_deg != sensor.hello.tilt_deg:
+            self.finish_tick()
             self._calibrator.set_tilt(frame.sensor_id, frame.tilt_deg)
         self._aligner.push(frame, t_hub)
         self._latency_ns[self._latency_count % _LATENCY_HISTORY] = int(t_hub_recv_ns) - t_hub
@@ -429,13 +435,16 @@ class FusionEngine:
 
     # --- calibration -------------------------------------------------------------------------------------------
     def calibration(self) -> list[SensorCalibration]:
+        self.finish_tick()
         return self._calibrator.report()
 
     def reset_calibration(self, sensor_id: str | None = None) -> None:
+        self.finish_tick()
         self._calibrator.reset(sensor_id)
         self._report_cache = None
 
     def set_calibration(self, sensor_id: str, world_from_sensor: npt.ArrayLike) -> None:
+        self.finish_tick()
         self._calibrator.set(sensor_id, world_from_sensor)
         self._report_cache = None
 
@@ -446,6 +455,7 @@ class FusionEngine:
     @property
     def world_anchor(self) -> str | None:
         """The sensor whose frame is the world frame (the first reference; see mocap_hub.calibration)."""
+        self.finish_tick()
         anchor = self._calibrator.world_anchor
         return anchor if anchor is not None else self._selector.reference
 
@@ -455,6 +465,7 @@ class FusionEngine:
 
     @property
     def persons(self) -> PersonTracker:
+        self.finish_tick()  # the pose watch may forget a sensor's bodies
         return self._tracker
 
     # --- the tick ----------------------------------------------------------------------------------------------
@@ -473,12 +484,18 @@ class FusionEngine:
         return table[rows]
 
     def tick(self, t_tick_hub_ns: int | None = None) -> FusedTick:
-        """Fuse everything at t_tick_hub_ns (hub clock; default now_ns())."""
+        """Fuse everything at t_tick_hub_ns (hub clock; default now_ns()).
+
+        The tick's learning (the calibration update, each sensor's agreement with the fused result, the checks
+        of the sensors' poses) does not change this tick's output, so it is left for `finish_tick()`: the live
+        hub runs it once the fused persons are on their way to the clients. The next tick, and every method that
+        reads or changes what it updates, runs it first when the caller did not, so results are the same."""
+        self.finish_tick()
         t_tick = int(self._now_ns() if t_tick_hub_ns is None else t_tick_hub_ns)
         cfg = self._config
         t = t_tick - self.render_delay_ns()
         clock = time.perf_counter_ns
-        stage = np.zeros(len(STAGES) + 1, dtype=np.int64)
+        stage = np.zeros(len(STAGES) + 2, dtype=np.int64)
         cpu0 = time.thread_time_ns()
         t0 = clock()
 
@@ -665,28 +682,8 @@ class FusionEngine:
         t4 = clock()
         stage[3] = t4 - t3
 
-        # 5. Calibration: the matched, repaired skeletons in each sensor's frame, weighted by status and facing.
-        if n_persons and reference is not None:
-            local_has = local[pick]
-            weight = self._calibration_weights(
-                t, sensor_ids, calibrated, ref_index, has, s_has, p_of, local_has, status[pick], alpha[pick],
-                beta[pick], aligned.body_id[pick],
-            )  # fmt: skip
-            # (S, P) cells, sensor-major for the calibrator.
-            cell_sp = s_has * n_persons + p_of
-            sp_order = np.argsort(cell_sp) if dense else cell_sp
-            grid_local = to_grid(local, np.nan, cell_sp, sp_order).reshape(n_sensors, n_persons, N_UNIFORM_JOINTS, 3)
-            if dense:
-                grid_weight = weight[sp_order]
-            else:
-                grid_weight = np.zeros((n_cells, N_UNIFORM_JOINTS))
-                grid_weight[cell_sp] = weight
-            grid_weight = grid_weight.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS)
-            self._calibrator.update(t, sensor_ids, grid_local, grid_weight, reference)
-            if self._ticks % _REPORT_EVERY_TICKS == 0:
-                self._reject_colliding_poses(t)
-        t5 = clock()
-        stage[4] = t5 - t4
+        # 5. Calibration: left for finish_tick (see learn() below); it reads this tick's arrays, changes none of
+        # them, and the merge places the views with the poses this tick started with.
 
         # 6. Merge, over (P, S, 20) at once.
         results: MergeResult | None = None
@@ -708,11 +705,8 @@ class FusionEngine:
             fused = np.where(np.isfinite(fused), fused, predicted)
             if cfg.rebuild_fused:
                 fused = impose_bone_lengths(fused, np.array([p.bone_length_m for p in persons]))
-            residual = self._update_agreement(persons, grid_world, fused, available)
-            if self._ticks % _WATCH_EVERY_TICKS == 0:
-                self._watch_poses(t, sensor_ids, calibrated, ref_index, s_of, person_index, residual)
         t6 = clock()
-        stage[5] = t6 - t5
+        stage[5] = t6 - t4
 
         # 7. Smoothing (optional), then the persons' state and the outputs.
         smoothed: list[FloatArray] = []
@@ -754,12 +748,61 @@ class FusionEngine:
         )  # fmt: skip
         t8 = clock()
         stage[7] = t8 - t7
-        stage[8] = time.thread_time_ns() - cpu0
+        cpu_output = time.thread_time_ns() - cpu0
+        stage[8] = cpu_output
         stage[9] = t8 - t0
-        self._stage_ns[self._ticks % _STAGE_HISTORY] = stage
+        stage[10] = cpu_output
+        tick_no = self._ticks
+        self._stage_ns[tick_no % _STAGE_HISTORY] = stage
         self._ticks += 1
-        self._maybe_save(t, report)
+
+        def learn() -> None:
+            """This tick's learning, in the order the tick once ran it (the results are the same): the
+            calibration update with the matched, repaired skeletons in each sensor's frame, weighted by status
+            and facing; each sensor's agreement with the fused result, and the watch on the sensors' poses."""
+            cpu_start = time.thread_time_ns()
+            t_start = clock()
+            if n_persons and reference is not None:
+                local_has = local[pick]
+                weight = self._calibration_weights(
+                    t, sensor_ids, calibrated, ref_index, has, s_has, p_of, local_has, status[pick], alpha[pick],
+                    beta[pick], aligned.body_id[pick],
+                )  # fmt: skip
+                # (S, P) cells, sensor-major for the calibrator.
+                cell_sp = s_has * n_persons + p_of
+                sp_order = np.argsort(cell_sp) if dense else cell_sp
+                grid_local = to_grid(local, np.nan, cell_sp, sp_order).reshape(n_sensors, n_persons, N_UNIFORM_JOINTS, 3)
+                if dense:
+                    grid_weight = weight[sp_order]
+                else:
+                    grid_weight = np.zeros((n_cells, N_UNIFORM_JOINTS))
+                    grid_weight[cell_sp] = weight
+                grid_weight = grid_weight.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS)
+                self._calibrator.update(t, sensor_ids, grid_local, grid_weight, reference)
+                if tick_no % _REPORT_EVERY_TICKS == 0:
+                    self._reject_colliding_poses(t)
+            t_calibrated = clock()
+            if results is not None:
+                residual = self._update_agreement(persons, grid_world, fused, available)
+                if tick_no % _WATCH_EVERY_TICKS == 0:
+                    self._watch_poses(t, sensor_ids, calibrated, ref_index, s_of, person_index, residual)
+            self._maybe_save(t, report)
+            t_end = clock()
+            row = self._stage_ns[tick_no % _STAGE_HISTORY]
+            row[4] += t_calibrated - t_start
+            row[5] += t_end - t_calibrated
+            row[8] += time.thread_time_ns() - cpu_start
+            row[9] += t_end - t_start
+
+        self._learn = learn
         return FusedTick(t_tick, tuple(out_persons), views, t_sample_ns=t)
+
+    def finish_tick(self) -> None:
+        """Run the last tick's learning if it has not run yet (see tick()). The live hub calls it right after
+        the tick's fan-out; anything else may leave it to the next tick."""
+        learn, self._learn = self._learn, None
+        if learn is not None:
+            learn()
 
     def render_delay_ns(self) -> int:
         """How far behind the tick's time the fused skeletons are (see EngineConfig.render_delay_s)."""
@@ -1168,6 +1211,7 @@ class FusionEngine:
     # --- statistics --------------------------------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
         """Counters and per-stage cost (p50 and p99 over the last ticks, in ms)."""
+        self.finish_tick()
         n = min(self._ticks, _STAGE_HISTORY)
         cost: dict[str, dict[str, float]] = {}
         if n:
@@ -1203,10 +1247,17 @@ class FusionEngine:
 
     def stage_costs_ns(self) -> FloatArray:
         """(ticks, len(STAGES)) the per-stage cost of the last ticks, ns (for benchmarks)."""
+        self.finish_tick()
         n = min(self._ticks, _STAGE_HISTORY)
         recorded = self._stage_ns[:n].astype(np.float64)
         total = STAGES.index("total")
         costs = recorded[:, : len(STAGES)]
         # the stages' wall times scaled to the tick's CPU time (see STAGES)
-        costs[:, :total] *= (recorded[:, total] / np.maximum(recorded[:, -1], 1.0))[:, None]
+        costs[:, :total] *= (recorded[:, total] / np.maximum(recorded[:, total + 1], 1.0))[:, None]
         return costs
+
+    def output_costs_ns(self) -> FloatArray:
+        """(ticks,) the CPU time of the last ticks up to their output, ns: the tick without its learning (the
+        calibration update and the pose checks, which finish_tick runs once the output is on its way)."""
+        n = min(self._ticks, _STAGE_HISTORY)
+        return self._stage_ns[:n, len(STAGES) + 1].astype(np.float64)

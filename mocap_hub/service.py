@@ -289,10 +289,14 @@ class HubService:
                 if sink.name not in self._sink_error_logged:  # once per sink: a broken output must not flood
                     self._sink_error_logged.add(sink.name)
                     log.exception("output %s failed (counted from now on)", sink.name)
-        t_end_ns = self._now_ns()
+        t_end_ns, cpu_end_ns = self._now_ns(), time.thread_time_ns()
         self.tick_cost_ns.append(t_end_ns - t0_ns)
         self.fanout_cost_ns.append(t_end_ns - t_engine_ns)
-        self.fanout_cpu_ns += time.thread_time_ns() - cpu_engine_ns
+        self.fanout_cpu_ns += cpu_end_ns - cpu_engine_ns
+        # The tick's learning (calibration update, pose checks) once its output is on the way: it changes
+        # nothing in this tick's output, so it is not latency (FusionEngine.tick).
+        self.engine.finish_tick()
+        self.engine_cpu_ns += time.thread_time_ns() - cpu_end_ns
         return tick
 
     # --- recording hooks -------------------------------------------------------------------------------------------
