@@ -7,7 +7,9 @@ calibrator still runs its per-tick update, whose cost is its own), P actors stan
 and slowly turning, every sensor seeing every actor (the worst case). Frames are packed once (shared.packets) and
 replayed with fresh sequence numbers and times, 30 Hz, hub-clock synced, then `tick()` at 30 Hz after a 1 s warm-up.
 Per stage (mocap_hub.engine.STAGES: CPU time of the thread inside tick, which the load of a shared machine inflates far less than wall time): p50 and p99 in ms; the total's p99 also as a
-fraction of the 33.3 ms frame period; and the cost of push_frame per frame (outside the tick: decode-side work).
+fraction of the 33.3 ms frame period; "to output", the tick's CPU up to its output (without the learning that
+FusionEngine.finish_tick runs after the fan-out: the part of the tick that is latency); and the cost of push_frame
+per frame (outside the tick: decode-side work).
 Targets (issue 7): total p99 <= 0.5 ms for 3 sensors, 1.5 ms for 32, on the 2-core machine.
 
 --live: the work of the live hub as bench_latency feeds it: no poses by hand (the runtime calibration places and
@@ -117,7 +119,8 @@ def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator, l
             push_ns.append(time.thread_time_ns() - t0)
         engine.tick(t + PERIOD_NS // 2)
     costs = engine.stage_costs_ns()[-ticks:] / 1e6
-    return {"stages": costs, "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
+    return {"stages": costs, "output_ms": engine.output_costs_ns()[-ticks:] / 1e6,
+            "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
 
 
 def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator,
@@ -151,7 +154,8 @@ def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generat
         if locked_at is None and all(c.state == CalibrationState.LOCKED for c in engine.calibration()):
             locked_at = k
     costs = engine.stage_costs_ns()[-ticks:] / 1e6
-    return {"stages": costs, "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
+    return {"stages": costs, "output_ms": engine.output_costs_ns()[-ticks:] / 1e6,
+            "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
 
 
 def main() -> None:
@@ -172,7 +176,7 @@ def main() -> None:
     print(f"reference: one numpy add of (3, 19, 3) arrays costs {(time.thread_time_ns() - t0) / 20000 / 1e3:.2f} us")
     after = "every sensor locked (--live)" if args.live else "a 1 s warm-up"
     print(f"fusion cost per tick, ms (p50 / p99); {args.ticks} ticks after {after}")
-    header = "S   P  " + "  ".join(f"{name:>15s}" for name in STAGES) + "  p99/period  push/frame p50"
+    header = "S   P  " + "  ".join(f"{name:>15s}" for name in [*STAGES, "to output"]) + "  p99/period  push/frame p50"
     print(header)
     for n_sensors in (int(v) for v in args.sensors.split(",")):
         for n_people in (int(v) for v in args.people.split(",")):
@@ -182,6 +186,8 @@ def main() -> None:
             cells = "  ".join(
                 f"{np.percentile(stages[:, k], 50):6.3f} /{np.percentile(stages[:, k], 99):7.3f}" for k in range(len(STAGES))
             )
+            output = result["output_ms"]
+            cells += f"  {np.percentile(output, 50):6.3f} /{np.percentile(output, 99):7.3f}"
             total_p99 = np.percentile(stages[:, STAGES.index("total")], 99)
             push = np.percentile(result["push_ms"], 50)
             print(f"{n_sensors:<3d} {n_people:<2d} {cells}  {100 * total_p99 / period_ms:8.1f} %  {push:8.3f}")
