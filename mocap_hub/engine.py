@@ -1214,6 +1214,7 @@ class FusionEngine:
         self.finish_tick()
         n = min(self._ticks, _STAGE_HISTORY)
         cost: dict[str, dict[str, float]] = {}
+        to_output: dict[str, float] = {}
         if n:
             recent = self.stage_costs_ns() / 1e6
             for k, name in enumerate(STAGES):
@@ -1221,6 +1222,8 @@ class FusionEngine:
                     "p50_ms": float(np.percentile(recent[:, k], 50)),
                     "p99_ms": float(np.percentile(recent[:, k], 99)),
                 }
+            output = self.output_costs_ns() / 1e6
+            to_output = {"p50_ms": float(np.percentile(output, 50)), "p99_ms": float(np.percentile(output, 99))}
         return {
             "ticks": self._ticks,
             "frames": self._frames,
@@ -1243,6 +1246,8 @@ class FusionEngine:
                 for sid, s in self._sensors.items()
             },
             "stage_cost": cost,
+            # the tick's CPU up to its output, without the learning finish_tick runs after it (the latency part)
+            "output_cost": to_output,
         }
 
     def stage_costs_ns(self) -> FloatArray:

@@ -5,6 +5,7 @@ and the calibration are the same."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mocap_hub.calibration import CalibrationState
 from mocap_hub.engine import EngineConfig, FusedTick, FusionEngine
@@ -64,3 +65,4 @@ def test_the_output_cost_leaves_out_the_learning() -> None:
     assert to_output.shape == total.shape
     assert (to_output > 0).all() and (to_output <= total).all()
     assert (to_output < total).any()  # the calibration update costs something on the ticks with bodies
+    assert engine.stats()["output_cost"]["p50_ms"] == pytest.approx(float(np.percentile(to_output, 50)) / 1e6)
