@@ -11,7 +11,8 @@ and in tests. Per tick, with S sensors, N sensor bodies and P persons:
 3. flip repair (mocap_hub.flip): mirrored views found against each person's last fused skeleton and swapped back;
 4. ranking (mocap_hub.ranking): alpha/beta of every view, Table 1 ranks, the lead token per person, the
    reference sensor (switching when the actor turns away from it);
-5. calibration (mocap_hub.calibration.RuntimeCalibrator.update) with the matched, repaired skeletons;
+5. calibration (mocap_hub.calibration.RuntimeCalibrator.update) with the matched, repaired skeletons, after the
+   tick's output (`finish_tick`: the tick's own output does not depend on it);
 6. merge (mocap_hub.merge): `weighted` or `table`, over (P, S, 20) at once, optionally within the locality window
    of the lead sensor; the fused skeleton rebuilt with the person's bone lengths;
 7. smoothing (shared.filters.OneEuroFilter), optional.
