@@ -478,6 +478,9 @@ class Ingest:
         first (their decoding does not depend on what the messages before them do; a peer unknown or with another
         key costs no decoding, as in handle)."""
         decoded: list[protocol.Message | ProtocolError | None] = [None] * len(chunk)
+        # the sensor each batch-decoded FRAME comes from (its key checked): a sensor, once known, stays in
+        # self.sensors with the same key, so what the batch found still holds when the message's turn comes
+        senders: list[SensorState | None] = [None] * len(chunk)
         try:
             batch: list[int] = []
             sensors = self.sensors
@@ -489,18 +492,41 @@ class Ingest:
                         continue
                     if sensor is not None and sensor.peer_key == peer_key:
                         batch.append(index)
+                        senders[index] = sensor
             if batch:
                 for index, result in zip(batch, protocol.decode_frames([chunk[i][0][2] for i in batch]), strict=True):
                     decoded[index] = result
         except Exception:  # a bug in the batch must not cost its messages: each decodes on its own below
             decoded = [None] * len(chunk)
+            senders = [None] * len(chunk)
             if self._warn_due("internal"):
                 log.exception("ingest's batched decode failed; decoding one by one")
-        for (frames, t_hub_recv_ns, peer_key), message in zip(chunk, decoded, strict=True):
+        for (frames, t_hub_recv_ns, peer_key), message, sender in zip(chunk, decoded, senders, strict=True):
             try:
-                self._receive(frames, t_hub_recv_ns, peer_key, message)
+                if sender is not None and type(message) is protocol.Frame:
+                    self._receive_frame(sender, frames, t_hub_recv_ns, message)
+                else:
+                    self._receive(frames, t_hub_recv_ns, peer_key, message)
             except Exception:  # a bug in handling one message must not stop the drain chain or kill run()
                 self._count_internal()
+
+    def _receive_frame(self, sensor: SensorState, frames: list[bytes], t_hub_recv_ns: int,
+                       frame: protocol.Frame) -> None:
+        """_receive of a FRAME [identity, type, body] from a known sensor with its key, decoded (_receive_chunk
+        checked all of that): the steps _receive and _handle take for it, without asking again (on the drain's
+        cold caches, each call and lookup costs)."""
+        self.messages += 1
+        if self.on_packet is not None:
+            self.on_packet(t_hub_recv_ns, *frames)
+        sensor_id = sensor.sensor_id
+        if frame.sensor_id != sensor_id:
+            self._reject(sensor, "identity", "message for %r from peer %r", frame.sensor_id, sensor_id)
+            return
+        sensor.last_seen_ns = t_hub_recv_ns
+        if sensor.state != "connected":
+            sensor.state = "connected"
+            self._event(t_hub_recv_ns, "returned", sensor_id)
+        self._on_frame(sensor, frame, t_hub_recv_ns)
 
     def _count_internal(self) -> None:
         self.rejects["internal"] += 1
