@@ -1357,7 +1357,10 @@ def decode_frames(bodies: Sequence[WireBytes], *, max_size: int = MAX_MESSAGE_BY
         if packets is None:  # a body out of range somewhere in the batch: decode names it, and answers the rest
             results[index] = _decoded_or_error(bodies[index], max_size)
         else:
-            results[index] = Frame(sensor_id, seq, t_capture_ns, tuple(packets[first : first + count]), tilt_deg)
+            frame = _new_object(Frame)  # Frame(sensor_id, seq, t_capture_ns, bodies, tilt_deg): see _body_packets
+            frame.__dict__.update(sensor_id=sensor_id, seq=seq, t_capture_ns=t_capture_ns,
+                                  bodies=tuple(packets[first : first + count]), tilt_deg=tilt_deg)
+            results[index] = frame
     return results  # type: ignore[return-value]
 
 
@@ -1483,7 +1486,22 @@ def _usual_bodies(fields: list[tuple[Any, ...]]) -> list[BodyPacket] | None:
             return None
         raw[masks[:, 1, :N_UNIFORM_JOINTS]] = joints  # body by body, joint by joint: the order they travel in
     status = _STATUS_OF_BYTE[np.frombuffer(b"".join(sts), dtype=np.uint8)].reshape(n, N_UNIFORM_JOINTS)
-    return [
-        BodyPacket(body_ids[i], root[i], rotvec[i], valid[i], raw[i], status[i], bone_length[i], alphas[i], betas[i])
-        for i in range(n)
-    ]
+    return _body_packets(body_ids, root, rotvec, valid, raw, status, bone_length, alphas, betas)
+
+
+_new_object = object.__new__
+
+
+def _body_packets(*columns: Any) -> list[BodyPacket]:
+    """BodyPacket(*row) for each row of columns (BodyPacket's fields in order: sequences or (B, ...) arrays,
+    whose rows are views), built as its __init__ would build them, without it: a frozen dataclass's __init__ sets
+    each field through object.__setattr__, half a body's decoding cost after the batch's array work. The instance
+    dict holds the same fields in the same order; Frame is built alike in decode_frames. Neither class has a
+    __post_init__ or __slots__ (tests/shared/test_protocol_decode_frames.py checks it), so nothing is skipped."""
+    packets = []
+    for body_id, root_m, rotvec, valid, raw, status, bone_length_m, alpha_deg, beta_deg in zip(*columns, strict=True):
+        packet = _new_object(BodyPacket)
+        packet.__dict__.update(body_id=body_id, root_m=root_m, rotvec=rotvec, valid=valid, raw_joints_m=raw,
+                               status=status, bone_length_m=bone_length_m, alpha_deg=alpha_deg, beta_deg=beta_deg)
+        packets.append(packet)
+    return packets

@@ -9,10 +9,12 @@ tests' mutations), envelopes of other types and values, and bytes that are not a
 from __future__ import annotations
 
 import copy
+import dataclasses
 from typing import Any
 
 import msgpack
 import numpy as np
+import pytest
 from test_protocol import golden_body, random_body
 from test_protocol_fast_path import _assert_same_bodies, _mutate
 
@@ -195,3 +197,25 @@ def test_batches_of_whole_bodies_alone_and_mixed_decode_as_decode_does() -> None
         assert all(b.root_m.base is not None for f in frames for b in f.bodies)  # the batch path answered
         if not mixed:
             assert all(b.valid.all() for f in frames for b in f.bodies)
+
+
+def test_the_batch_builds_frames_and_bodies_as_their_init_would() -> None:
+    # decode_frames builds Frame and BodyPacket without their (frozen dataclass) __init__: that is only the same
+    # while neither has a __post_init__ or slots and each instance holds exactly its fields, in order.
+    for cls in (Frame, protocol.BodyPacket):
+        assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen  # type: ignore[attr-defined]
+        assert not hasattr(cls, "__post_init__") and "__slots__" not in vars(cls)
+    rng = np.random.default_rng(21)
+    bodies = [_packed(_wire_frame(rng, seq)) for seq in range(40)]
+    got, want = decode_frames(bodies), _decode_each(bodies)
+    assert _assert_same(got, want)["ok"] == 40
+    # the batch's own path built them (its bodies are rows of the batch's arrays), not decode one by one
+    assert sum(b.root_m.base is not None for f in got if isinstance(f, Frame) for b in f.bodies) > 30
+    for a, b in zip(got, want, strict=True):
+        assert isinstance(a, Frame) and isinstance(b, Frame) and type(a) is Frame
+        assert list(vars(a)) == list(vars(b)) == [f.name for f in dataclasses.fields(Frame)]
+        for body_a, body_b in zip(a.bodies, b.bodies, strict=True):
+            assert type(body_a) is protocol.BodyPacket
+            assert list(vars(body_a)) == list(vars(body_b)) == [f.name for f in dataclasses.fields(body_b)]
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            a.seq = 1  # type: ignore[misc]
