@@ -1,6 +1,6 @@
 """The hub's own CPU per message and per tick, outside the fusion engine, in one process without sockets.
 
-    .venv/bin/python benchmarks/bench_hub_overhead.py [--ticks 300] [--repeat 5] [--live-seconds 6]
+    .venv/bin/python benchmarks/bench_hub_overhead.py [--ticks 300] [--repeat 5] [--live-seconds 6] [--drain-ends ROUNDS]
 
 bench_latency measures the whole hub through its sockets on a machine that others share; this measures the
 hub's own code paths alone, in CPU time (time.process_time), best of --repeat passes, so the figures hold on a
@@ -23,10 +23,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import multiprocessing as mp
+import os
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -193,6 +195,86 @@ def live(seconds: float, gaps_ms: list[float]) -> None:
               f"of a core, outside the engine's tick {row['outside_engine_percent']:5.1f} %")
 
 
+def _drain_ends_sender(endpoint: str, stop: Any) -> None:
+    """32 DEALERs sending a 380-byte FRAME-sized message in turn, about 960 a second (32 sensors x 30 Hz)."""
+    import zmq
+
+    ctx = zmq.Context()
+    dealers = []
+    for i in range(32):
+        dealer = ctx.socket(zmq.DEALER)
+        dealer.setsockopt(zmq.IDENTITY, b"s%02d" % i)
+        dealer.setsockopt(zmq.LINGER, 0)
+        dealer.connect(endpoint)
+        dealers.append(dealer)
+    body = os.urandom(380)
+    next_s, k = time.monotonic(), 0
+    while not stop.is_set():
+        dealers[k % 32].send_multipart([b"FRAME", body])
+        k += 1
+        next_s += 1.0 / 960
+        if next_s > time.monotonic():
+            time.sleep(next_s - time.monotonic())
+    ctx.destroy(linger=0)
+
+
+def drain_ends(rounds: int, seconds: float) -> None:
+    """Receiver CPU per drain, drains 2 ms apart (the batching gap) taking what came: ending on a receive that
+    fails with zmq.Again, or on the socket's EVENTS without POLLIN (Ingest._drain's first chunk). Alternating
+    rounds; this thread's CPU (getrusage), which includes the wait between drains (one sleep each)."""
+    import resource
+
+    import zmq
+
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    router.setsockopt(zmq.LINGER, 0)
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    stop = mp.Event()
+    sender = mp.Process(target=_drain_ends_sender, args=(f"tcp://127.0.0.1:{port}", stop))
+    sender.start()
+
+    def until_again() -> int:
+        n = 0
+        while True:
+            try:
+                router.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return n
+            n += 1
+
+    def until_events() -> int:
+        n = 0
+        while int(router.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+            router.recv_multipart(zmq.NOBLOCK)
+            n += 1
+        return n
+
+    def cpu_s() -> float:
+        usage = resource.getrusage(resource.RUSAGE_THREAD)
+        return usage.ru_utime + usage.ru_stime
+
+    time.sleep(1.0)  # the connections up
+    results: dict[str, list[float]] = {"Again": [], "EVENTS": []}
+    try:
+        for _ in range(rounds):
+            for name, drain in (("Again", until_again), ("EVENTS", until_events)):
+                cpu0, start, drains, messages = cpu_s(), time.monotonic(), 0, 0
+                while time.monotonic() - start < seconds:
+                    time.sleep(0.002)
+                    messages += drain()
+                    drains += 1
+                results[name].append((cpu_s() - cpu0) / drains * 1e6)
+                print(f"  ending on {name:6}: {results[name][-1]:6.1f} us CPU a drain ({messages / drains:.1f} "
+                      f"messages a drain, load {os.getloadavg()[0]:.1f})")
+    finally:
+        stop.set()
+        sender.join(10)
+        ctx.destroy(linger=0)
+    for name, values in results.items():
+        print(f"  {name:6}: min {min(values):.1f}, median {sorted(values)[len(values) // 2]:.1f} us CPU a drain")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--ticks", type=int, default=150, help="ticks of frames per timed pass (default 150)")
@@ -201,7 +283,13 @@ def main() -> int:
                         help="seconds per live run through real sockets (0: skip the live runs)")
     parser.add_argument("--gaps-ms", type=float, nargs="+", default=[0.0, mocap_hub.ingest.MIN_DRAIN_GAP_NS / 1e6],
                         help="ingest batching gaps to run live (0: a drain per wake-up)")
+    parser.add_argument("--drain-ends", type=int, default=0, metavar="ROUNDS",
+                        help="only compare a drain ending on zmq.Again with one ending on EVENTS, ROUNDS pairs of 3 s")
     args = parser.parse_args()
+    if args.drain_ends:
+        print("drain ends: a ROUTER fed ~960 messages a second by 32 DEALERs (another process), drained every 2 ms")
+        drain_ends(args.drain_ends, 3.0)
+        return 0
     for n_sensors in (3, 32):
         scenario(n_sensors, args.ticks, args.repeat)
     if args.live_seconds > 0:

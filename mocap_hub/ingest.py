@@ -389,10 +389,10 @@ class Ingest:
 
         When the budget runs out with messages left, the rest is drained from a callback scheduled behind what
         is ready now (the tick loop among them), so a flood never stalls the ticks. The descriptor is
-        edge-triggered, so a drain always ends on zmq.Again, or with the next drain scheduled and the reader
-        callback off (one chain of drains, never several side by side): the rest of a budget, or, when it took
-        messages (fewer than BATCH_ENOUGH), a look at the gap's end. A drain that finds nothing, or ends while
-        pongs are due, turns the reader callback on.
+        edge-triggered, so a drain always ends on an empty socket (EVENTS without POLLIN, or Again), or with the next
+        drain scheduled and the reader callback off (one chain of drains, never several side by side): the rest
+        of a budget, or, when it took messages (fewer than BATCH_ENOUGH), a look at the gap's end. A drain that
+        finds nothing, or ends while pongs are due, turns the reader callback on.
         """
         if self._drain_again is not None:  # called by the reader or the housekeeping while one was scheduled:
             self._drain_again.cancel()  # one drain at a time, or they would multiply and starve the ticks
@@ -412,9 +412,18 @@ class Ingest:
                 # (protocol.decode_frames); each keeps its own receive stamp, taken as it is received.
                 chunk: list[tuple[list[bytes], int, str | None]] = []
                 empty = False
+                # In a drain's first chunk, the socket's EVENTS, not a receive that fails with Again, says it is
+                # empty: both take in ZeroMQ's pending commands and leave the descriptor to signal the next arrival,
+                # but the Again is an exception built and caught, at the end of every drain (some 15 us of CPU on
+                # a drain's cold caches; the look before each message costs 1-3). Most drains take a few messages;
+                # a flood's further chunks end on Again, with no look per message.
+                ask = taken == 0
                 try:
                     for _ in range(min(DRAIN_CHUNK, budget - taken)):
                         try:
+                            if ask and not int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+                                empty = True
+                                break
                             if self._peer_keys:
                                 parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
                                 peer_key = str(parts[0].get("User-Id"))
@@ -451,8 +460,8 @@ class Ingest:
                     if not look and self._waiting:
                         self._handle_waiting()  # no drain is scheduled that would take them
                 # A reply sent while handling (a HELLO's ack, a resend_hello) may have taken in the descriptor's
-                # signal of messages that arrived after the Again: ask the socket, as _look_again does (without
-                # this a flood from unknown peers drained at the housekeeping's pace).
+                # signal of messages that arrived after the socket was found empty: ask the socket, as _look_again
+                # does (without this a flood from unknown peers drained at the housekeeping's pace).
                 if empty and self._sends != sends0 and int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
                     empty = False
                 if empty:
