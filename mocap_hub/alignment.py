@@ -37,7 +37,7 @@ except ImportError:  # pragma: no cover - another numpy layout
     _count_nonzero = np.count_nonzero
 
 from shared.kinematics import ROOT_REFERENCE
-from shared.protocol import BodyPacket, Frame
+from shared.protocol import Frame
 from shared.topology import (
     BONE_CHILD,
     BONE_GRANDPARENT,
@@ -546,50 +546,32 @@ class FrameAligner:
         c = self._next[i]
         self._next[i] = c % self.capacity + 1  # slots 1 to capacity
         t = int(t_hub_ns)
-        # Each numpy call costs a microsecond or more on the drain's cold caches: the slot's four times (_T,
-        # _T_AFTER, _SEQ, _STALE are rows 0 to 3) in one store, the body keys in another.
-        self._meta[i, :, c] = (t, 1 - t, frame.seq, 1)
+        meta = self._meta[i]
+        meta[_T, c] = t
+        meta[_T_AFTER, c] = 1 - t
+        meta[_SEQ, c] = frame.seq
+        meta[_STALE, c] = 1
         bodies = frame.bodies[: self.max_bodies]
         self.dropped_bodies += len(frame.bodies) - len(bodies)
+        keys = self._body_key[i, c]
+        keys[:] = 0
         if bodies:
-            try:
-                # the keys first: a key int64 cannot hold raises here, before anything is stored
-                self._body_key[i, c] = [body.body_id + 1 for body in bodies] + [0] * (self.max_bodies - len(bodies))
-                packet, raw, rows = self._packet[i, c], self._raw[i, c], self._rows[i, c]
-                for b, body in enumerate(bodies):
-                    # The packet row in one call, in _PACKET's order (valid and status cast to float).
-                    np.concatenate(
-                        (body.rotvec.reshape(-1), body.root_m, body.valid, body.bone_length_m, body.status),
-                        out=packet[b],
-                    )
-                    raw[b] = body.raw_joints_m
-                    rows[b, _ALPHA:_ROW] = (body.alpha_deg, body.beta_deg)
-            except Exception:  # a body the stores refuse (an id int64 cannot hold, a bad shape): stored again
-                self._store_bodies_one_by_one(i, c, bodies)  # body by body, raising where that always raised
+            packet, raw, rows = self._packet[i, c], self._raw[i, c], self._rows[i, c]
+            for b, body in enumerate(bodies):
+                keys[b] = body.body_id + 1
+                # The packet row in one call, in _PACKET's order (valid and status cast to float).
+                np.concatenate(
+                    (body.rotvec.reshape(-1), body.root_m, body.valid, body.bone_length_m, body.status), out=packet[b]
+                )
+                raw[b] = body.raw_joints_m
+                rows[b, _ALPHA] = body.alpha_deg
+                rows[b, _BETA] = body.beta_deg
             if len(bodies) > self._used_bodies:
                 self._used_bodies = len(bodies)
-        else:
-            self._body_key[i, c] = 0
         late = self.last_tick_ns is not None and t < self.last_tick_ns
         if late:
             self.late_frames += 1
         return not late
-
-    def _store_bodies_one_by_one(self, i: int, c: int, bodies: tuple[BodyPacket, ...]) -> None:
-        """push's stores of a frame's bodies at (sensor i, slot c) as first written, key first, body by body: a
-        body that cannot be stored (an id of 2**63 - 1 or more, which the protocol allows and an int64 key cannot
-        hold) raises here, leaving the slot as these stores always left it."""
-        keys = self._body_key[i, c]
-        keys[:] = 0
-        packet, raw, rows = self._packet[i, c], self._raw[i, c], self._rows[i, c]
-        for b, body in enumerate(bodies):
-            keys[b] = body.body_id + 1
-            np.concatenate(
-                (body.rotvec.reshape(-1), body.root_m, body.valid, body.bone_length_m, body.status), out=packet[b]
-            )
-            raw[b] = body.raw_joints_m
-            rows[b, _ALPHA] = body.alpha_deg
-            rows[b, _BETA] = body.beta_deg
 
     def _build(self, sensor: IntArray, slot: IntArray, n_bodies: int, bone_length_of: BoneLengthLookup) -> None:
         """Rebuild (forward kinematics) the frames (sensor, slot), (F,) each, all at once."""

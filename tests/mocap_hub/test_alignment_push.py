@@ -1,6 +1,7 @@
-"""FrameAligner.push stores a frame (fewer numpy calls: the slot's times in one store, the body keys in one) exactly
-as it was first written: every ring array, counter and raised error the same, on seeded frames of 0 to more than
-max_bodies bodies, partial and whole, and body ids an int64 key cannot hold."""
+"""FrameAligner.push stores a frame exactly as it was first written: every ring array, counter and raised error the
+same, on seeded frames of 0 to more than max_bodies bodies, partial and whole, late, and with body ids an int64
+key cannot hold. A pin for any change made to push for speed (merging its numpy stores into fewer calls was tried:
+a tuple or list converted into a store costs as much as the scalar stores it replaces)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from shared.topology import N_UNIFORM_JOINTS, JointStatus
 
 
 def _push_as_first_written(aligner: FrameAligner, frame: Frame, t_hub_ns: int) -> bool:
-    """FrameAligner.push before the stores were merged (the reference)."""
+    """FrameAligner.push as first written (the reference)."""
     i = aligner._slot[frame.sensor_id]
     c = aligner._next[i]
     aligner._next[i] = c % aligner.capacity + 1
