@@ -12,7 +12,9 @@ Two pairwise estimators, selectable (docs/calibration.md has the details and the
   explains clearly better with the source's left and right swapped is used swapped: a view of the back, which
   as labelled fits a pose turned half round the actor; mirror_fit_ratio), rejection of whole frames that do not
   fit (a mirrored or mismatched skeleton: a frame RMS above frame_reject_factor times the median frame's), a
-  level prior aligning both sensors' measured up axes when both report their tilt, an
+  level prior aligning both sensors' measured up axes when both report their tilt, less weight for joints in
+  fast moves where the pairs fit to within millimetres (the engine's linear interpolation between tracker frames
+  errs there by a bias that differs between sensors; CalibratorConfig.tracker_interval_s), an
   expected error per solve (the information of the points about a rotation), and smoothing over time (an
   information filter with forgetting over the window solves).
 
@@ -51,6 +53,7 @@ Times are int ns on the hub clock; points in metres; weights in [0, 1] per joint
 
 from __future__ import annotations
 
+import collections
 import enum
 import functools
 import json
@@ -200,6 +203,25 @@ class CalibratorConfig:
     jump_factor: float = 3.0
     jump_margin_mm: float = 100.0
     jump_frames: int = 3
+    #: the trackers' frame interval. The engine interpolates each sensor's skeleton linearly between its two
+    #: tracker frames around the tick, which errs by |a| tau (1 - tau) interval^2 / 2 for a joint accelerating
+    #: at a (tau: the tick's phase between the frames; at most |a| interval^2 / 8, 1.4 mm at 10 m/s^2 and 30
+    #: Hz). The errors of two sensors at the same phase are the same in the world and cancel; at different
+    #: phases they leave a bias along the acceleration that does not average out over a window (ring4 ideal
+    #: seed 1: k4's frames near the ticks, the others' near halfway; k4's pairs fit to 0.8-1.2 mm, the others'
+    #: to 0.05-0.3 mm, and k4 was off by 1.0-1.3 mm until 3.9 s; fed the true joints at the tick times
+    #: instead, every sensor was within 0.05 deg / 1 mm at 1.3 s). So a stored joint counts at
+    #: 1 / (1 + (e / s)^2) of its weight, e = |a| interval^2 / 8 with a from the sensor's last three inputs, s
+    #: the smallest residual of the sensor's pair estimates (at least interpolation_floor_mm). 0 turns it off
+    tracker_interval_s: float = 1.0 / 30.0
+    interpolation_floor_mm: float = 1.0
+    #: ... only for sensors with a pair estimate within this: against tens of mm of tracker noise the
+    #: interpolation's millimetre is nothing, and the acceleration of noisy joints is mostly their noise (a
+    #: second difference of 20 mm noise at 30 Hz is some 20 m/s^2), which would only reweight the noise at
+    #: random
+    interpolation_max_residual_mm: float = 10.0
+    #: ... the three inputs (one call each) spanning at most this (else no reweighting)
+    acceleration_span_s: float = 0.15
 
 
 def up_from_tilt(tilt_deg: tuple[float, float]) -> FloatArray:
@@ -385,6 +407,9 @@ class RuntimeCalibrator:
         self._s = _SensorTable.empty(0)
         self._e = _EdgeTable.empty(0, self.config.spread_solves)
         self._ring_x: FloatArray = np.zeros((0, self._frames, 1, N_UNIFORM_JOINTS, 3))
+        # the two calls before this one (every call, not only stored frames): time, slots and a copy of the
+        # joints, for the joints' accelerations on a stored frame (CalibratorConfig.tracker_interval_s)
+        self._recent: collections.deque[tuple[int, npt.NDArray[np.intp], FloatArray]] = collections.deque(maxlen=2)
         self._ring_w: FloatArray = np.zeros((0, self._frames, 1, N_UNIFORM_JOINTS))
         # per stored frame and edge: the correspondence moments (posegraph.edge_moments) and a bit mask of the
         # joints co-observed; a window solve sums these, whatever the number of joints and people under them
@@ -547,6 +572,7 @@ class RuntimeCalibrator:
         self._reset_edges_of(k, self._last_store_ns)
         self._ring_w[k] = 0.0
         self._ring_x[k] = 0.0
+        self._recent.clear()  # (its slot may hold another sensor next)
         rows = self._edges_of(k)
         self._ring_m[:, rows] = 0.0
         self._ring_joints[:, rows] = 0
@@ -597,8 +623,10 @@ class RuntimeCalibrator:
         """Feed one time-aligned tick.
 
         t_ns: hub clock. sensor_ids: (S,) registered sensors. joints_m: (S, P, 20, 3) uniform skeletons in each
-        sensor's own frame, metres, NaN where absent; person p is the same actor in every sensor. weight: (S, P, 20)
-        in [0, 1], 0 = do not use. reference: the current reference sensor (registered; need not be in sensor_ids).
+        sensor's own frame, metres, NaN where absent; person p is the same actor in every sensor (and, as far
+        as possible, from one call to the next: the joints' accelerations come from consecutive calls, see
+        CalibratorConfig.tracker_interval_s). weight: (S, P, 20) in [0, 1], 0 = do not use. reference: the
+        current reference sensor (registered; need not be in sensor_ids).
         """
         joints = np.asarray(joints_m, dtype=np.float64)
         weights = np.asarray(weight, dtype=np.float64)
@@ -641,6 +669,8 @@ class RuntimeCalibrator:
             starved = graph_due and t - self._graph_solved_ns >= 2 * graph_period_ns
             if starved or (not (self._solve_pending and self._run_solves(t)) and graph_due):
                 self._run_graph(t)
+        if cfg.tracker_interval_s > 0:
+            self._recent.append((t, rows, joints.copy()))
 
     def _rows_of(self, sensor_ids: Sequence[str]) -> npt.NDArray[np.intp]:
         """(S,) the slots of distinct registered sensors (cached per id tuple until sensors come or go)."""
@@ -727,6 +757,8 @@ class RuntimeCalibrator:
         source_w = np.sqrt(np.where(w >= cfg.min_weight, w, 0.0)).reshape(n, -1)  # (S, N), N = P * 20
         points = x.reshape(n, -1, 3)
         source_w = source_w * self._joint_agreement(rows, points, source_w)
+        if cfg.tracker_interval_s > 0:  # (a joint in a fast move: the engine's interpolation errs there)
+            source_w = source_w * self._interpolation_factor(t, rows, joints, target, source, edge)
         target_w = source_w
         if cfg.joint_weight is not None:
             target_w = source_w * np.tile(np.asarray(cfg.joint_weight, dtype=np.float64), persons)
@@ -877,6 +909,65 @@ class RuntimeCalibrator:
         scale = np.maximum(scale, cfg.residual_floor_mm / 1000.0)
         u = np.minimum(distance / (cfg.tukey_c * scale[:, None]), 1.0)
         return np.where(has_others, (1.0 - u * u) ** 2, 1.0)
+
+    def _interpolation_factor(
+        self, t: int, rows: npt.NDArray[np.intp], joints: FloatArray, target: npt.NDArray[np.intp],
+        source: npt.NDArray[np.intp], edge: npt.NDArray[np.intp],
+    ) -> FloatArray | float:
+        """(S, N) per sensor and joint of this frame (joints: (S, P, 20, 3) as passed in, N = P * 20), the square
+        root of 1 / (1 + (e / s)^2) (CalibratorConfig.tracker_interval_s; a pair's weight is the product of its
+        two sensors' factors, so about 1 / (1 + (e / s)^2) itself, the two seeing the same acceleration):
+        e = |a| interval^2 / 8 in metres, the worst error of a linear interpolation at the joint's acceleration a
+        (m/s^2, the second difference of this call's input and the two before), s the smallest residual of the
+        sensor's pair estimates (at least interpolation_floor_mm). 1 for a joint or sensor without these, or
+        with no pair estimate within interpolation_max_residual_mm; 1.0 when no sensor has."""
+        cfg = self.config
+        if len(self._recent) < 2:
+            return 1.0
+        residual_mm = self._e.residual_mm[edge]
+        close = self._e.has[edge] & (residual_mm <= cfg.interpolation_max_residual_mm)
+        if not close.any():  # (typical trackers: no reweighting, a few numpy calls)
+            return 1.0
+        (t_first, rows_first, x_first), (t_before, rows_before, x_before) = self._recent
+        late_s, early_s = (t - t_before) / _NS_PER_S, (t_before - t_first) / _NS_PER_S
+        if not (late_s > 0 and early_s > 0 and late_s + early_s <= cfg.acceleration_span_s):
+            return 1.0
+        n, persons = joints.shape[:2]
+        # each sensor's smallest residual among its close pairs (an S x S table: cheaper than np.minimum.at)
+        table = np.full((n, n), np.inf)
+        table[target[close], source[close]] = residual_mm[close]
+        table[source[close], target[close]] = residual_mm[close]
+        scale_mm = table.min(axis=1)
+        # the second difference at uneven spacing (NaN for a sensor or joint missing from one of the calls)
+        span_s = late_s + early_s
+        acceleration = (2.0 / (late_s * span_s)) * joints
+        acceleration -= (2.0 / (late_s * early_s)) * self._aligned_input(rows_before, x_before, rows, persons)
+        acceleration += (2.0 / (early_s * span_s)) * self._aligned_input(rows_first, x_first, rows, persons)
+        # (e / s)^2 = |a|^2 (interval^2 / 8 / s)^2; 0 for a sensor without a close pair
+        gain = np.where(np.isfinite(scale_mm), cfg.tracker_interval_s**2 / 8.0
+                        / (np.maximum(scale_mm, cfg.interpolation_floor_mm) / 1000.0), 0.0) ** 2
+        ratio_sq = np.einsum("spjc,spjc->spj", acceleration, acceleration) * gain[:, None, None]
+        # fmin makes the NaN of a joint without three finite inputs 1
+        return np.fmin((1.0 + ratio_sq) ** -0.5, 1.0).reshape(n, -1)
+
+    @staticmethod
+    def _aligned_input(
+        rows_then: npt.NDArray[np.intp], x_then: FloatArray, rows: npt.NDArray[np.intp], persons: int
+    ) -> FloatArray:
+        """(S, P, 20, 3) an earlier call's joints x_then (of slots rows_then) for this call's slots and persons,
+        NaN where that call had no such sensor or person."""
+        if rows_then is rows or (len(rows_then) == len(rows) and np.array_equal(rows_then, rows)):
+            if x_then.shape[1] == persons:
+                return x_then
+            source, at = x_then, np.arange(len(rows))
+        else:
+            position = {slot: i for i, slot in enumerate(rows_then.tolist())}
+            index = np.array([position.get(slot, -1) for slot in rows.tolist()], dtype=np.intp)
+            source, at = x_then[index[index >= 0]], np.flatnonzero(index >= 0)
+        out = np.full((len(rows), persons, N_UNIFORM_JOINTS, 3), np.nan)
+        p = min(persons, source.shape[1])
+        out[at, :p] = source[:, :p]
+        return out
 
     def _check_stale(self, t: int) -> None:
         """A placed sensor that has not co-observed anyone for lost_after_s is LOST (its pose is kept)."""

@@ -202,6 +202,39 @@ def test_exact_data_calibrates_every_sensor_and_locks(motion: np.ndarray, method
     np.testing.assert_allclose(up_world, [0.0, 1.0, 0.0], atol=1e-12)
 
 
+def test_joints_in_fast_moves_count_less_where_the_interpolation_errs() -> None:
+    """The engine interpolates each sensor's skeleton linearly between its two tracker frames around the tick;
+    for an accelerating joint that errs by a tau (1 - tau) dt^2 / 2 (tau the tick's phase between the frames).
+    Sensors at the same phase err alike in the world, which cancels; c, at another phase than a and b, disagrees
+    with them by a bias that does not average out (ring4 ideal seed 1's k4). Weighting the joints by their
+    acceleration (tracker_interval_s) brings c from 0.39 mm to 0.07 mm; b, at a's phase, stays exact."""
+    room = SimulatedRoom("arc3", "static", "ideal", seed=0)
+    phase = {"a": 0.5, "b": 0.5, "c": 0.1}
+    t_ns = np.arange(1, 91) * TICK_NS
+    joints = {}
+    for s, tau in phase.items():  # each tick, the linear blend of the two 30 Hz frames around it
+        before = room.truth_at(t_ns - round(tau * TICK_NS))[:, 0]
+        after = room.truth_at(t_ns + round((1.0 - tau) * TICK_NS))[:, 0]
+        joints[s] = observe((1.0 - tau) * before + tau * after, POSES[s])
+
+    def worst_mm(config: CalibratorConfig) -> dict[str, float]:
+        cal = RuntimeCalibrator(config=config)
+        for s in phase:
+            cal.add_sensor(s, tilt_of(POSES[s]))
+        worst = dict.fromkeys(("b", "c"), 0.0)
+        for k, t in enumerate(t_ns.tolist()):
+            cal.update(t, list(phase), np.stack([joints[s][k] for s in phase])[:, None], np.ones((3, 1, 20)), "a")
+            if k >= 45:  # from 1.5 s on
+                for s in worst:
+                    worst[s] = max(worst[s], relative_error(cal, "a", s)[1])
+        return worst
+
+    weighted, plain = worst_mm(CalibratorConfig()), worst_mm(CalibratorConfig(tracker_interval_s=0.0))
+    print(f"worst from 1.5 s, mm: {weighted} weighted by acceleration, {plain} not")
+    assert plain["c"] > 0.25 and weighted["c"] < 0.12
+    assert weighted["b"] < 0.05 and plain["b"] < 0.05
+
+
 def test_paper_method_is_exact_for_level_sensors(motion: np.ndarray) -> None:
     level = {k: pose(y, 0.0, 0.0, p) for k, (y, p) in
              {"a": (180.0, (0.0, 1.0, 2.5)), "b": (-135.0, (1.8, 1.0, 1.8))}.items()}
