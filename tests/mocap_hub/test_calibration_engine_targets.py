@@ -8,12 +8,14 @@ import pytest
 from mocap_hub.evaluation.runner import SimulationSpec, run_simulation
 
 
-@pytest.mark.parametrize("seed", [2])
+@pytest.mark.parametrize("seed", [1, 2])
 def test_ring4_ideal_every_sensor_on_target_within_2_s(seed: int) -> None:
     """ring4, ideal preset, the actor appearing at t = 0 on the turntable facing k1: every sensor within 0.05 deg
     and 1 mm within 2 s, and holding it. k3 sees only the actor's back at first and k4 turns to it: their views
     admit to facing away (not mirrored), and once they fed the calibration both were placed by 1.3 s (3.9 and
-    3.3 s before). (Seed 1's k4 hovers at 1.0-1.3 mm until 3.9 s: not asserted.)"""
+    3.3 s before). Seed 1's k4, whose frames fall at another phase of the ticks than the others', hovered at
+    1.0-1.3 mm until 3.9 s (the engine's linear interpolation of an accelerating actor); with the joints in fast
+    moves weighted down (CalibratorConfig.tracker_interval_s) it is on target at 1.6 s."""
     summary = run_simulation(
         SimulationSpec(rig="ring4", scenario="turntable", preset="ideal", seed=seed, duration_s=8.0)
     ).summary
