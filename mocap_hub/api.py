@@ -11,6 +11,7 @@ and the WebSocket too with protect_reads; CORS is off unless cors_origins lists 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -18,6 +19,8 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import Body, FastAPI, HTTPException, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
@@ -25,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mocap_hub import __version__
-from mocap_hub.config import MAX_OUTPUT_RATE_HZ, HubConfig
+from mocap_hub.config import MAX_OUTPUT_RATE_HZ, MIN_OUTPUT_RATE_HZ, HubConfig
 from mocap_hub.security import ApiGuard, is_loopback
 from mocap_hub.service import HubService
 from mocap_hub.ws import SCHEMA_VERSION, ServerSendCapture
@@ -45,7 +48,7 @@ class Strict(BaseModel):
 
 
 class Health(BaseModel):
-    status: Literal["ok", "starting"]
+    status: Literal["ok", "starting", "failed"]
     version: str
     api_version: str
     schema_version: list[int] = Field(description="WebSocket message schema (major, minor)")
@@ -137,7 +140,7 @@ class Settings(BaseModel):
 
 
 class SettingsChange(Strict):
-    output_rate_hz: float | None = Field(default=None, gt=0, le=MAX_OUTPUT_RATE_HZ)
+    output_rate_hz: float | None = Field(default=None, ge=MIN_OUTPUT_RATE_HZ, le=MAX_OUTPUT_RATE_HZ)
     merge_mode: Literal["weighted", "table"] | None = None
     calibration_method: Literal["robust", "paper"] | None = None
     smoothing: bool | None = None
@@ -237,6 +240,17 @@ def _rigid_transform(matrix: list[list[float]]) -> np.ndarray:
     return m
 
 
+def _finite(value: Any) -> Any:
+    """value with every non-finite float as its name ("nan", "inf", "-inf"), for a JSON body."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
 def create_app(
     config: HubConfig,
     *,
@@ -278,11 +292,26 @@ def create_app(
     app.add_middleware(ServerSendCapture)
     app.include_router(ws_router)
 
-    @app.get("/api/health", response_model=Health, tags=["status"])
-    async def health(request: Request) -> dict[str, Any]:
-        """Liveness: ok once the hub's tasks are running."""
-        return {"status": "ok" if _hub(request).running else "starting", "version": __version__,
-                "api_version": API_VERSION, "schema_version": list(SCHEMA_VERSION)}
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes each field's input, and a NaN or Infinity there cannot be written as JSON
+        # (a plain-text 500 instead of the 422): the field errors with such values as strings.
+        errors = jsonable_encoder(exc.errors())
+        try:
+            detail = _finite(errors)
+        except RecursionError:  # a deeply nested body: the errors without the inputs
+            detail = [{k: v for k, v in e.items() if k != "input"} for e in errors]
+        return JSONResponse({"detail": detail}, status_code=422)
+
+    @app.get("/api/health", response_model=Health, tags=["status"],
+             responses={503: {"model": Health, "description": "the hub's tasks failed (ingest and ticks stopped)"}})
+    async def health(request: Request) -> Any:
+        """Liveness: ok once the hub's tasks are running; 503 and "failed" if they ended on an error."""
+        hub = _hub(request)
+        status = "ok" if hub.running else "failed" if hub.failed else "starting"
+        body = {"status": status, "version": __version__, "api_version": API_VERSION,
+                "schema_version": list(SCHEMA_VERSION)}
+        return JSONResponse(body, status_code=503) if status == "failed" else body
 
     @app.get("/api/status", response_model=Status, tags=["status"])
     async def status(request: Request) -> dict[str, Any]:

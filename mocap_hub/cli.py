@@ -132,7 +132,7 @@ def _write_ports_file(path: str, info: dict[str, Any]) -> None:
     os.replace(tmp, target)  # atomic: a reader never sees half a file
 
 
-async def _serve_async(config: HubConfig) -> None:
+async def _serve_async(config: HubConfig) -> int:
     import uvicorn
 
     from mocap_hub.api import create_app
@@ -151,10 +151,21 @@ async def _serve_async(config: HubConfig) -> None:
     server = uvicorn.Server(uvicorn.Config(app, log_config=None, access_log=False, lifespan="on",
                                            log_level=config.log_level, ws_max_size=config.max_request_bytes,
                                            ws_per_message_deflate=config.ws_compression))
+    failures: list[BaseException] = []
+
+    def failed(exc: BaseException) -> None:  # ingest or ticks died: exit non-zero, for systemd to restart the hub
+        failures.append(exc)
+        server.should_exit = True
+
+    app.state.hub.on_failure.append(failed)
     try:
         await server.serve(sockets=[sock])
     finally:
         sock.close()
+    if failures:
+        log.critical("mocap-hub stopped: its tasks failed (%r)", failures[0])
+        return 1
+    return 0
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -162,8 +173,7 @@ def _serve(args: argparse.Namespace) -> int:
     configure_logging(config.log_level)
     log.info("mocap-hub %s: zmq %s, http %s:%d, %g Hz", __version__, config.zmq_endpoint, config.http_host,
              config.http_port, config.output_rate_hz)
-    asyncio.run(_serve_async(config))
-    return 0
+    return asyncio.run(_serve_async(config))
 
 
 def _add_fuse(subcommands: Any) -> None:
@@ -258,7 +268,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"mocap-hub: {exc}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, PermissionError) as exc:
+    except ValueError as exc:  # a bad value or file named on the command line: its message, not a traceback
+        log.debug("mocap-hub: %s", exc, exc_info=exc)
+        print(f"mocap-hub: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file missing, a folder where a file was meant, a port taken, no permission
+        log.debug("mocap-hub: %s", exc, exc_info=exc)
         print(f"mocap-hub: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

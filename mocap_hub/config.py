@@ -23,6 +23,8 @@ from shared.errors import ConfigError
 ENV_PREFIX = "MOCAP_HUB_"
 MERGE_MODES = ("weighted", "table")
 CALIBRATION_METHODS = ("robust", "paper")
+#: the fused output rate's range: below 1 Hz the default deadline (one period) outgrows the alignment's buffers
+MIN_OUTPUT_RATE_HZ = 1.0
 MAX_OUTPUT_RATE_HZ = 240.0
 MIN_TOKEN_CHARS = 16
 
@@ -94,10 +96,10 @@ class HubConfig:
 
     def __post_init__(self) -> None:
         _check(self.http_port, 0 <= self.http_port <= 65535, "http_port", "a port number 0..65535")
-        _check(self.output_rate_hz, 0 < self.output_rate_hz <= MAX_OUTPUT_RATE_HZ, "output_rate_hz",
-               f"in (0, {MAX_OUTPUT_RATE_HZ:g}] Hz")
+        _check(self.output_rate_hz, MIN_OUTPUT_RATE_HZ <= self.output_rate_hz <= MAX_OUTPUT_RATE_HZ, "output_rate_hz",
+               f"in [{MIN_OUTPUT_RATE_HZ:g}, {MAX_OUTPUT_RATE_HZ:g}] Hz")
         if self.deadline_s is not None:
-            _check(self.deadline_s, 0 <= self.deadline_s <= 1.0, "deadline_s", "in [0, 1] s")
+            _check(self.deadline_s, 0 < self.deadline_s <= 1.0, "deadline_s", "in (0, 1] s")
         _check(self.merge_mode, self.merge_mode in MERGE_MODES, "merge_mode", f"one of {MERGE_MODES}")
         _check(self.calibration_method, self.calibration_method in CALIBRATION_METHODS, "calibration_method",
                f"one of {CALIBRATION_METHODS}")

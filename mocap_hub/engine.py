@@ -167,8 +167,8 @@ class EngineConfig:
     render_delay_s: float | None = None
 
     def __post_init__(self) -> None:
-        if not (0 < self.output_rate_hz <= 1000):
-            raise ValueError(f"output_rate_hz must be in (0, 1000], got {self.output_rate_hz}")
+        if not (1 <= self.output_rate_hz <= 1000):  # (below 1 Hz a tick's deadline outgrows the buffers)
+            raise ValueError(f"output_rate_hz must be in [1, 1000] Hz, got {self.output_rate_hz}")
         if not (0 < self.deadline_s <= 10):
             raise ValueError(f"deadline_s must be in (0, 10], got {self.deadline_s}")
         if self.calibration_method not in ("robust", "paper"):

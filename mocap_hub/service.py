@@ -68,6 +68,11 @@ def engine_from_options(options: dict[str, Any], now_ns: Callable[[], int] = tim
     return FusionEngine(EngineConfig(**{k: v for k, v in options.items() if k in known}), now_ns=now_ns)
 
 
+def _wake(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
+
+
 def jsonable(value: Any) -> Any:
     """Engine statistics and calibration as plain JSON values (NaN and infinities as None)."""
     if isinstance(value, dict):
@@ -154,6 +159,10 @@ class HubService:
         self._sink_error_logged: set[str] = set()
         self._closing: set[asyncio.Future[None]] = set()
         self._tick_errors_logged: set[str] = set()
+        #: called with the exception if the hub's tasks fail (the serve command then exits, for systemd to restart)
+        self.on_failure: list[Callable[[BaseException], None]] = []
+        self._tick_sleep: asyncio.Future[None] | None = None  # the tick loop's wait, woken early by a rate change
+        self._regrid = False
 
     # --- lifecycle ------------------------------------------------------------------------------------------------
     def add_sink(self, sink: OutputSink) -> None:
@@ -192,6 +201,8 @@ class HubService:
         except* Exception as group:
             for exc in group.exceptions:
                 log.critical("hub task failed: %r", exc, exc_info=exc)
+            for hook in self.on_failure:
+                hook(group.exceptions[0])
             raise
 
     async def stop(self) -> None:
@@ -223,15 +234,34 @@ class HubService:
     def running(self) -> bool:
         return self._runner is not None and not self._runner.done()
 
+    @property
+    def failed(self) -> bool:
+        """The hub's tasks ended on an error (ingest and ticks have stopped; /api/health says so)."""
+        runner = self._runner
+        return runner is not None and runner.done() and not runner.cancelled() and runner.exception() is not None
+
     # --- the tick loop ---------------------------------------------------------------------------------------------
     async def _tick_loop(self) -> None:
+        loop = asyncio.get_running_loop()
         next_ns = self._now_ns()
         while True:
+            if self._regrid:  # the rate changed: the next tick one new period from now, not from the old grid
+                self._regrid = False
+                next_ns = self._now_ns()
             period_ns = round(1e9 / self.output_rate_hz)
             next_ns += period_ns
             late_ns = self._now_ns() - next_ns
             if late_ns < 0:
-                await asyncio.sleep(-late_ns / 1e9)
+                # asyncio.sleep's own mechanism (a future and a timer), kept so that a rate change can end it
+                self._tick_sleep = wake = loop.create_future()
+                timer = loop.call_later(-late_ns / 1e9, _wake, wake)
+                try:
+                    await wake
+                finally:
+                    timer.cancel()
+                    self._tick_sleep = None
+                if self._regrid:
+                    continue
             else:
                 if late_ns > period_ns:  # a stall: skip the missed ticks instead of bursting them out
                     self.tick_overruns += late_ns // period_ns
@@ -368,6 +398,9 @@ class HubService:
             if "output_rate_hz" in changes:
                 self.output_rate_hz = float(changes["output_rate_hz"])
                 self.broadcaster.output_rate_hz = self.output_rate_hz
+                self._regrid = True
+                if self._tick_sleep is not None:
+                    _wake(self._tick_sleep)
             self._on_event(self._now_ns(), "configure", {"changes": changes})
         return self.settings()
 

@@ -166,6 +166,8 @@ def test_stats_configure_and_sensor_lifecycle(rng: np.random.Generator, tmp_path
 def test_engine_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="output_rate_hz"):
         EngineConfig(output_rate_hz=0)
+    with pytest.raises(ValueError, match="output_rate_hz"):
+        EngineConfig(output_rate_hz=0.5)  # below 1 Hz a tick's deadline outgrows the alignment's buffers
     with pytest.raises(ValueError, match="calibration_method"):
         EngineConfig(calibration_method="guess")
     with pytest.raises(ValueError, match="locality_k"):

@@ -89,9 +89,10 @@ def test_bad_settings_name_the_setting_and_the_source(tmp_path: Path) -> None:
         load_config({}, None, {"MOCAP_HUB_HTTP_PORT": "eighty"})
     with pytest.raises(ConfigError, match="merge_mode"):
         load_config({"merge_mode": "median"}, None, {})
-    result = subprocess.run([sys.executable, "-m", "mocap_hub", "serve", "--output-rate", "0"],
-                            capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
-    assert result.returncode == 2 and "output_rate_hz" in result.stderr
+    for rate in ("0", "0.05"):  # (0.05 Hz once passed this check and failed later, on the deadline it implies)
+        result = subprocess.run([sys.executable, "-m", "mocap_hub", "serve", "--output-rate", rate],
+                                capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
+        assert result.returncode == 2 and "output_rate_hz" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_help_lists_every_subcommand_and_setting() -> None:
