@@ -1477,6 +1477,10 @@ class RuntimeCalibrator:
     def state(self, sensor_id: str) -> CalibrationState:
         return _STATES[self._s.state[self._require(sensor_id)]]
 
+    def is_manual(self, sensor_id: str) -> bool:
+        """The sensor's pose was set by hand (set()): it stays until reset."""
+        return bool(self._s.manual[self._require(sensor_id)])
+
     @property
     def world_anchor(self) -> str | None:
         """The sensor whose pose currently holds the world frame fixed."""

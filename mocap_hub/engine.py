@@ -1104,6 +1104,8 @@ class FusionEngine:
         self._watch_state = state
         bad = (state[:, 0] >= _WATCH_TICKS) & ((state[:, 1] > _WATCH_RESIDUAL_M) | (state[:, 2] < _WATCH_MATCHED))
         for s in np.flatnonzero(bad).tolist():
+            if self._calibrator.is_manual(sensor_ids[s]):
+                continue  # a pose set by hand is the user's word until they reset it (docs/calibration.md)
             log.info("calibration of %s disagrees with the fused persons (%.2f m, %.0f%% matched); reset",
                      sensor_ids[s], state[s, 1], 100 * state[s, 2])  # fmt: skip
             was_locked = self._calibrator.state(sensor_ids[s]) == CalibrationState.LOCKED

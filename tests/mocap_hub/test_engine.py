@@ -163,6 +163,22 @@ def test_stats_configure_and_sensor_lifecycle(rng: np.random.Generator, tmp_path
     engine.reset_calibration("k2")
 
 
+def test_a_pose_set_by_hand_stays_until_reset(rng: np.random.Generator) -> None:
+    # k3 set 0.5 m off by hand: its views disagree with the fused person by 0.5 m, which makes the pose watch reset
+    # a sensor the run-time calibration placed; one the user placed stays (docs/api.md), however it fits.
+    room = Room(FusionEngine(EngineConfig()), rng)
+    wrong = room.poses["k3"].copy()
+    wrong[0, 3] += 0.5
+    room.engine.set_calibration("k3", wrong)
+    for k in range(90):  # 3 s: the watch would have reset it after about 1 s
+        room.step(k)
+    k3 = next(c for c in room.engine.calibration() if c.sensor_id == "k3")
+    assert k3.method == "manual" and k3.state.value == "locked"
+    np.testing.assert_array_equal(k3.world_from_sensor, wrong)
+    room.engine.reset_calibration("k3")
+    assert next(c for c in room.engine.calibration() if c.sensor_id == "k3").method != "manual"
+
+
 def test_engine_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="output_rate_hz"):
         EngineConfig(output_rate_hz=0)
