@@ -32,9 +32,11 @@ from typing import IO, Any
 import numpy as np
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
+from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType, Writer
 
 from mocap_hub import __version__
+from shared.errors import ReaderError
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +176,9 @@ class Recorder:
 
 
 class RecordingReader:
-    """Reads a recording in file order; a truncated or damaged tail ends the messages instead of raising."""
+    """Reads a recording in file order; a truncated or damaged tail ends the messages instead of raising.
+
+    A file that is not MCAP at all (another format, empty) raises shared.errors.ReaderError on the first read."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -186,6 +190,9 @@ class RecordingReader:
         channels: dict[int, tuple[str, str, bytes]] = {}
         read = 0
         with open(self.path, "rb") as file:
+            if file.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                raise ReaderError(f"{self.path}: not an MCAP recording (it does not begin with MCAP's magic bytes)")
+            file.seek(0)
             records = StreamReader(file, record_size_limit=1 << 30).records
             while True:
                 try:
@@ -241,6 +248,7 @@ class RecordingManager:
         self.active_id: str | None = None
         self._snapshot = snapshot
         self._metadata = metadata or {}
+        self._stopped: dict[str, tuple[int, int]] = {}  # recordings this hub stopped: (started_wall_ns, messages)
 
     def start(self, name: str | None = None) -> RecordingInfo:
         """Open a new recording; RuntimeError if one is running, ValueError for a bad name, FileExistsError."""
@@ -249,7 +257,8 @@ class RecordingManager:
         if name is None:
             name = dt.datetime.now(dt.UTC).strftime("rec-%Y%m%dT%H%M%S.%fZ")
         if not RECORDING_ID.match(name) or name.endswith(SUFFIX):
-            raise ValueError(f"recording name {name!r}: use letters, digits, '.', '-', '_' (at most 100)")
+            raise ValueError(f"recording name {name!r}: a letter or digit, then letters, digits, '.', '-', '_' "
+                             f"(at most 100 in all; not ending in {SUFFIX})")
         recorder = Recorder(self.directory / f"{name}{SUFFIX}", metadata=self._metadata)
         self.active, self.active_id = recorder, name
         if self._snapshot is not None:
@@ -263,6 +272,7 @@ class RecordingManager:
             raise RuntimeError("no recording is running")
         recorder, name = self.active, self.active_id
         self.active = self.active_id = None
+        self._stopped[name] = (recorder.started_wall_ns, recorder.messages)  # no more writes come once detached
         return recorder, name
 
     def path(self, recording_id: str) -> Path:
@@ -279,7 +289,10 @@ class RecordingManager:
         if recording_id == self.active_id and self.active is not None:
             return RecordingInfo(recording_id, path, "recording", self.active.size_bytes,
                                  self.active.started_wall_ns, self.active.messages)
-        return RecordingInfo(recording_id, path, "finished", path.stat().st_size)
+        stopped = self._stopped.get(recording_id)
+        if stopped is not None:
+            return RecordingInfo(recording_id, path, "finished", path.stat().st_size, *stopped)
+        return RecordingInfo(recording_id, path, "finished", path.stat().st_size)  # made before this hub started
 
     def list(self) -> list[RecordingInfo]:
         if not self.directory.is_dir():
@@ -308,7 +321,9 @@ def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, A
         config = HubConfig(**known)
     except (TypeError, ValueError):
         config = HubConfig()
-    return config.engine_options()
+    # Not the live hub's calibration file: a replay would load it and save its own results over it (a replay
+    # starts from the recording's calibration snapshot; --calibration-path gives it a file of its own).
+    return {**config.engine_options(), "calibration_path": None}
 
 
 def replay(
@@ -338,6 +353,10 @@ def replay(
 
     engine: Any = None
     ingest: Ingest | None = None
+    if "output_rate_hz" in options:  # checked before the grid is made of it (and before the file is opened)
+        from mocap_hub.engine import EngineConfig
+
+        EngineConfig(output_rate_hz=options["output_rate_hz"])
     regrid_period_ns = round(1e9 / options["output_rate_hz"]) if "output_rate_hz" in options else None
     next_tick_ns: int | None = None
     seq = 0

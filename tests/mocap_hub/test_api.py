@@ -73,8 +73,10 @@ async def test_every_endpoint(tmp_path: Path) -> None:
                 await hub.until(lambda: hub.frames() >= 3)
                 stopped = await http.post("/api/recordings", json={"action": "stop"})
                 assert stopped.status_code == 200 and stopped.json()["state"] == "finished"
+                assert stopped.json()["messages"] >= 2 and stopped.json()["started_wall_ns"] > 0
                 listed = (await http.get("/api/recordings")).json()
                 assert [r["id"] for r in listed] == ["take-1"]
+                assert listed[0]["messages"] == stopped.json()["messages"]  # known once finished too
                 download = await http.get("/api/recordings/take-1")
                 assert download.status_code == 200 and download.content[:5] == b"\x89MCAP"
                 saved = tmp_path / "download.mcap"

@@ -175,3 +175,44 @@ def test_export_to_json_lines(session: tuple[Path, HubService], tmp_path: Path) 
     assert len(body["joints_m"]) == 20 and len(body["states"]) == 20
     spine = np.array(body["joints_m"][1], dtype=float)
     assert 0.5 < np.linalg.norm(spine) < 8.0  # metres from the sensor, in its own frame
+
+
+def test_a_replay_leaves_the_hubs_calibration_file_alone(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The recording names the live hub's calibration file among its settings; a replay that loaded and saved it
+    # would put its own results in place of the hub's, which the hub loads at its next start.
+    live_file = tmp_path / "calibration.json"
+    path, _ = _record_session(tmp_path, duration_s=2.0, calibration_path=str(live_file))
+    assert live_file.exists()  # the live hub saved its calibration as it converged
+    live_file.unlink()
+    assert hub_main(["fuse", str(path), "--json"]) == 0
+    assert '"persons"' in capsys.readouterr().out
+    assert not live_file.exists()
+    own_file = tmp_path / "replay-calibration.json"
+    assert hub_main(["fuse", str(path), "--json", "--calibration-path", str(own_file)]) == 0
+    assert own_file.exists() and not live_file.exists()  # a file of its own when asked for one
+
+
+def test_the_commands_refuse_what_is_not_a_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from shared.errors import ReaderError
+
+    garbage, empty = tmp_path / "garbage.mcap", tmp_path / "empty.mcap"
+    garbage.write_bytes(b"# not a recording\n" * 10)
+    empty.write_bytes(b"")
+    for bad in (garbage, empty):
+        with pytest.raises(ReaderError, match="not an MCAP recording"):
+            next(RecordingReader(bad).messages())
+        assert hub_main(["fuse", str(bad), "--json"]) == 2
+        assert "not an MCAP recording" in capsys.readouterr().err
+        assert hub_main(["export", str(bad), "--jsonl", str(tmp_path / "out.jsonl")]) == 2
+        assert "not an MCAP recording" in capsys.readouterr().err
+    assert hub_main(["fuse", str(tmp_path), "--json"]) == 1  # a folder: the system's reason, one line
+    assert "directory" in capsys.readouterr().err.lower()
+
+
+def test_fuse_refuses_an_output_rate_below_1_hz(session: tuple[Path, HubService],
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    path, _ = session
+    for rate in ("0.5", "1e-300", "-1"):
+        assert hub_main(["fuse", str(path), "--json", "--output-rate", rate]) == 2
+        err = capsys.readouterr().err
+        assert "output_rate_hz" in err and "Traceback" not in err
