@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -38,20 +39,29 @@ class DemoPlan:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", default="arc3", help="simulated rig: a preset (arc3, ring4, pair30) or a TOML file")
-    parser.add_argument("--preset", default="typical", help="sensor preset: typical, ideal or harsh (default typical)")
+    # (the names checked in plan_demo: importing the simulator to list them would slow every mocap-hub command)
+    parser.add_argument("--preset", default="typical",
+                        help="sensor error preset: typical, ideal, harsh or measured (default typical)")
     parser.add_argument("--scenario", default="turntable",
-                        help="what the simulated actor does: static, turntable, walk, occlusion, sensor_moved, "
-                             "two_people, clock_skew (default turntable)")
+                        help="what the simulated actor does: static, turntable, walk (= walk_circle), walk_figure8, "
+                             "occlusion, sensor_moved, two_people, clock_skew (default turntable)")
     parser.add_argument("--motion", default=None, help="a BVH file for the simulated actor (default: the CMU clip)")
     parser.add_argument("--seed", type=int, default=1, help="simulator seed (default 1)")
     parser.add_argument("--replay", default=None, metavar="NAME|FILE",
                         help="replay a recording instead of simulating: 'kinectmultitrack' (two real Kinect v2, "
                              "shipped) or a JSON Lines import file; one node per sensor in it")
     parser.add_argument("--http-port", type=int, default=8600, help="viewer and API port (default 8600; 0 = any free)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
+    parser.add_argument("--duration", type=_positive_seconds, default=None, metavar="S",
                         help="stop by itself after S seconds (default: run until Ctrl+C)")
     parser.add_argument("--hub-arg", action="append", default=[], metavar="ARG",
                         help="extra argument passed to `mocap-hub serve` (repeatable), e.g. --hub-arg=--merge-mode=table")
+
+
+def _positive_seconds(text: str) -> float:
+    value = float(text)
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number of seconds")
+    return value
 
 
 def plan_demo(args: argparse.Namespace) -> DemoPlan:
@@ -70,9 +80,17 @@ def plan_demo(args: argparse.Namespace) -> DemoPlan:
         sources = tuple(f"replay:{path}#{s}?pace=realtime&loop=1&start_ns={start_ns}" for s in sensors)
         return DemoPlan(hub_args, sources, f"replay of {path.name}: {len(sources)} sensors ({', '.join(sensors)})")
 
-    from mocap_node.sim import load_rig
+    from mocap_node.sim import PRESETS, SCENARIOS, load_rig
 
-    rig = load_rig(args.rig)
+    # Checked here, before any process starts: a node refusing its source would leave a hub with no sensors.
+    if args.preset not in PRESETS:
+        raise SystemExit(f"mocap-hub demo: unknown preset {args.preset!r}; known: {', '.join(PRESETS)}")
+    if args.scenario not in SCENARIOS:
+        raise SystemExit(f"mocap-hub demo: unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}")
+    try:
+        rig = load_rig(args.rig)
+    except (ValueError, OSError) as exc:
+        raise SystemExit(f"mocap-hub demo: {exc}") from None
     query = f"preset={args.preset}&seed={args.seed}&scenario={args.scenario}"
     if args.motion:
         query += f"&motion={quote(str(Path(args.motion).resolve()))}"
@@ -138,6 +156,10 @@ def run_demo(args: argparse.Namespace) -> int:
             while not stop.is_set():
                 if hub.poll() is not None:
                     log.error("the hub exited with code %s", hub.returncode)
+                    return 1
+                if all(node.poll() is not None for node in nodes):
+                    log.error("every node exited (codes %s); see their messages above",
+                              sorted({node.returncode for node in nodes}))
                     return 1
                 if deadline is not None and time.monotonic() >= deadline:
                     break

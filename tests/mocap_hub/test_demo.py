@@ -75,3 +75,22 @@ async def test_demo_serves_fused_skeletons_and_stops_on_ctrl_c(
     assert process.wait(timeout=20) == 0
     assert process.stdout is not None
     assert "stopped" in process.stdout.read()
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--scenario", "nope"], "unknown scenario 'nope'"),
+    (["--preset", "nope"], "unknown preset 'nope'"),
+    (["--rig", "nope"], "nope"),
+])
+def test_a_bad_option_stops_the_demo_before_any_process_starts(flags: list[str], named: str) -> None:
+    # Checked up front: a node refusing its source used to leave a hub running with no sensors, until killed.
+    result = subprocess.run([sys.executable, "-m", "mocap_hub", "demo", "--http-port", "0", *flags],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode != 0 and named in result.stderr
+    assert "viewer:" not in result.stdout and "Traceback" not in result.stderr
+
+
+def test_a_duration_must_be_positive() -> None:
+    result = subprocess.run([sys.executable, "-m", "mocap_hub", "demo", "--duration", "-1"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "positive number of seconds" in result.stderr
