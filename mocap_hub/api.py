@@ -40,11 +40,15 @@ API_VERSION = "1.0"
 STATIC_DIR = Path(__file__).parent / "viewer" / "static"
 #: tolerance for a hand-set transform's rotation part to count as a rotation
 ROTATION_TOLERANCE = 1e-3
+#: a hand-set sensor position farther than this from the world origin is a typo (a room, not a stadium)
+MAX_TRANSLATION_M = 100.0
 
 
 # --- models (they document the OpenAPI spec) -------------------------------------------------------------------
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A request body: no unknown keys, and no coercion ("30" is not a number, "yes" not a boolean)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class Health(BaseModel):
@@ -237,6 +241,9 @@ def _rigid_transform(matrix: list[list[float]]) -> np.ndarray:
     rotation = m[:3, :3]
     if not np.allclose(rotation @ rotation.T, np.eye(3), atol=ROTATION_TOLERANCE) or np.linalg.det(rotation) < 0:
         raise HTTPException(422, detail="world_from_sensor's upper-left 3x3 must be a rotation (orthonormal, det +1)")
+    if np.abs(m[:3, 3]).max() > MAX_TRANSLATION_M or np.linalg.norm(m[:3, 3]) > MAX_TRANSLATION_M:  # (no overflow)
+        raise HTTPException(422, detail=f"world_from_sensor's translation must be within {MAX_TRANSLATION_M:g} m "
+                                        f"of the world origin (metres, not millimetres)")
     return m
 
 
@@ -369,7 +376,7 @@ def create_app(
         if unknown:
             raise HTTPException(422, detail=f"unknown sensor ids {unknown}; known: {sorted(hub.ingest.sensors)}")
         try:
-            hub.set_potential_references(body.sensor_ids)
+            hub.set_potential_references(list(dict.fromkeys(body.sensor_ids)))  # each once, in the order given
         except ValueError as exc:
             raise HTTPException(422, detail=str(exc)) from None
         return hub.settings()

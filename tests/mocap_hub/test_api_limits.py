@@ -1,5 +1,5 @@
 """The REST API at its edges, against the real app under uvicorn: values JSON cannot carry, rates at their limits,
-a rate change on a sleeping tick loop, and a hub whose tasks died."""
+a rate change on a sleeping tick loop, a hub whose tasks died, values of the wrong type or scale."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 
 import httpx
-from hub_fixtures import running_hub
+import zmq.asyncio
+from hub_fixtures import ScriptedNode, running_hub
 
 JSON = {"content-type": "application/json"}
 
@@ -79,3 +80,34 @@ async def test_health_says_failed_when_the_hubs_tasks_die(tmp_path: Path) -> Non
         assert hub.service.failed and not hub.service.running
         status = await http.get("/api/status")  # the API still answers
         assert status.status_code == 200 and status.json()["running"] is False
+
+
+async def test_no_coercion_no_far_poses_and_references_once(tmp_path: Path) -> None:
+    async with running_hub(tmp_path) as hub, httpx.AsyncClient(base_url=hub.http_url, timeout=5) as http:
+        ctx = zmq.asyncio.Context()
+        nodes = [ScriptedNode(ctx, hub.zmq_endpoint, sensor_id) for sensor_id in ("k1", "k2")]
+        try:
+            for node in nodes:
+                await node.join()
+            for change in ({"output_rate_hz": "30"}, {"output_rate_hz": True}, {"smoothing": "yes"},
+                           {"flip_repair": "false"}, {"smoothing": 1}):
+                r = await http.put("/api/config", json=change)
+                assert r.status_code == 422, (change, r.text)
+            assert (await http.put("/api/config", json={"output_rate_hz": 60})).json()["output_rate_hz"] == 60.0
+            assert hub.service.output_rate_hz == 60.0 and hub.engine.config.smoothing is False
+
+            far = [[1.0, 0.0, 0.0, 1e300], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+            r = await http.put("/api/calibration/k2", json={"world_from_sensor": far})
+            assert r.status_code == 422 and "within 100 m" in r.json()["detail"]
+            far[0][3] = 3000.0  # millimetres by mistake
+            assert (await http.put("/api/calibration/k2", json={"world_from_sensor": far})).status_code == 422
+            far[0][3] = 3.0
+            assert (await http.put("/api/calibration/k2", json={"world_from_sensor": far})).status_code == 200
+
+            r = await http.put("/api/reference", json={"sensor_ids": ["k2", "k1", "k2", "k2"]})
+            assert r.status_code == 200 and r.json()["potential_references"] == ["k2", "k1"]
+            assert hub.engine.config.potential_references == ("k2", "k1")
+        finally:
+            for node in nodes:
+                node.close()
+            ctx.destroy(linger=0)
