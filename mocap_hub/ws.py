@@ -490,11 +490,18 @@ class SkeletonBroadcaster:
 @router.websocket("/ws/skeleton")
 async def skeleton_stream(websocket: WebSocket) -> None:
     broadcaster: SkeletonBroadcaster = websocket.app.state.hub.broadcaster
-    format = websocket.query_params.get("format", "json")
-    sensors_flag = websocket.query_params.get("sensors", "0")
+    query = websocket.query_params
+    format = query.get("format", "json")
+    sensors_flag = query.get("sensors", "0")
     await websocket.accept()
-    if format not in FORMATS or sensors_flag not in ("0", "1"):
-        reason = f"bad query: format must be one of {FORMATS} (got {format!r}), sensors 0 or 1 (got {sensors_flag!r})"
+    problems = [f"{name} given {len(query.getlist(name))} times" for name in ("format", "sensors")
+                if len(query.getlist(name)) > 1]
+    if format not in FORMATS:
+        problems.append(f"format must be one of {FORMATS} (got {format!r})")
+    if sensors_flag not in ("0", "1"):
+        problems.append(f"sensors must be 0 or 1 (got {sensors_flag!r})")
+    if problems:
+        reason = "bad query: " + "; ".join(problems)
         await websocket.send_text(json.dumps({"type": "error", "detail": reason}))
         await websocket.close(code=CLOSE_BAD_REQUEST, reason=reason[:120])
         return

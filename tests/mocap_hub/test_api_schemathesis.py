@@ -41,10 +41,14 @@ def test_no_input_makes_the_api_fail(case: schemathesis.Case) -> None:
 
 async def test_malformed_websocket_input(tmp_path: Path) -> None:
     async with running_hub(tmp_path) as hub:
-        for query in ("format=xml", "sensors=2", "format=%00", "sensors=1&format=json;drop"):
+        for query, named, not_named in (("format=xml", "format", "sensors"), ("sensors=2", "sensors", "format"),
+                                         ("format=%00", "format", "sensors"),
+                                         ("sensors=1&format=json;drop", "format", "sensors"),
+                                         ("format=json&format=msgpack", "format given 2 times", "sensors")):
             async with websockets.connect(f"{hub.ws_url}/ws/skeleton?{query}") as ws:
                 message = json.loads(await ws.recv())
                 assert message["type"] == "error" and "bad query" in message["detail"]
+                assert named in message["detail"] and not_named not in message["detail"], message  # only what is wrong
                 with pytest.raises(websockets.ConnectionClosed) as closed:
                     await ws.recv()
                 assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008  # policy violation, not 1011
