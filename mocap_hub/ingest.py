@@ -211,6 +211,8 @@ class Ingest:
         self.endpoint: str | None = None
         self.on_packet = on_packet
         self.on_event = on_event
+        #: with CURVE keys: may this key (z85) claim this sensor id? (mocap_hub.security.IngestSecurity.may_claim)
+        self.may_claim: Callable[[str, str], bool] | None = None
         self._lost_after_ns = int(lost_after_s * 1e9)
         #: None: MIN_DRAIN_GAP_NS (read at each use)
         self._min_drain_gap_ns = None if min_drain_gap_s is None else round(min_drain_gap_s * 1e9)
@@ -640,6 +642,12 @@ class Ingest:
                          "HELLO for sensor %r from peer %r", hello.sensor_id, sensor_id)
             return
         sensor = self.sensors.get(sensor_id)
+        if sensor is None and peer_key is not None and self.may_claim is not None and not self.may_claim(sensor_id,
+                                                                                                        peer_key):
+            self.rejects["claim"] += 1
+            self._warn("claim", "HELLO for sensor %r with key %s refused: the id has an authorised key of its own",
+                       sensor_id, peer_key)
+            return
         try:
             # Again on a repeated HELLO: the node restarted or reconnected, so the engine restarts its clock
             # model (its calibration stays).

@@ -321,6 +321,15 @@ class IngestSecurity:
     def node_name(self, user_id: str | None) -> str | None:
         return None if self._authenticator is None else self._authenticator.node_name(user_id)
 
+    def may_claim(self, sensor_id: str, user_id: str) -> bool:
+        """A sensor id with an authorised key of its own name (authorized_nodes/ID.key, as `mocap-hub keys` names
+        them) is that key's alone; any other id may be claimed by any authorised key (a node's key named after its
+        host, say)."""
+        if self._authenticator is None:
+            return True
+        own = [key for key, name in self._authenticator.keys().items() if name == sensor_id]
+        return not own or user_id.encode() in own
+
     def stats(self) -> dict[str, Any]:
         authenticator = self._authenticator
         return {

@@ -132,6 +132,8 @@ class HubService:
         #: CURVE on the node link when keys are configured (ConfigError now if they are unusable)
         self.security = (IngestSecurity(HubKeys.load(config.keys_dir), on_refused=self._on_refused, now_ns=now_ns)
                          if config.keys_dir else None)
+        if self.security is not None:
+            self.ingest.may_claim = self.security.may_claim
         #: the last recording that stopped on an error: {"id", "error"}
         self.recording_error: dict[str, str] | None = None
         self.sinks: list[OutputSink] = list(sinks)

@@ -152,6 +152,28 @@ async def test_a_sensor_id_belongs_to_the_key_that_first_said_hello(tmp_path: Pa
         assert ingest.sensors["k1"].first_seen_ns > joined_ns  # its HELLO was taken
 
 
+async def test_a_sensor_id_with_a_key_of_its_own_name_is_that_keys_alone(tmp_path: Path) -> None:
+    # `mocap-hub keys DIR k1 k2` names each key after its sensor: k1's key cannot be the first to claim k2 (it
+    # could before, the binding being to whichever key said HELLO first); an id with no key of its name stays open
+    # to any authorised key (keys named after hosts).
+    keys = create_keys(tmp_path / "keys", ["k1", "k2"])
+    async with running_hub(tmp_path, keys_dir=str(keys.keys_dir)) as hub:
+        ingest = hub.service.ingest
+        wrong = _link(hub.zmq_endpoint, "k2", keys.hub_public, keys.node_secrets["k1"])
+        spare = _link(hub.zmq_endpoint, "k7", keys.hub_public, keys.node_secrets["k1"])
+        async with running_link(wrong), running_link(spare):
+            async with asyncio.timeout(10):
+                await spare.wait_connected()
+            await hub.until(lambda: ingest.rejects["claim"] >= 2, timeout_s=10)  # its HELLOs, resent, refused
+            assert not wrong.connected and "k2" not in ingest.sensors and "k2" not in hub.engine.stats()["sensors"]
+        assert ingest.sensors["k7"].peer_key == _z85_public(keys.authorized["k1"])
+        right = _link(hub.zmq_endpoint, "k2", keys.hub_public, keys.node_secrets["k2"])
+        async with running_link(right):
+            async with asyncio.timeout(10):
+                await right.wait_connected()
+        assert ingest.sensors["k2"].peer_key == _z85_public(keys.authorized["k2"])
+
+
 async def test_without_keys_a_live_identity_cannot_be_taken_and_the_hub_warns(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level(logging.WARNING, logger="mocap_hub.security")
