@@ -27,6 +27,7 @@ ZMQ_EVENTS itself and drains on the next loop pass if a message is waiting.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import logging
 import time
@@ -56,6 +57,10 @@ RECONNECT_IVL_MAX_MS = 1000
 # ZMTP heartbeats notice a dead TCP peer (hub host gone without closing) well inside hub_timeout_s.
 ZMTP_HEARTBEAT_IVL_MS = 1000
 ZMTP_HEARTBEAT_TIMEOUT_MS = 3000
+# HELLOs unanswered on a live connection before the link drops it and dials again. A ROUTER without handover that
+# still held our identity on an older connection when this one arrived (a hub stalled past the heartbeat timeout,
+# then resumed) never reads this one, even once the old one is gone: only a new connection gets through.
+REDIAL_AFTER_HELLOS = 3
 # pyzmq's constants are enums, and arithmetic on them builds a new enum member (microseconds each, at every
 # frame): the link uses them as plain ints.
 _EVENTS = int(zmq.EVENTS)
@@ -87,6 +92,7 @@ class LinkCounters:
     messages_rejected: int = 0  # hub messages that failed to decode or made no sense for a node
     hellos_sent: int = 0
     connects: int = 0  # times the hub went from silent to answering
+    redials: int = 0  # connections dropped and dialled again because the hub did not answer on them
 
 
 def load_curve_keys(server_key: Path, secret_key: Path) -> tuple[bytes, bytes, bytes]:
@@ -143,6 +149,8 @@ class HubLink:
         self._last_reject_warn_ns: int | None = None
         self._closed = False
         self._hello_due = True
+        self._transport_up = False  # a ZMTP connection is up (monitor events), whether or not the hub answers
+        self._unanswered_hellos = 0  # HELLOs sent on it while disconnected
         self.sensor_id = hello.sensor_id
         try:
             protocol.encode(hello)  # a HELLO the protocol refuses would be refused forever: fail now
@@ -218,6 +226,7 @@ class HubLink:
             return
         self._connected = connected
         if connected:
+            self._unanswered_hellos = 0
             self.counters.connects += 1
             log.info("hub %s connected (%s)", self.config.hub, why)
             self._flush_queue()
@@ -312,6 +321,10 @@ class HubLink:
                 next_hello_ns = now
             if self._hello_due or (not self._connected and now >= next_hello_ns):
                 self._hello_due = False
+                if not self._connected and self._transport_up:
+                    self._unanswered_hellos += 1
+                    if self._unanswered_hellos > REDIAL_AFTER_HELLOS:
+                        self._redial()
                 self._send_control(self._hello)
                 next_hello_ns = now + int(cfg.hello_interval_s * 1e9)
             if self._connected and now >= next_heartbeat_ns:
@@ -328,6 +341,18 @@ class HubLink:
             except TimeoutError:
                 pass
 
+    def _redial(self) -> None:
+        """Drop the connection the hub does not answer on and dial again (REDIAL_AFTER_HELLOS)."""
+        self._unanswered_hellos = 0
+        self._transport_up = False
+        self.counters.redials += 1
+        self._warn_rate_limited(
+            "hub %s does not answer HELLO on a live connection; dialling again (is another node using sensor id "
+            "%r, or this node's key not the one for that id?)", self.config.hub, self.sensor_id)
+        with contextlib.suppress(zmq.ZMQError):  # (already dropped by ZeroMQ: connect alone dials again)
+            self.socket.disconnect(self.config.hub)
+        self.socket.connect(self.config.hub)
+
     async def _monitor_loop(self) -> None:
         while True:
             event = parse_monitor_message(await self._monitor.recv_multipart())
@@ -335,8 +360,11 @@ class HubLink:
                 # A new connection may be a restarted hub that has never heard of us: introduce ourselves now
                 # rather than waiting for the next HELLO tick.
                 log.debug("connection to %s up; sending HELLO", self.config.hub)
+                self._transport_up = True
+                self._unanswered_hellos = 0
                 self._request_hello()
             elif event["event"] == zmq.EVENT_DISCONNECTED:
+                self._transport_up = False
                 self._set_connected(False, "connection lost")
             elif event["event"] & _HANDSHAKE_FAILED:
                 # Most often CURVE keys that do not match the hub's (or CURVE on one side only): say so, since

@@ -14,6 +14,7 @@ import pytest
 import zmq
 import zmq.asyncio
 import zmq.auth
+from zmq.utils.monitor import parse_monitor_message
 
 from mocap_node.config import NodeConfig
 from mocap_node.transport import HubLink, LinkCounters
@@ -319,6 +320,34 @@ async def test_hub_restart_on_the_same_port_reconnects(context: zmq.asyncio.Cont
         link.send_frame(frame(99))
         _, sent = await hub.expect(protocol.Frame)
         assert isinstance(sent, protocol.Frame) and sent.seq == 99
+    hub.close()
+
+
+async def test_a_connection_the_hub_never_reads_is_dropped_and_dialled_again(context: zmq.asyncio.Context) -> None:
+    # How a hub that stalled past the heartbeat timeout locked a node out: the node's new connection reached the
+    # ROUTER while an older one still held its identity, and a ROUTER without handover never reads such a
+    # connection, even after the older one has gone. Here the older connection is a ghost DEALER with the id.
+    hub = Hub(context)
+    handshakes = hub.socket.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED)
+    ghost = context.socket(zmq.DEALER)
+    ghost.linger = 0
+    ghost.setsockopt(zmq.IDENTITY, HELLO.sensor_id.encode())
+    ghost.connect(hub.endpoint)
+    await ghost.send_multipart(protocol.encode(HELLO))
+    identity, _ = await hub.expect(protocol.Hello)  # the ROUTER knows the id now, on the ghost's connection
+    counters = LinkCounters()
+    link = HubLink(fast_config(hub.endpoint), HELLO, context=context, counters=counters)
+    async with running(link):
+        async with asyncio.timeout(WAIT_S):
+            for _ in range(2):  # the ghost's connection and the link's, which the ROUTER leaves unread
+                parse_monitor_message(await handshakes.recv_multipart())
+        ghost.close(linger=0)  # the id is free again, but the link's connection stays unread
+        await hub.expect(protocol.Hello)  # heard only on a new connection
+        assert counters.redials >= 1
+        await hub.send(identity, protocol.Config(settings={}))
+        await connected(link)
+    hub.socket.disable_monitor()
+    handshakes.close(linger=0)
     hub.close()
 
 
