@@ -243,9 +243,10 @@ KINDS = ("sim", "replay", "ntu", "recording", "bridge", "azure", "kinect_v1")
 def _probe_sim() -> tuple[bool, str]:
     try:
         importlib.import_module("mocap_node.sources.simulated")
+        from mocap_node.sim.rig import available_rigs
     except ImportError as exc:
         return False, f"the simulator did not import: {exc}"
-    return True, "built in: sim:arc3/1 (rigs arc3, ring4, pair30)"
+    return True, f"built in: sim:arc3/1 (rigs {', '.join(available_rigs())}, or a rig TOML file)"
 
 
 def _probe_recording() -> tuple[bool, str]:
