@@ -22,7 +22,7 @@ from typing import Any
 import zmq.asyncio
 
 import mocap_node
-from mocap_node.config import SMOOTHING_MODES, NodeConfig
+from mocap_node.config import MIN_RATE_HZ, SMOOTHING_MODES, NodeConfig
 from mocap_node.pipeline import SensorPipeline, Smoothing
 from mocap_node.sources.base import PacedSource, SensorFrame, SkeletonSource
 from mocap_node.transport import HubLink, LinkCounters
@@ -76,6 +76,8 @@ class RateLimiter:
 
     @rate_hz.setter
     def rate_hz(self, value: float | None) -> None:
+        if value is not None and not MIN_RATE_HZ <= value <= 1000:  # (a hub's set_rate too: ValueError, ignored)
+            raise ValueError(f"rate limit must be in [{MIN_RATE_HZ:g}, 1000] Hz, got {value!r}")
         self._rate_hz = value
         self._period_ns = None if value is None else int(1e9 / value)
         self._next_due_ns = None
@@ -304,8 +306,8 @@ async def run_node(
 
         try:
             source = open_source(config.source)
-        except ValueError as exc:  # a malformed spec; SensorUnavailable (hardware missing) passes through
-            raise ConfigError(f"source {config.source!r}: {exc}") from None
+        except (ValueError, OSError, EOFError) as exc:  # a malformed spec or file, a missing one; SensorUnavailable
+            raise ConfigError(f"source {config.source!r}: {exc}") from None  # (hardware missing) passes through
     stop = asyncio.Event()
     if handle_signals:
         install_stop_handlers(stop)

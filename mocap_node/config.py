@@ -41,26 +41,45 @@ def _parse_positive_float(text: str) -> float:
     return value
 
 
+#: a rate limit below this is a typo (and 1e-300 Hz made a period of infinity)
+MIN_RATE_HZ = 1.0
+
+
 def _parse_optional_rate(text: str) -> float | None:
     if text.strip().lower() in ("", "none", "native"):
         return None
     value = _parse_positive_float(text)
-    if value > 120:
-        raise ValueError(f"must be at most 120 Hz, got {text!r}")
+    if not MIN_RATE_HZ <= value <= 120:
+        raise ValueError(f"must be in [{MIN_RATE_HZ:g}, 120] Hz, got {text!r}")
     return value
+
+
+def _float_in(low: float, high: float) -> Callable[[str], float]:
+    """A parser of a finite number in [low, high]: the bounds keep a typo from a busy loop or a huge buffer."""
+
+    def parse(text: str) -> float:
+        value = float(text)
+        if not (math.isfinite(value) and low <= value <= high):
+            raise ValueError(f"must be in [{low:g}, {high:g}], got {text!r}")
+        return value
+
+    return parse
+
+
+def _int_in(low: int, high: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        value = int(text)
+        if not low <= value <= high:
+            raise ValueError(f"must be an integer in [{low}, {high}], got {text!r}")
+        return value
+
+    return parse
 
 
 def _parse_non_negative_float(text: str) -> float:
     value = float(text)
     if not math.isfinite(value) or value < 0:
         raise ValueError(f"must be a number >= 0, got {text!r}")
-    return value
-
-
-def _parse_positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise ValueError(f"must be a positive integer, got {text!r}")
     return value
 
 
@@ -129,7 +148,7 @@ class NodeConfig:
         "MODE",
     )
     smoothing_window: int = _setting(
-        3, "frames the joint average spans (smoothing = average)", _parse_positive_int, "N"
+        3, "frames the joint average spans (smoothing = average), 1-300", _int_in(1, 300), "N"
     )
     one_euro_min_cutoff_hz: float = _setting(
         ONE_EURO_MIN_CUTOFF_HZ,
@@ -145,38 +164,41 @@ class NodeConfig:
     )
     send_queue: int = _setting(
         4,
-        "frames waiting to be sent at most; when full the oldest is dropped and counted, so the newest wins",
-        _parse_positive_int,
+        "frames waiting to be sent at most (1-10000); when full the oldest is dropped and counted, so the newest "
+        "wins",
+        _int_in(1, 10_000),
         "N",
     )
     sndhwm: int = _setting(
         8,
-        "ZeroMQ send high-water mark in messages; beyond it frames are dropped and counted",
-        _parse_positive_int,
+        "ZeroMQ send high-water mark in messages (1-100000); beyond it frames are dropped and counted",
+        _int_in(1, 100_000),
         "N",
     )
     heartbeat_interval_s: float = _setting(
-        1.0, "seconds between HEARTBEATs while the hub is connected", _parse_positive_float, "S"
+        1.0, "seconds between HEARTBEATs while the hub is connected (0.05-60)", _float_in(0.05, 60.0), "S"
     )
     hello_interval_s: float = _setting(
-        1.0, "seconds between HELLOs while no hub has answered", _parse_positive_float, "S"
+        1.0, "seconds between HELLOs while no hub has answered (0.05-60)", _float_in(0.05, 60.0), "S"
     )
     hub_timeout_s: float = _setting(
         3.0,
-        "seconds of silence from the hub after which it counts as disconnected",
-        _parse_positive_float,
+        "seconds of silence from the hub after which it counts as disconnected (0.5-3600; the hub pings every "
+        "0.5 s)",
+        _float_in(0.5, 3600.0),
         "S",
     )
     status_interval_s: float = _setting(
         10.0,
-        "seconds between status lines in the log (frames read, sent, dropped, hub connected)",
-        _parse_positive_float,
+        "seconds between status lines in the log (frames read, sent, dropped, hub connected), 0.1-86400",
+        _float_in(0.1, 86_400.0),
         "S",
     )
     shutdown_timeout_s: float = _setting(
         1.5,
-        "seconds the clean stop (closing the source, sending BYE) may take; the process then exits anyway",
-        _parse_positive_float,
+        "seconds the clean stop (closing the source, sending BYE) may take, 0.1-60; the process then exits "
+        "anyway",
+        _float_in(0.1, 60.0),
         "S",
     )
     # A Path-typed field() like the others; ruff cannot see that _setting wraps dataclasses.field.
@@ -233,6 +255,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path}: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path}: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {path}: not UTF-8 text, as TOML must be ({exc.reason} at byte {exc.start})") from None
     node = table.pop("node", None)
     if isinstance(node, dict):
         table = {**table, **node}

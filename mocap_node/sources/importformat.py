@@ -69,21 +69,29 @@ def _looks_like_frame(text: str) -> bool:
 
 def list_sensors(path: str | Path) -> list[SensorDescription]:
     """The sensors a JSON Lines import file declares, in file order, with their extra keys. Bad lines are skipped
-    (replaying the file reports them)."""
+    (replaying the file reports them); ValueError, with the first refused line, if it declares none."""
     path = Path(path)
     parser = JsonlParser(str(path))
     found: dict[str, SensorDescription] = {}
+    refused: list[CorruptLineError] = []
     with open_text(path) as lines:
-        for number, text in enumerate(lines, start=1):
-            if _looks_like_frame(text):
-                continue
-            try:
-                record = parser.parse(text, number)
-            except CorruptLineError:
-                continue
-            if isinstance(record, SensorRecord) and record.sensor not in found:
-                extra = {k: v for k, v in json.loads(text).items() if k not in _SENSOR_KEYS}
-                found[record.sensor] = SensorDescription(sensor_info(record), extra)
+        try:
+            for number, text in enumerate(lines, start=1):
+                if _looks_like_frame(text):
+                    continue
+                try:
+                    record = parser.parse(text, number)
+                except CorruptLineError as error:
+                    refused.append(error)
+                    continue
+                if isinstance(record, SensorRecord) and record.sensor not in found:
+                    extra = {k: v for k, v in json.loads(text).items() if k not in _SENSOR_KEYS}
+                    found[record.sensor] = SensorDescription(sensor_info(record), extra)
+        except EOFError:  # a gzipped file cut short: the sensors declared before the cut (replaying it says more)
+            pass
+    if not found:
+        reason = f"; the first refused line: {refused[0]}" if refused else ""
+        raise ValueError(f"{path}: no valid sensor line (a sensor line declares each sensor first){reason}")
     return list(found.values())
 
 

@@ -200,7 +200,7 @@ def read_contents(path: str | Path) -> RecordingContents:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"recording: no such file {path}")
+        raise FileNotFoundError(f"recording: {path} is a folder, not a file" if path.is_dir() else f"recording: no such file {path}")
     reader = RecordingReader(path)
     tallies: dict[str, _Tally] = {}
     bad = 0

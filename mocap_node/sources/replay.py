@@ -194,7 +194,7 @@ class JsonlReplaySource(_PacedReplay):
     ) -> None:
         self.path = Path(path)
         if not self.path.is_file():
-            raise FileNotFoundError(f"replay: no such file {self.path}")
+            raise FileNotFoundError(f"replay: {self.path} is a folder, not a file" if self.path.is_dir() else f"replay: no such file {self.path}")
         self.sensors = {s.info.sensor_id: s for s in list_sensors(self.path)}
         self.sensor = self.sensors[choose_sensor("replay", self.path, sensor_id, self.sensors)]
         super().__init__(self.sensor.info, pace, loop, start_ns, now_ns, sleep)

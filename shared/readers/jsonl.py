@@ -237,6 +237,7 @@ def read_jsonl(
     """The records of a JSON Lines import file, in file order, as SensorRecord and FrameRecord.
 
     A corrupt line is passed to on_error (logged as a warning when on_error is None) and skipped; reading goes on.
+    A gzipped file cut short (a copy or a recording that did not finish) ends with its last whole line, logged.
     A file that cannot be opened or decoded raises ReaderError.
     """
     file = Path(path)
@@ -252,7 +253,9 @@ def read_jsonl(
                     continue
                 if record is not None:
                     yield record
-    except (OSError, UnicodeDecodeError, EOFError) as exc:
+    except EOFError as exc:  # gzip's "ended before the end-of-stream marker": what came before stands
+        logger.warning("%s ends early (%s); read up to its last whole line", path, exc)
+    except (OSError, UnicodeDecodeError) as exc:
         raise ReaderError(f"{path}: cannot read: {exc}") from exc
 
 

@@ -92,3 +92,41 @@ def test_sources_lists_the_simulator(capsys: pytest.CaptureFixture[str]) -> None
     lines = capsys.readouterr().out.splitlines()
     sim = [line for line in lines if line.split()[:1] == ["sim"]]
     assert sim and sim[0].split()[1] == "yes", lines
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [
+        ("--rate-hz", "1e-300"),  # a period of infinity, once
+        ("--sndhwm", "2147483648"),  # beyond ZeroMQ's int, once
+        ("--hub-timeout-s", "0.001"),  # a disconnect warning every millisecond, once
+        ("--hello-interval-s", "1e-300"),  # a busy HELLO loop, once
+        ("--smoothing-window", "200000"),  # a quarter gigabyte of history, once
+        ("--send-queue", "99999999999"),
+    ],
+)
+def test_values_that_would_hurt_the_node_are_refused(flag: str, value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--source", "sim:arc3/1", flag, value]) == 2
+    err = capsys.readouterr().err
+    assert flag[2:].replace("-", "_") in err and "Traceback" not in err
+
+
+def test_files_that_cannot_be_read_get_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe")
+    not_gzip = tmp_path / "junk.jsonl.gz"
+    not_gzip.write_bytes(bytes(range(256)) * 4)
+    refused = tmp_path / "rate.jsonl"  # its only sensor line refused: the reason, not "holds sensors []"
+    refused.write_text('{"type":"sensor","sensor":"k1","model":"kinect_v1","topology":"uniform","rate_hz":1e9}\n')
+    cases = [
+        (["--config", str(binary)], "not UTF-8"),
+        (["--source", "replay:/nonexistent/take.jsonl#k1"], "no such file"),
+        (["--source", f"replay:{tmp_path}#k1"], "is a folder"),
+        (["--source", f"recording:{tmp_path}#k1"], "is a folder"),
+        (["--source", f"replay:{not_gzip}"], "gzip"),
+        (["--source", f"replay:{refused}"], "rate_hz"),
+    ]
+    for args, named in cases:
+        assert main(["run", *args]) == 2, args
+        err = capsys.readouterr().err
+        assert named in err and "Traceback" not in err, (args, err)

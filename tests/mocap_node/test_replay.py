@@ -149,6 +149,20 @@ async def test_gzipped_file_replays_the_same(tmp_path: Path) -> None:
     np.testing.assert_array_equal(gz[3].bodies[1].joints_m, plain[3].bodies[1].joints_m)
 
 
+async def test_a_gzipped_file_cut_short_replays_up_to_the_cut(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # (a copy or a recording that did not finish: once an EOFError at open, a traceback)
+    whole = SHIPPED_REPLAYS["kinectmultitrack"]
+    cut = tmp_path / "cut.jsonl.gz"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    assert {s.info.sensor_id for s in list_sensors(cut)} == {"kmt_front", "kmt_side"}
+    full = await collect(JsonlReplaySource(whole, "kmt_front", pace="fast"))
+    with caplog.at_level(logging.WARNING):
+        part = await collect(JsonlReplaySource(cut, "kmt_front", pace="fast"))
+    assert 0 < len(part) < len(full)
+    assert [f.t_capture_ns for f in part] == [f.t_capture_ns for f in full[: len(part)]]
+    assert any("ends early" in r.getMessage() for r in caplog.records), caplog.text
+
+
 async def test_ntu_file_yields_its_frames_at_30_hz() -> None:
     source = NtuReplaySource(NTU_FIXTURE, pace="fast", t0_ns=1_000)
     assert source.info.topology == KINECT_V2.name and source.info.rate_hz == 30.0
