@@ -76,7 +76,7 @@ class RateLimiter:
 
     @rate_hz.setter
     def rate_hz(self, value: float | None) -> None:
-        if value is not None and not MIN_RATE_HZ <= value <= 1000:  # (a hub's set_rate too: ValueError, ignored)
+        if value is not None and not MIN_RATE_HZ <= value <= 1000:
             raise ValueError(f"rate limit must be in [{MIN_RATE_HZ:g}, 1000] Hz, got {value!r}")
         self._rate_hz = value
         self._period_ns = None if value is None else int(1e9 / value)
@@ -165,8 +165,8 @@ class NodeAgent:
             self.paused = False
             log.info("resumed by the hub")
         elif name is protocol.CommandName.SET_RATE:
-            if value is None or not (0 < value <= 120):
-                log.warning("ignored set_rate %r: need 0 < Hz <= 120", value)
+            if value is None or not (MIN_RATE_HZ <= value <= 120):
+                log.warning("ignored set_rate %r: need %g <= Hz <= 120", value, MIN_RATE_HZ)
                 return
             self.rate.rate_hz = float(value)
             self.hello = replace(self.hello, rate_hz=min(float(value), self.source.info.rate_hz))

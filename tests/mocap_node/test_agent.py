@@ -251,6 +251,17 @@ async def test_set_rate_thins_frames_by_capture_time_and_updates_hello(context: 
     np.testing.assert_allclose(gaps_ms, 40.0, atol=0.5)
 
 
+async def test_a_set_rate_below_1_hz_is_ignored(context: zmq.asyncio.Context) -> None:
+    hub = Hub(context)
+    agent = NodeAgent(config(hub), ScriptedSource(n_frames=0), context=context)
+    for value in (1e-300, 0.5):  # within the protocol's (0, 1000]; 1e-300 once made a period of infinity
+        await agent._apply(protocol.Command(protocol.CommandName.SET_RATE, value))
+        assert agent.rate.rate_hz is None
+    await agent._apply(protocol.Command(protocol.CommandName.SET_RATE, 1.0))
+    assert agent.rate.rate_hz == 1.0
+    hub.socket.close(linger=0)
+
+
 async def test_set_tilt_reaches_a_source_with_a_motor(context: zmq.asyncio.Context) -> None:
     hub = Hub(context)
     source = ScriptedSource()
