@@ -10,6 +10,7 @@ TOML keys are the field names (`hub = "tcp://10.0.0.2:7600"`), at the top level 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import socket
@@ -23,6 +24,7 @@ from shared.errors import ConfigError
 from shared.filters import ONE_EURO_BETA, ONE_EURO_MIN_CUTOFF_HZ
 
 ENV_PREFIX = "MOCAP_NODE_"
+log = logging.getLogger(__name__)
 
 SMOOTHING_MODES = ("none", "average", "one_euro")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -32,6 +34,18 @@ def _parse_str(text: str) -> str:
     if not text.strip():
         raise ValueError("must not be empty")
     return text.strip()
+
+
+def _parse_endpoint(text: str) -> str:
+    """A ZeroMQ endpoint another process can reach: tcp://HOST:PORT (1-65535) or ipc://PATH."""
+    value = _parse_str(text)
+    if value.startswith("tcp://"):
+        port = value.rpartition(":")[2]
+        if port.isdigit() and not 1 <= int(port) <= 65535:
+            raise ValueError(f"port {port} is not a port number 1-65535 in {value!r}")
+    elif not value.startswith("ipc://"):
+        raise ValueError(f"must be tcp://HOST:PORT or ipc://PATH (the hub is another process), got {value!r}")
+    return value
 
 
 def _parse_positive_float(text: str) -> float:
@@ -117,7 +131,7 @@ class NodeConfig:
         "SPEC",
     )
     hub: str = _setting(
-        "tcp://127.0.0.1:7600", "the hub's ZeroMQ ROUTER endpoint to connect to", _parse_str, "ENDPOINT"
+        "tcp://127.0.0.1:7600", "the hub's ZeroMQ ROUTER endpoint to connect to", _parse_endpoint, "ENDPOINT"
     )
     node_id: str = _setting(
         socket.gethostname(),
@@ -260,6 +274,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
     node = table.pop("node", None)
     if isinstance(node, dict):
         table = {**table, **node}
+    elif node is not None:
+        raise ConfigError(f"config file {path}: node must be a table ([node]) of settings, got {node!r}")
     return table
 
 
@@ -274,14 +290,21 @@ def load_config(
     Raises ConfigError naming the setting and where its bad value came from.
     """
     env = os.environ if env is None else env
+    given = {name for name, value in (flags or {}).items() if value is not None}
     values: dict[str, Any] = {}
     if config_file is not None:
         for name, value in _read_toml(config_file).items():
-            values[name] = _coerce(name, value, f"config file {config_file}")
+            if isinstance(value, dict | list):
+                raise ConfigError(f"config file {config_file}: {name} must be a single value, got {value!r}")
+            if name not in given:  # (a flag replaces it: a bad value here does not matter then)
+                values[name] = _coerce(name, value, f"config file {config_file}")
+    known_env = {env_name(name) for name in _BY_NAME} | {"MOCAP_NODE_CONFIG"}
+    unknown_env = sorted(k for k in env if k.startswith(ENV_PREFIX) and k not in known_env)
+    if unknown_env:  # a typo in a unit's env file would otherwise run with the default, unnoticed
+        log.warning("unknown environment variables %s ignored; known: %s", unknown_env, sorted(known_env))
     for name in _BY_NAME:
-        if env_name(name) in env:
+        if env_name(name) in env and name not in given:
             values[name] = _coerce(name, env[env_name(name)], f"environment {env_name(name)}")
-    for name, value in (flags or {}).items():
-        if value is not None:
-            values[name] = _coerce(name, value, f"flag --{name.replace('_', '-')}")
+    for name in given:
+        values[name] = _coerce(name, flags[name], f"flag --{name.replace('_', '-')}")  # type: ignore[index]
     return NodeConfig(**values)

@@ -130,3 +130,24 @@ def test_files_that_cannot_be_read_get_one_line_and_exit_2(tmp_path: Path, capsy
         assert main(["run", *args]) == 2, args
         err = capsys.readouterr().err
         assert named in err and "Traceback" not in err, (args, err)
+
+
+def test_settings_sources_edge_cases(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # A flag replaces a bad environment or file value instead of failing on it (flag > env > file).
+    toml = _write(tmp_path / "node.toml", "rate_hz = -3\n")
+    config = load_config({"rate_hz": "10"}, env={"MOCAP_NODE_RATE_HZ": "-5"}, config_file=toml)
+    assert config.rate_hz == 10.0
+    # A typo in an env file is named, not silently ignored.
+    with caplog.at_level("WARNING"):
+        load_config({}, env={"MOCAP_NODE_SENDQUEUE": "3", "MOCAP_NODE_CONFIG": "x"})
+    unknown = [r.args[0] for r in caplog.records if "unknown environment" in r.getMessage()]  # type: ignore[index]
+    assert unknown == [["MOCAP_NODE_SENDQUEUE"]]  # (MOCAP_NODE_CONFIG is the config file's own variable)
+    # Arrays, tables and a [node] that is not a table are refused, not turned into text.
+    for text, named in (('hub = ["tcp://127.0.0.1:1"]\n', "single value"), ("node = 5\n", "table")):
+        with pytest.raises(ConfigError, match=named):
+            load_config({}, env={}, config_file=_write(tmp_path / "bad.toml", text))
+    # Endpoints that could never reach a hub in another process.
+    for hub in ("tcp://127.0.0.1:99999", "inproc://x", "udp://127.0.0.1:1"):
+        with pytest.raises(ConfigError, match="hub"):
+            load_config({"hub": hub}, env={})
+    assert load_config({"hub": "ipc:///tmp/hub.sock"}, env={}).hub == "ipc:///tmp/hub.sock"
