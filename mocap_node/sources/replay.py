@@ -244,7 +244,10 @@ class NtuReplaySource(_PacedReplay):
         sleep: Callable[[float], Awaitable[object]] = asyncio.sleep,
     ) -> None:
         self.path = Path(path)
-        self.sequence = ntu.read_ntu_skeleton(self.path)
+        self.sequence = ntu.read_ntu_skeleton(self.path, keep_partial=True)
+        if self.sequence.damaged:
+            log.warning("ntu: replaying the %d frames before the damage: %s", len(self.sequence.frames),
+                        self.sequence.damaged)
         camera = (
             self.path.name[4:8] if len(self.path.name) >= 8 and self.path.name[4] == "C" else self.path.stem
         )

@@ -63,6 +63,8 @@ class NtuSequence:
     frames: tuple[tuple[NtuBody, ...], ...]
     rate_hz: float = NTU_RATE_HZ
     topology: str = KINECT_V2.name
+    #: read with keep_partial: why reading stopped before the end (the frames before it are all here), else None
+    damaged: str | None = None
 
     @property
     def n_frames(self) -> int:
@@ -176,12 +178,22 @@ def _read_frames(lines: _Lines) -> Iterator[tuple[NtuBody, ...]]:
         )
 
 
-def read_ntu_skeleton(path: str | Path) -> NtuSequence:
+def read_ntu_skeleton(path: str | Path, *, keep_partial: bool = False) -> NtuSequence:
     """Read an NTU RGB+D `.skeleton` file. Raises ReaderError naming the file and the line on anything malformed,
-    a file that ends early included."""
+    a file that ends early included.
+
+    keep_partial: keep the frames before the first malformed one instead (the format has no markers to find the
+    next good frame from), with the reason in `damaged`; ReaderError still if not even one frame reads."""
     name = str(path)
     try:
         text = Path(path).read_text(encoding="ascii")
     except (OSError, UnicodeDecodeError) as exc:
         raise ReaderError(f"{name}: cannot read: {exc}") from exc
-    return NtuSequence(path=name, frames=tuple(_read_frames(_Lines(name, text))))
+    frames: list[tuple[NtuBody, ...]] = []
+    try:
+        frames.extend(_read_frames(_Lines(name, text)))
+    except ReaderError as exc:
+        if not keep_partial or not frames:
+            raise
+        return NtuSequence(path=name, frames=tuple(frames), damaged=str(exc))
+    return NtuSequence(path=name, frames=tuple(frames))

@@ -176,6 +176,17 @@ async def test_ntu_file_yields_its_frames_at_30_hz() -> None:
     assert [b.body_id for b in frames[2].bodies] == [0, 1]  # 64-bit tracking ids become 0, 1, ...
 
 
+async def test_a_damaged_ntu_file_replays_the_frames_before_the_damage(tmp_path: Path,
+                                                                      caplog: pytest.LogCaptureFixture) -> None:
+    lines = NTU_FIXTURE.read_bytes().splitlines(keepends=True)
+    damaged = tmp_path / "S001C001P001R001A001.skeleton"
+    damaged.write_bytes(b"".join(lines[:-3]))  # the last body cut short
+    with caplog.at_level(logging.WARNING):
+        frames = await collect(NtuReplaySource(damaged, pace="fast"))
+    assert [len(f.bodies) for f in frames] == [0, 1, 2]  # the whole file: 0, 1, 2, 1
+    assert "before the damage" in caplog.text
+
+
 async def test_shipped_kinectmultitrack_replays_two_sensors() -> None:
     path = SHIPPED_REPLAYS["kinectmultitrack"]
     sensors = {s.info.sensor_id: s for s in list_sensors(path)}

@@ -166,3 +166,22 @@ def test_missing_file_names_the_file(tmp_path: Path) -> None:
 
 if __name__ == "__main__":  # regenerate the shipped fixture
     write_ntu(FIXTURE, _example_frames())
+
+
+def test_keep_partial_keeps_the_frames_before_the_damage(tmp_path: Path) -> None:
+    # (the node replays what a cut or damaged file holds, as it does a truncated MCAP; strict reading is the default)
+    path = tmp_path / "cut.skeleton"
+    write_ntu(path, _example_frames())
+    whole = read_ntu_skeleton(path)
+    lines = path.read_bytes().split(b"\r\n")
+    path.write_bytes(b"\r\n".join(lines[:40]) + b"\r\n")  # inside the first body of the third frame
+    partial = read_ntu_skeleton(path, keep_partial=True)
+    assert len(partial.frames) == 2 and partial.damaged is not None and "file ends inside" in partial.damaged
+    for a, b in zip(partial.frames, whole.frames, strict=False):
+        assert [body.body_id for body in a] == [body.body_id for body in b]
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x.joints_m, y.joints_m)
+    assert whole.damaged is None
+    path.write_bytes(lines[0] + b"\r\n")  # the frame count and not even one frame
+    with pytest.raises(ReaderError, match="file ends"):
+        read_ntu_skeleton(path, keep_partial=True)
