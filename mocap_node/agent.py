@@ -206,7 +206,11 @@ class NodeAgent:
             else:
                 async for frame in self.source:
                     on_frame(frame)
-            log.info("source %s ended", self.config.source)
+            if self.counters.frames_read == 0:
+                log.warning("source %s ended without a single frame (were all its records skipped? the warnings "
+                            "above say why)", self.config.source)
+            else:
+                log.info("source %s ended after %d frames", self.config.source, self.counters.frames_read)
         finally:
             stop.set()
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import time
 from collections.abc import AsyncIterator, Callable
 
@@ -430,3 +431,18 @@ def test_status_line_reports_the_counters() -> None:
     agent = NodeAgent(NodeConfig(), ScriptedSource(n_frames=0))
     agent.counters.frames_read, agent.counters.frames_sent, agent.counters.frames_dropped = 10, 8, 2
     assert agent.status_line() == "status: frames read=10 sent=8 dropped=2 hub=disconnected"
+
+
+async def test_a_source_that_ends_without_a_frame_says_so(context: zmq.asyncio.Context,
+                                                          caplog: pytest.LogCaptureFixture) -> None:
+    # (a replay whose every line was refused once ended with "source ... ended" and exit 0, nothing more)
+    hub = Hub(context)
+    stop = asyncio.Event()
+    with caplog.at_level(logging.INFO, logger="mocap_node.agent"):
+        async with asyncio.timeout(WAIT_S):
+            await NodeAgent(config(hub), ScriptedSource(n_frames=0), context=context).run(stop)
+        async with asyncio.timeout(WAIT_S):
+            await NodeAgent(config(hub), ScriptedSource(n_frames=3), context=context).run(asyncio.Event())
+    messages = [r.getMessage() for r in caplog.records if "ended" in r.getMessage()]
+    assert "without a single frame" in messages[0] and messages[1].endswith("ended after 3 frames"), messages
+    hub.socket.close(linger=0)
