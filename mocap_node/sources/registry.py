@@ -24,6 +24,7 @@ raises ValueError naming the bad part.
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,6 +91,19 @@ def _int(options: dict[str, str], name: str) -> int | None:
         return int(value)
     except ValueError:
         raise ValueError(f"source option {name}={value!r}: expected an integer") from None
+
+
+def _float(options: dict[str, str], name: str, default: str | None = None) -> float | None:
+    value = options.pop(name, default)
+    if value is None:
+        return None
+    try:
+        number = float(value)
+    except ValueError:
+        raise ValueError(f"source option {name}={value!r}: expected a number") from None
+    if not math.isfinite(number) or number <= 0:
+        raise ValueError(f"source option {name}={value!r}: expected a positive number")
+    return number
 
 
 def _no_more(kind: str, options: dict[str, str]) -> None:
@@ -165,7 +179,7 @@ def _bridge_options(options: dict[str, str]) -> dict[str, object]:
     if "clock" in options:
         chosen["clock"] = options.pop("clock")
     if "rate_hz" in options:
-        chosen["rate_hz"] = float(options.pop("rate_hz"))
+        chosen["rate_hz"] = _float(options, "rate_hz")
     return chosen
 
 
@@ -195,7 +209,7 @@ def _open_kinect_v1(target: str, options: dict[str, str]) -> SkeletonSource:
 
     index = _index("kinect_v1", target)
     url = options.pop("bridge", DEFAULT_KINECT_V1_BRIDGE)
-    tilt_poll_s = float(options.pop("tilt_poll_s", "0.5"))
+    tilt_poll_s = _float(options, "tilt_poll_s", "0.5") or 0.5
     chosen = _bridge_options(options)
     chosen.setdefault("sensor_id", f"kinect_v1_{index}")
     chosen["model"] = "kinect_v1"

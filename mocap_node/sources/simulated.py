@@ -42,9 +42,7 @@ def _int_option(options: dict[str, str], key: str, spec: str) -> int | None:
     try:
         return int(options[key])
     except ValueError:
-        raise ValueError(
-            f"simulated source {spec!r}: {key} must be an integer, got {options[key]!r}"
-        ) from None
+        raise ValueError(f"{key} must be an integer, got {options[key]!r}") from None  # (the caller names the spec)
 
 
 def parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:

@@ -67,6 +67,14 @@ def test_bad_specs() -> None:
         open_source("azure:first")
     with pytest.raises(FileNotFoundError, match="no such file"):
         open_source("replay:nowhere.jsonl#k1")
+    # numbers name their option (once "could not convert string to float: 'abc'")
+    with pytest.raises(ValueError, match=r"tilt_poll_s='abc': expected a number"):
+        open_source("kinect_v1:0?tilt_poll_s=abc")
+    with pytest.raises(ValueError, match=r"rate_hz='-3': expected a positive number"):
+        open_source("bridge:udp://127.0.0.1:0?sensor=k1&rate_hz=-3")
+    with pytest.raises(ValueError, match=r"^simulated source 'arc3/1\?seed=abc': seed must be an integer") as raised:
+        open_source("sim:arc3/1?seed=abc")
+    assert str(raised.value).count("simulated source") == 1
 
 
 def test_kinect_v1_without_a_device_says_what_to_check() -> None:
