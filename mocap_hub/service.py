@@ -245,13 +245,11 @@ class HubService:
     # --- the tick loop ---------------------------------------------------------------------------------------------
     async def _tick_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        next_ns = self._now_ns()
+        grid_ns = self._now_ns()  # the grid point of the last tick
         while True:
-            if self._regrid:  # the rate changed: the next tick one new period from now, not from the old grid
-                self._regrid = False
-                next_ns = self._now_ns()
+            self._regrid = False
             period_ns = round(1e9 / self.output_rate_hz)
-            next_ns += period_ns
+            next_ns = grid_ns + period_ns
             late_ns = self._now_ns() - next_ns
             if late_ns < 0:
                 # asyncio.sleep's own mechanism (a future and a timer), kept so that a rate change can end it
@@ -262,13 +260,14 @@ class HubService:
                 finally:
                     timer.cancel()
                     self._tick_sleep = None
-                if self._regrid:
+                if self._regrid:  # the rate changed: one new period after the last tick (now, if that has passed)
                     continue
             else:
                 if late_ns > period_ns:  # a stall: skip the missed ticks instead of bursting them out
                     self.tick_overruns += late_ns // period_ns
                     next_ns += (late_ns // period_ns) * period_ns
                 await asyncio.sleep(0)  # let the clients' senders take the last tick before the next replaces it
+            grid_ns = next_ns
             # The tick's time is when it runs (the loop wakes up to ~1 ms after the grid point), after every frame
             # that arrived before it is in: ingest drains in batches, and one may be waiting.
             try:
@@ -397,7 +396,7 @@ class HubService:
             raise ValueError(f"settings {unknown} cannot be changed; allowed: {list(LIVE_SETTINGS)}")
         if changes:
             self.engine.configure(**changes)
-            if "output_rate_hz" in changes:
+            if "output_rate_hz" in changes and float(changes["output_rate_hz"]) != self.output_rate_hz:
                 self.output_rate_hz = float(changes["output_rate_hz"])
                 self.broadcaster.output_rate_hz = self.output_rate_hz
                 self._regrid = True

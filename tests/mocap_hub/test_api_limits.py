@@ -111,3 +111,17 @@ async def test_no_coercion_no_far_poses_and_references_once(tmp_path: Path) -> N
             for node in nodes:
                 node.close()
             ctx.destroy(linger=0)
+
+
+async def test_rate_changes_faster_than_a_period_do_not_hold_the_ticks_back(tmp_path: Path) -> None:
+    # A slider or a script PUTting the rate back and forth: each change once put the next tick a new period from
+    # the change, so changes within a period held every tick back; the grid now runs on from the last tick.
+    async with running_hub(tmp_path) as hub, httpx.AsyncClient(base_url=hub.http_url, timeout=5) as http:
+        ticks = hub.service.seq
+        puts = 0
+        async with asyncio.timeout(10):
+            while hub.service.seq < ticks + 3:
+                rate = 10 if puts % 2 else 11  # 100 and 91 ms periods; a PUT on loopback takes a few ms
+                assert (await http.put("/api/config", json={"output_rate_hz": rate})).status_code == 200
+                puts += 1
+        assert puts >= 3 * 3  # (several changes within each period)
