@@ -13,6 +13,7 @@ Logging is configured here, to stderr (journald collects it under systemd).
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 # The hub's matrices are tiny (3x3 solves, 4x4 poses, a few hundred joints): a BLAS that starts threads for them
@@ -34,7 +35,7 @@ from typing import Any
 
 from mocap_hub import __version__
 from mocap_hub.config import CALIBRATION_METHODS, FIELDS, MERGE_MODES, HubConfig, load_config
-from shared.errors import ConfigError
+from shared.errors import MocapError
 
 log = logging.getLogger("mocap_hub")
 
@@ -265,16 +266,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         configure_logging(getattr(args, "log_level", None) or "info")
     try:
         return int(args.run(args) or 0)
-    except ConfigError as exc:
+    except MocapError as exc:  # the project's own refusals (a bad setting, a file not of its format): the reason
         print(f"mocap-hub: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # a bad value or file named on the command line: its message, not a traceback
-        log.debug("mocap-hub: %s", exc, exc_info=exc)
-        print(f"mocap-hub: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a file missing, a folder where a file was meant, a port taken, no permission
-        log.debug("mocap-hub: %s", exc, exc_info=exc)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as exc:
         print(f"mocap-hub: {exc}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # `mocap-hub fuse --json | head`: the reader has what it wanted
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 0
     except KeyboardInterrupt:
         return 130

@@ -74,7 +74,10 @@ def plan_demo(args: argparse.Namespace) -> DemoPlan:
         path = SHIPPED_REPLAYS.get(args.replay, Path(args.replay))
         if not path.exists():
             raise SystemExit(f"mocap-hub demo: no recording {args.replay!r} (known: {', '.join(SHIPPED_REPLAYS)})")
-        sensors = [s.info.sensor_id for s in list_sensors(path)]
+        try:
+            sensors = [s.info.sensor_id for s in list_sensors(path)]
+        except (ValueError, OSError) as exc:  # not a readable import file, or it declares no sensor
+            raise SystemExit(f"mocap-hub demo: {exc}") from None
         # Every node starts the file at the same host instant so paired frames stay paired.
         start_ns = time.time_ns() + 3_000_000_000
         sources = tuple(f"replay:{path}#{s}?pace=realtime&loop=1&start_ns={start_ns}" for s in sensors)

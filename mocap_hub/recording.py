@@ -36,7 +36,7 @@ from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType, Writer
 
 from mocap_hub import __version__
-from shared.errors import ReaderError
+from shared.errors import ConfigError, ReaderError
 
 log = logging.getLogger(__name__)
 
@@ -356,7 +356,10 @@ def replay(
     if "output_rate_hz" in options:  # checked before the grid is made of it (and before the file is opened)
         from mocap_hub.engine import EngineConfig
 
-        EngineConfig(output_rate_hz=options["output_rate_hz"])
+        try:
+            EngineConfig(output_rate_hz=options["output_rate_hz"])
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"replay: {exc}") from None
     regrid_period_ns = round(1e9 / options["output_rate_hz"]) if "output_rate_hz" in options else None
     next_tick_ns: int | None = None
     seq = 0

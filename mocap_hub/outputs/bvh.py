@@ -51,6 +51,7 @@ from mocap_hub.outputs.rotations import (
     rest_offsets,
     tpose_directions,
 )
+from shared.errors import ReaderError
 from shared.topology import N_BONES, N_UNIFORM_JOINTS
 
 FloatArray = npt.NDArray[np.float64]
@@ -291,7 +292,7 @@ def export_ticks(path: str | Path, messages: Sequence[dict[str, Any]], person_id
     """
     times, joints, lengths = person_track(messages, person_id)
     if len(times) == 0:
-        raise ValueError("bvh: no fused person in the input")
+        raise ReaderError("bvh: no fused person in the input (a recording without fused output, or empty)")
     frame_time_s = float(np.median(np.diff(times))) / 1e9 if len(times) > 1 else 1.0 / 30.0
     return write_bvh(path, joints, clip_bone_lengths(joints, lengths), frame_time_s, unit_m, stretch)
 

@@ -216,3 +216,18 @@ def test_fuse_refuses_an_output_rate_below_1_hz(session: tuple[Path, HubService]
         assert hub_main(["fuse", str(path), "--json", "--output-rate", rate]) == 2
         err = capsys.readouterr().err
         assert "output_rate_hz" in err and "Traceback" not in err
+
+
+def test_fuse_into_a_pipe_that_closes_early_ends_quietly(session: tuple[Path, HubService]) -> None:
+    import subprocess
+    import sys
+
+    path, _ = session
+    process = subprocess.Popen([sys.executable, "-m", "mocap_hub", "fuse", str(path), "--json"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert process.stdout is not None and process.stderr is not None
+    assert process.stdout.readline().startswith(b"{")  # `| head -1`: one line, then the reader is gone
+    process.stdout.close()
+    err = process.stderr.read().decode()
+    process.stderr.close()
+    assert process.wait(timeout=60) == 0 and "Traceback" not in err and "Broken pipe" not in err, err
