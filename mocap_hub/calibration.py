@@ -1566,9 +1566,8 @@ class RuntimeCalibrator:
         if self._anchor is None:
             self._anchor = k
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the calibration as JSON, atomically (a temporary file in the same folder, then os.replace)."""
-        target = Path(path)
+    def document(self) -> dict[str, Any]:
+        """The calibration as the JSON document save() writes and restore() reads."""
         sensors: dict[str, Any] = {}
         for item in self.report():
             pose = item.world_from_sensor
@@ -1581,12 +1580,18 @@ class RuntimeCalibrator:
                 "method": item.method,
                 "tilt_deg": self._tilt.get(item.sensor_id),
             }
-        document = {
+        return {
             "version": SAVE_VERSION,
             "method": self.method,
             "world_anchor": self.world_anchor,
             "sensors": sensors,
         }
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the calibration as JSON (document()), atomically (a temporary file in the same folder, then
+        os.replace)."""
+        target = Path(path)
+        document = self.document()
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
         try:
@@ -1607,6 +1612,10 @@ class RuntimeCalibrator:
             document = json.loads(source.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as error:
             raise CalibrationError(f"{source}: cannot read calibration: {error}") from error
+        self.restore(document, str(source))
+
+    def restore(self, document: Any, source: str = "calibration") -> None:
+        """load() from a document already read (document()'s form), e.g. a recording's snapshot of one."""
         if not isinstance(document, dict) or document.get("version") != SAVE_VERSION:
             raise CalibrationError(f"{source}: not a version {SAVE_VERSION} calibration file")
         sensors = document.get("sensors")

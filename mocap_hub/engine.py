@@ -449,6 +449,17 @@ class FusionEngine:
         self._calibrator.set(sensor_id, world_from_sensor)
         self._report_cache = None
 
+    def calibration_document(self) -> dict[str, Any]:
+        """The calibration as the calibration file holds it (mocap_hub.calibration.RuntimeCalibrator.document)."""
+        self.finish_tick()
+        return self._calibrator.document()
+
+    def restore_calibration(self, document: Any) -> None:
+        """Start again from a calibration document, as from the file at start (CalibrationError if malformed)."""
+        self.finish_tick()
+        self._calibrator.restore(document, "a recorded calibration")
+        self._report_cache = None
+
     @property
     def reference_sensor(self) -> str | None:
         return self._selector.reference

@@ -319,8 +319,19 @@ def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, A
     known: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in recorded.items() if k in FIELDS}
     try:
         config = HubConfig(**known)
-    except (TypeError, ValueError):
-        config = HubConfig()
+    except (TypeError, ValueError):  # a setting today's checks refuse (an older hub's range): drop it, keep the rest
+        kept = {}
+        for key, value in known.items():
+            try:
+                HubConfig(**{key: value})
+            except (TypeError, ValueError) as exc:
+                log.warning("replay: the recorded setting %s=%r is not used: %s", key, value, exc)
+                continue
+            kept[key] = value
+        try:
+            config = HubConfig(**kept)
+        except (TypeError, ValueError):  # (only settings that are bad together are left)
+            config = HubConfig()
     # Not the live hub's calibration file: a replay would load it and save its own results over it (a replay
     # starts from the recording's calibration snapshot; --calibration-path gives it a file of its own).
     return {**config.engine_options(), "calibration_path": None}
@@ -403,7 +414,10 @@ def _apply_event(engine: Any, ingest: Any, event: dict[str, Any], overridden: se
     elif kind == "configure":
         changes = {k: v for k, v in event.get("changes", {}).items() if k not in overridden}
         if changes:
-            engine.configure(**changes)
+            try:
+                engine.configure(**changes)
+            except (TypeError, ValueError) as exc:  # (an older hub took values today's engine refuses)
+                log.warning("replay: a recorded settings change %s is not applied: %s", changes, exc)
     elif kind == "set_potential_references" and "potential_references" not in overridden:
         engine.set_potential_references(tuple(event.get("sensor_ids", ())))
     elif kind == "reset_calibration":
@@ -420,7 +434,17 @@ def _apply_event(engine: Any, ingest: Any, event: dict[str, Any], overridden: se
         references = tuple(settings.get("potential_references", ()))
         if "potential_references" not in overridden and references != tuple(engine.config.potential_references):
             engine.set_potential_references(references)
-        for calibration in event.get("calibration", ()):
+        document = event.get("calibration_document")
+        if document is not None and hasattr(engine, "restore_calibration"):
+            # The calibration as the live hub held it: loaded poses re-estimated from the data, the anchor held,
+            # sensors not yet joined included (a recording started with the hub); poses set by hand stay set.
+            engine.restore_calibration(document)
+            for calibration in event.get("calibration", ()):
+                if calibration.get("method") == "manual" and calibration.get("world_from_sensor") is not None:
+                    engine.set_calibration(calibration["sensor_id"],
+                                           np.asarray(calibration["world_from_sensor"], dtype=np.float64))
+            return
+        for calibration in event.get("calibration", ()):  # (recordings made before calibration_document)
             if calibration.get("state") == "locked" and calibration["sensor_id"] in ingest.sensors:
                 matrix = np.asarray(calibration["world_from_sensor"], dtype=np.float64)
                 engine.set_calibration(calibration["sensor_id"], matrix)

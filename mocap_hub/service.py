@@ -351,6 +351,8 @@ class HubService:
             "settings": self.settings(),
             "sensors": {s.sensor_id: s.state for s in self.ingest.sensors.values()},
             "calibration": [calibration_dict(c) for c in self.engine.calibration()],
+            # what a replay starts from: the calibration file's form, world anchor and all (mocap_hub.recording)
+            "calibration_document": self.engine.calibration_document(),
         })
 
     def _recording_failed(self, recorder: Recorder) -> None:

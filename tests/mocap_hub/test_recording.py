@@ -129,6 +129,10 @@ def test_a_running_recording_is_on_disk_after_each_flush(tmp_path: Path) -> None
 
 def test_replay_reproduces_the_live_fused_output(session: tuple[Path, HubService]) -> None:
     path, _ = session
+    _assert_replay_reproduces(path)
+
+
+def _assert_replay_reproduces(path: Path) -> None:
     recorded = [m.json() for m in RecordingReader(path).messages() if m.kind == "fused"]
     out = io.StringIO()
     ticks = fuse_recording(path, json_lines=out)
@@ -231,3 +235,27 @@ def test_fuse_into_a_pipe_that_closes_early_ends_quietly(session: tuple[Path, Hu
     err = process.stderr.read().decode()
     process.stderr.close()
     assert process.wait(timeout=60) == 0 and "Traceback" not in err and "Broken pipe" not in err, err
+
+
+def test_a_recording_started_with_the_hub_replays_from_the_calibration_it_loaded(tmp_path: Path) -> None:
+    # The live hub loaded its calibration file before any sensor joined; the recording, started with it, holds
+    # that calibration in its snapshot (the replay reads no file), and the replay starts from it as the hub did.
+    calibration = tmp_path / "calibration.json"
+    _record_session(tmp_path / "first", duration_s=5.0, calibration_path=str(calibration))
+    loaded = json.loads(calibration.read_text())
+    assert sum(entry["state"] == "locked" for entry in loaded["sensors"].values()) >= 2
+    path, _ = _record_session(tmp_path / "second", duration_s=2.0, calibration_path=str(calibration))
+    snapshot = next(m.json() for m in RecordingReader(path).messages() if m.kind == "event")
+    assert snapshot["event"] == "snapshot" and snapshot["calibration_document"]["sensors"].keys() == loaded["sensors"].keys()
+    first = next(m.json() for m in RecordingReader(path).messages() if m.kind == "fused" and m.json()["persons"])
+    assert any(s["calibration"]["state"] == "locked" for s in first["sensors"])  # calibrated from the first ticks
+    _assert_replay_reproduces(path)
+
+
+def test_an_older_recordings_settings_survive_one_that_todays_checks_refuse() -> None:
+    from mocap_hub.recording import _recorded_engine_options
+
+    config = {"output_rate_hz": 0.5, "merge_mode": "table", "flip_repair": False}  # 0.5 Hz: refused since 1 Hz
+    options = _recorded_engine_options({"mocap-hub": {"config": json.dumps(config)}})
+    assert options["merge_mode"] == "table" and options["flip_repair"] is False  # (all dropped, once)
+    assert options["output_rate_hz"] == 30.0 and options["calibration_path"] is None
