@@ -40,9 +40,11 @@ def _parse_endpoint(text: str) -> str:
     """A ZeroMQ endpoint another process can reach: tcp://HOST:PORT (1-65535) or ipc://PATH."""
     value = _parse_str(text)
     if value.startswith("tcp://"):
-        port = value.rpartition(":")[2]
-        if port.isdigit() and not 1 <= int(port) <= 65535:
-            raise ValueError(f"port {port} is not a port number 1-65535 in {value!r}")
+        host, colon, port = value[len("tcp://"):].rpartition(":")
+        if not colon or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ValueError(f"must name a port 1-65535, as tcp://HOST:PORT, got {value!r}")
+        if host in ("", "*"):
+            raise ValueError(f"must name the hub's host (a node connects; it does not bind), got {value!r}")
     elif not value.startswith("ipc://"):
         raise ValueError(f"must be tcp://HOST:PORT or ipc://PATH (the hub is another process), got {value!r}")
     return value
@@ -197,9 +199,9 @@ class NodeConfig:
     )
     hub_timeout_s: float = _setting(
         3.0,
-        "seconds of silence from the hub after which it counts as disconnected (0.5-3600; the hub pings every "
+        "seconds of silence from the hub after which it counts as disconnected (1-3600; the hub pings every "
         "0.5 s)",
-        _float_in(0.5, 3600.0),
+        _float_in(1.0, 3600.0),
         "S",
     )
     status_interval_s: float = _setting(

@@ -57,10 +57,12 @@ RECONNECT_IVL_MAX_MS = 1000
 # ZMTP heartbeats notice a dead TCP peer (hub host gone without closing) well inside hub_timeout_s.
 ZMTP_HEARTBEAT_IVL_MS = 1000
 ZMTP_HEARTBEAT_TIMEOUT_MS = 3000
-# HELLOs unanswered on a live connection before the link drops it and dials again. A ROUTER without handover that
-# still held our identity on an older connection when this one arrived (a hub stalled past the heartbeat timeout,
-# then resumed) never reads this one, even once the old one is gone: only a new connection gets through.
+# A live connection on which HELLO goes unanswered this long (at least 3 HELLOs) is dropped and dialled again: a
+# ROUTER without handover that still held our identity on an older connection when this one arrived (a hub stalled
+# past the heartbeat timeout, then resumed) never reads this one, even once the old one is gone. Each redial that
+# did not help doubles the wait, up to REDIAL_MAX_S (a hub that refuses this node on purpose is not dialled hard).
 REDIAL_AFTER_HELLOS = 3
+REDIAL_MAX_S = 60.0
 # pyzmq's constants are enums, and arithmetic on them builds a new enum member (microseconds each, at every
 # frame): the link uses them as plain ints.
 _EVENTS = int(zmq.EVENTS)
@@ -150,7 +152,8 @@ class HubLink:
         self._closed = False
         self._hello_due = True
         self._transport_up = False  # a ZMTP connection is up (monitor events), whether or not the hub answers
-        self._unanswered_hellos = 0  # HELLOs sent on it while disconnected
+        self._unanswered_since_ns: int | None = None  # when HELLO went out unanswered on it first
+        self._redial_wait_ns = self._first_redial_wait_ns()
         self.sensor_id = hello.sensor_id
         try:
             protocol.encode(hello)  # a HELLO the protocol refuses would be refused forever: fail now
@@ -226,7 +229,8 @@ class HubLink:
             return
         self._connected = connected
         if connected:
-            self._unanswered_hellos = 0
+            self._unanswered_since_ns = None
+            self._redial_wait_ns = self._first_redial_wait_ns()
             self.counters.connects += 1
             log.info("hub %s connected (%s)", self.config.hub, why)
             self._flush_queue()
@@ -322,8 +326,9 @@ class HubLink:
             if self._hello_due or (not self._connected and now >= next_hello_ns):
                 self._hello_due = False
                 if not self._connected and self._transport_up:
-                    self._unanswered_hellos += 1
-                    if self._unanswered_hellos > REDIAL_AFTER_HELLOS:
+                    if self._unanswered_since_ns is None:
+                        self._unanswered_since_ns = now
+                    elif now - self._unanswered_since_ns >= self._redial_wait_ns:
                         self._redial()
                 self._send_control(self._hello)
                 next_hello_ns = now + int(cfg.hello_interval_s * 1e9)
@@ -341,9 +346,14 @@ class HubLink:
             except TimeoutError:
                 pass
 
+    def _first_redial_wait_ns(self) -> int:
+        cfg = self.config
+        return int(max(REDIAL_AFTER_HELLOS * cfg.hello_interval_s, cfg.hub_timeout_s) * 1e9)
+
     def _redial(self) -> None:
         """Drop the connection the hub does not answer on and dial again (REDIAL_AFTER_HELLOS)."""
-        self._unanswered_hellos = 0
+        self._unanswered_since_ns = None
+        self._redial_wait_ns = min(2 * self._redial_wait_ns, int(REDIAL_MAX_S * 1e9))
         self._transport_up = False
         self.counters.redials += 1
         self._warn_rate_limited(
@@ -361,7 +371,7 @@ class HubLink:
                 # rather than waiting for the next HELLO tick.
                 log.debug("connection to %s up; sending HELLO", self.config.hub)
                 self._transport_up = True
-                self._unanswered_hellos = 0
+                self._unanswered_since_ns = None
                 self._request_hello()
             elif event["event"] == zmq.EVENT_DISCONNECTED:
                 self._transport_up = False

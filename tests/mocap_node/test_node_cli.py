@@ -100,6 +100,7 @@ def test_sources_lists_the_simulator(capsys: pytest.CaptureFixture[str]) -> None
         ("--rate-hz", "1e-300"),  # a period of infinity, once
         ("--sndhwm", "2147483648"),  # beyond ZeroMQ's int, once
         ("--hub-timeout-s", "0.001"),  # a disconnect warning every millisecond, once
+        ("--hub-timeout-s", "0.5"),  # the hub's ping period: connected and disconnected by turns
         ("--hello-interval-s", "1e-300"),  # a busy HELLO loop, once
         ("--smoothing-window", "200000"),  # a quarter gigabyte of history, once
         ("--send-queue", "99999999999"),
@@ -147,7 +148,7 @@ def test_settings_sources_edge_cases(tmp_path: Path, caplog: pytest.LogCaptureFi
         with pytest.raises(ConfigError, match=named):
             load_config({}, env={}, config_file=_write(tmp_path / "bad.toml", text))
     # Endpoints that could never reach a hub in another process.
-    for hub in ("tcp://127.0.0.1:99999", "inproc://x", "udp://127.0.0.1:1"):
+    for hub in ("tcp://127.0.0.1:99999", "inproc://x", "udp://127.0.0.1:1", "tcp://127.0.0.1", "tcp://*:7600"):
         with pytest.raises(ConfigError, match="hub"):
             load_config({"hub": hub}, env={})
     assert load_config({"hub": "ipc:///tmp/hub.sock"}, env={}).hub == "ipc:///tmp/hub.sock"
