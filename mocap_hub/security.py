@@ -204,7 +204,7 @@ class NodeAuthenticator(AsyncioAuthenticator):
         self._on_refused = on_refused
         self._now_ns = now_ns
         self._keys: dict[bytes, str] = {}
-        self._keys_mtime_ns: int | None = None
+        self._keys_signature: Any = None  # the key files as they were when the keys were read (keys())
         self._peer = ("", b"")
         self._warned_at: int | None = None
         self.configure_curve_callback(domain=ZAP_DOMAIN, credentials_provider=self)
@@ -214,14 +214,18 @@ class NodeAuthenticator(AsyncioAuthenticator):
         return key in self.keys()
 
     def keys(self) -> dict[bytes, str]:
-        """The authorised keys (z85 -> node name), re-read if the folder changed."""
+        """The authorised keys (z85 -> node name), re-read if the folder or a key file in it changed."""
+        # The files themselves, not only the folder's time: a key file rewritten in place (`mocap-hub keys
+        # --force`, an editor, cp over it) leaves the folder as it was, and a rewrite within the file system's
+        # timestamp granularity keeps even the file's time. A few hundred bytes a key, on handshakes and new HELLOs.
         try:
-            mtime_ns = self.authorized_dir.stat().st_mtime_ns
+            files = sorted(self.authorized_dir.glob(f"*{PUBLIC_SUFFIX}"))
+            signature: Any = tuple((p.name, p.read_bytes()) for p in files)
         except OSError:
-            mtime_ns = None
-        if mtime_ns != self._keys_mtime_ns or mtime_ns is None:
-            self._keys = authorised_keys(self.authorized_dir) if mtime_ns is not None else {}
-            self._keys_mtime_ns = mtime_ns
+            signature = None
+        if signature != self._keys_signature or signature is None:
+            self._keys = authorised_keys(self.authorized_dir) if signature is not None else {}
+            self._keys_signature = signature
         return self._keys
 
     def node_name(self, user_id: str | None) -> str | None:

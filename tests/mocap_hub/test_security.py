@@ -300,3 +300,21 @@ async def test_the_token_never_reaches_a_recording(tmp_path: Path) -> None:
     list(reader.messages())
     assert json.loads(reader.metadata["mocap-hub"]["config"])["token"] == "***"
     assert TOKEN.encode() not in path.read_bytes()
+
+
+def test_a_key_rewritten_in_place_is_read_again(tmp_path: Path) -> None:
+    # `mocap-hub keys --force k1` copies k1's new public key over the old one: the folder's time stays, and so
+    # may the file's within the timestamp granularity; the hub must still admit the new key and drop the old.
+    from mocap_hub.security import NodeAuthenticator
+
+    keys = create_keys(tmp_path / "keys", ["k1"])
+    old = _z85_public(keys.authorized["k1"]).encode()
+    context = zmq.asyncio.Context()
+    try:
+        authenticator = NodeAuthenticator(context, keys.keys_dir / AUTHORIZED_DIR)
+        assert authenticator.keys() == {old: "k1"}
+        create_keys(tmp_path / "keys", ["k1"], overwrite=True)
+        new = _z85_public(keys.authorized["k1"]).encode()
+        assert new != old and authenticator.keys() == {new: "k1"}
+    finally:
+        context.destroy(linger=0)
