@@ -32,7 +32,6 @@ from typing import IO, Any
 import numpy as np
 from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
-from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType, Writer
 
 from mocap_hub import __version__
@@ -40,6 +39,8 @@ from shared.errors import ConfigError, ReaderError
 
 log = logging.getLogger(__name__)
 
+#: the 8 bytes every MCAP file begins with (the MCAP specification's magic, version 0)
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 RAW_PREFIX = "/raw/"
 FUSED_TOPIC = "/fused"
 EVENTS_TOPIC = "/hub/events"
@@ -87,6 +88,9 @@ class Recorder:
             "started_monotonic_ns": str(time.monotonic_ns()),
             **(metadata or {}),
         })
+        # The header and metadata on disk at once: a hub killed in its first second leaves an MCAP file without
+        # messages, not an empty file.
+        self._file.flush()
         self._channels: dict[str, int] = {}
         self._error: BaseException | None = None
         #: set after every flush to disk (tests wait on it instead of on time)
@@ -178,7 +182,8 @@ class Recorder:
 class RecordingReader:
     """Reads a recording in file order; a truncated or damaged tail ends the messages instead of raising.
 
-    A file that is not MCAP at all (another format, empty) raises shared.errors.ReaderError on the first read."""
+    A file that is not MCAP at all (another format) raises shared.errors.ReaderError on the first read; an empty
+    one reads as a recording with no messages, `truncated` saying so."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -190,7 +195,12 @@ class RecordingReader:
         channels: dict[int, tuple[str, str, bytes]] = {}
         read = 0
         with open(self.path, "rb") as file:
-            if file.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            head = file.read(len(MCAP_MAGIC))
+            if head != MCAP_MAGIC:
+                if MCAP_MAGIC.startswith(head):  # empty, or cut inside the magic: a recording that never got going
+                    self.truncated = f"{self.path}: empty ({len(head)} bytes): the recording stopped at its start"
+                    log.info("recording ends early: %s", self.truncated)
+                    return
                 raise ReaderError(f"{self.path}: not an MCAP recording (it does not begin with MCAP's magic bytes)")
             file.seek(0)
             records = StreamReader(file, record_size_limit=1 << 30).records

@@ -199,10 +199,10 @@ def test_a_replay_leaves_the_hubs_calibration_file_alone(tmp_path: Path, capsys:
 def test_the_commands_refuse_what_is_not_a_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from shared.errors import ReaderError
 
-    garbage, empty = tmp_path / "garbage.mcap", tmp_path / "empty.mcap"
+    garbage, other = tmp_path / "garbage.mcap", tmp_path / "other.mcap"
     garbage.write_bytes(b"# not a recording\n" * 10)
-    empty.write_bytes(b"")
-    for bad in (garbage, empty):
+    other.write_bytes(b"PK\x03\x04")  # a zip: shorter than the magic, and not a piece of it
+    for bad in (garbage, other):
         with pytest.raises(ReaderError, match="not an MCAP recording"):
             next(RecordingReader(bad).messages())
         assert hub_main(["fuse", str(bad), "--json"]) == 2
@@ -259,3 +259,19 @@ def test_an_older_recordings_settings_survive_one_that_todays_checks_refuse() ->
     options = _recorded_engine_options({"mocap-hub": {"config": json.dumps(config)}})
     assert options["merge_mode"] == "table" and options["flip_repair"] is False  # (all dropped, once)
     assert options["output_rate_hz"] == 30.0 and options["calibration_path"] is None
+
+
+def test_a_recording_killed_at_its_start_is_readable(tmp_path: Path) -> None:
+    # The header is on disk as soon as the recording starts (it once waited for the writer's first flush, ~1 s):
+    # a hub killed then leaves an MCAP file; an empty file (killed even earlier) reads as one with no messages.
+    recorder = Recorder(tmp_path / "early.mcap", metadata={"note": "x"})
+    copy = tmp_path / "copy.mcap"
+    shutil.copyfile(recorder.path, copy)  # what a kill now would leave
+    recorder.close()
+    reader = RecordingReader(copy)
+    assert list(reader.messages()) == [] and reader.metadata["mocap-hub"]["note"] == "x"
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    reader = RecordingReader(empty)
+    assert list(reader.messages()) == [] and reader.truncated is not None and "empty" in reader.truncated
+    assert hub_main(["fuse", str(empty), "--json"]) == 0
