@@ -40,6 +40,8 @@ from shared.errors import MocapError
 log = logging.getLogger("mocap_hub")
 
 READY_PREFIX = "mocap-hub listening"
+#: unsent bytes the kernel holds for one HTTP/WebSocket connection (TCP_NOTSENT_LOWAT; see listening_socket)
+NOTSENT_LOWAT_BYTES = 32 * 1024
 
 
 def configure_logging(level: str = "info") -> None:
@@ -114,6 +116,12 @@ def listening_socket(host: str, port: int, send_buffer_bytes: int | None = None)
     # then, for the ACK of the one before (6-10 ms on loopback, about 1 message in 50).
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # At most NOTSENT_LOWAT_BYTES unsent in the kernel per connection (accepted sockets inherit it): beyond that a
+    # connection is not writable, its bytes wait in asyncio's buffer, and the skeleton stream skips ticks for it
+    # (mocap_hub.ws). Without it the kernel's send buffer (autotuned to 4 MiB) took a stalled client's backlog,
+    # which then got a minute of stale ticks instead of the newest.
+    if hasattr(socket, "TCP_NOTSENT_LOWAT"):  # (Linux, macOS)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NOTSENT_LOWAT, NOTSENT_LOWAT_BYTES)
     if send_buffer_bytes is not None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
     try:

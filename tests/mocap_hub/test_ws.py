@@ -197,6 +197,39 @@ async def test_slow_client_does_not_delay_a_fast_one(tmp_path: Path) -> None:
             ctx.destroy(linger=0)
 
 
+async def test_a_stalled_client_with_the_systems_buffers_gets_the_newest_not_a_backlog(tmp_path: Path) -> None:
+    # The test above shrinks the send buffer; a real hub has the system's, which grows to megabytes: the stalled
+    # client's ticks went into it for a minute and it then got them all, stale. The hub caps what the kernel holds
+    # unsent (TCP_NOTSENT_LOWAT), so skipping starts once the client's receive buffer, the cap and asyncio's
+    # 64 KiB are full.
+    async with running_hub(tmp_path, output_rate_hz=60.0, lost_after_s=60.0) as hub:
+        ctx = zmq.asyncio.Context()
+        nodes = [ScriptedNode(ctx, hub.zmq_endpoint, f"k{i}") for i in range(2)]
+        stalled: socket.socket | None = None
+        streams = contextlib.AsyncExitStack()
+        try:
+            for node in nodes:
+                await node.join()
+            for node in nodes:
+                await streams.enter_async_context(node.streaming(bodies=6))
+            broadcaster = hub.service.broadcaster
+            port = int(hub.http_url.rsplit(":", 1)[1])
+            stalled = await asyncio.to_thread(_stalled_websocket, port, "/ws/skeleton?sensors=1")
+            await hub.until(lambda: len(broadcaster.clients) == 1)
+            (slow_client,) = broadcaster.clients
+            await hub.until(lambda: slow_client.slot.replaced > 0, timeout_s=20)
+            size = len(broadcaster.encoded[("json", True)])
+            backlog = slow_client.sent * size
+            assert backlog < 512 * 1024, (slow_client.sent, size)  # (4 MiB and more without the cap)
+        finally:
+            await streams.aclose()
+            if stalled is not None:
+                stalled.close()
+            for node in nodes:
+                node.close()
+            ctx.destroy(linger=0)
+
+
 async def test_clients_are_counted_and_removed(tmp_path: Path) -> None:
     async with running_hub(tmp_path) as hub:
         broadcaster = hub.service.broadcaster
