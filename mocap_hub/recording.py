@@ -527,9 +527,14 @@ def export_jsonl(path: str | Path, out: str | Path) -> int:
             if isinstance(decoded, protocol.Hello):
                 if decoded.sensor_id not in announced:
                     announced.add(decoded.sensor_id)
-                    file.write(json.dumps({"type": "sensor", "sensor": decoded.sensor_id,
-                                           "model": decoded.sensor_model, "topology": "uniform",
-                                           "rate_hz": decoded.rate_hz}) + "\n")
+                    line: dict[str, Any] = {"type": "sensor", "sensor": decoded.sensor_id,
+                                            "model": decoded.sensor_model, "topology": "uniform",
+                                            "rate_hz": decoded.rate_hz}
+                    for name in ("tilt_deg", "fov_deg", "depth_range_m"):  # what the viewer and levelling use
+                        value = getattr(decoded, name, None)
+                        if value is not None:
+                            line[name] = [float(v) for v in value]
+                    file.write(json.dumps(line) + "\n")
                 continue
             if not isinstance(decoded, protocol.Frame) or decoded.sensor_id not in announced:
                 continue
@@ -541,10 +546,17 @@ def export_jsonl(path: str | Path, out: str | Path) -> int:
                 lengths = np.where(measured, body.bone_length_m, lengths)
                 bone_lengths[key] = lengths
                 joints_m, status = rebuild_body(body, lengths)
+                # The format's unknown joint is null, not [null, null, null] (which its reader refuses).
+                rows = nan_to_none(joints_m, 5)
+                finite = np.isfinite(joints_m)
+                known = (finite[:, 0] & finite[:, 1] & finite[:, 2]).tolist()
                 bodies.append({"id": int(body.body_id),
-                               "joints_m": nan_to_none(joints_m, 5),
+                               "joints_m": [row if ok else None for row, ok in zip(rows, known, strict=True)],
                                "states": np.asarray(status, dtype=np.int64).tolist()})
-            file.write(json.dumps({"type": "frame", "sensor": decoded.sensor_id, "t_ns": decoded.t_capture_ns,
-                                   "bodies": bodies}) + "\n")
+            frame: dict[str, Any] = {"type": "frame", "sensor": decoded.sensor_id, "t_ns": decoded.t_capture_ns,
+                                     "bodies": bodies}
+            if decoded.tilt_deg is not None:
+                frame["tilt_deg"] = [float(v) for v in decoded.tilt_deg]
+            file.write(json.dumps(frame) + "\n")
             frames += 1
     return frames

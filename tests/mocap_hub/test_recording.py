@@ -179,6 +179,50 @@ def test_export_to_json_lines(session: tuple[Path, HubService], tmp_path: Path) 
     assert len(body["joints_m"]) == 20 and len(body["states"]) == 20
     spine = np.array(body["joints_m"][1], dtype=float)
     assert 0.5 < np.linalg.norm(spine) < 8.0  # metres from the sensor, in its own frame
+    # What the export writes, the import format's own reader takes whole (an unknown joint once went out as
+    # [null, null, null], which it refuses), with the sensors' tilt, field of view and depth range (once dropped).
+    from shared.readers.jsonl import read_jsonl
+
+    refused: list[object] = []
+    records = list(read_jsonl(out, on_error=refused.append))
+    # (this offline session's node clocks start half a second either side of zero: the format refuses t_ns < 0)
+    assert all("t_ns must be a non-negative" in str(e) for e in refused), refused[:3]
+    read_back = sum(r.__class__.__name__ == "FrameRecord" for r in records)
+    assert read_back == sum(f["t_ns"] >= 0 for f in frames) and read_back > len(frames) * 0.9
+    hellos = {m.sensor_id: protocol.decode([m.type, m.data]) for m in RecordingReader(path).messages()
+              if m.kind == "packet" and m.type == b"HELLO"}
+    for line in sensors:
+        hello = hellos[line["sensor"]]
+        assert isinstance(hello, protocol.Hello) and hello.fov_deg is not None
+        assert line["fov_deg"] == list(hello.fov_deg)
+        assert ("tilt_deg" in line) == (hello.tilt_deg is not None)
+
+
+def test_an_unknown_joint_exports_as_null(tmp_path: Path) -> None:
+    from skeletons import standing_skeleton
+
+    from shared.packets import pack_body
+    from shared.readers.jsonl import read_jsonl
+    from shared.topology import UNIFORM, JointStatus
+
+    joints = standing_skeleton(root=(0.0, 1.0, 2.5))
+    status = np.full(20, JointStatus.TRACKED, dtype=np.int8)
+    hand = UNIFORM.index("HandLeft")
+    joints[hand], status[hand] = np.nan, JointStatus.UNKNOWN
+    hello = protocol.Hello("node", "k1", "simulated", "uniform", "t", tilt_deg=(-5.0, 0.0), fov_deg=(57.0, 43.0))
+    frame = protocol.Frame("k1", 1, 1_000_000_000, (pack_body(0, joints, status),), tilt_deg=(-5.0, 0.5))
+    recorder = Recorder(tmp_path / "one.mcap")
+    for message in (hello, frame):
+        recorder.write_packet(1, b"k1", *protocol.encode(message))
+    recorder.close()
+    out = tmp_path / "one.jsonl"
+    assert hub_main(["export", str(recorder.path), "--jsonl", str(out)]) == 0
+    sensor_line, frame_line = (json.loads(line) for line in out.read_text().splitlines())
+    assert sensor_line["tilt_deg"] == [-5.0, 0.0] and sensor_line["fov_deg"] == [57.0, 43.0]
+    assert frame_line["tilt_deg"] == [-5.0, 0.5] and frame_line["bodies"][0]["joints_m"][hand] is None
+    refused: list[object] = []
+    records = list(read_jsonl(out, on_error=refused.append))
+    assert refused == [] and len(records) == 2
 
 
 def test_a_replay_leaves_the_hubs_calibration_file_alone(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
