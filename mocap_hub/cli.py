@@ -221,6 +221,8 @@ def _add_export(subcommands: Any) -> None:
     out = parser.add_mutually_exclusive_group(required=True)
     out.add_argument("--jsonl", metavar="FILE", help="JSON Lines import format (docs/), readable by replay:FILE")
     out.add_argument("--bvh", metavar="FILE", help="BVH of the fused skeleton (mocap_hub.outputs.bvh)")
+    parser.add_argument("--person", type=int, metavar="ID",
+                        help="with --bvh: the fused person to export (default: the first to appear)")
     parser.set_defaults(run=_export)
 
 
@@ -233,7 +235,7 @@ def _export(args: argparse.Namespace) -> int:
             print("mocap-hub export: BVH export is not available in this build (mocap_hub.outputs.bvh)",
                   file=sys.stderr)
             return 2
-        frames = bvh.export_bvh(args.recording, args.bvh)
+        frames = bvh.export_bvh(args.recording, args.bvh, person_id=args.person)
         log.info("wrote %d frames to %s", frames, args.bvh)
         return 0
     from mocap_hub.recording import export_jsonl

@@ -288,13 +288,19 @@ def export_ticks(path: str | Path, messages: Sequence[dict[str, Any]], person_id
                  unit_m: float = UNIT_CM, stretch: bool = False) -> int:
     """BVH of one person over skeleton messages (schema 1.0, as recorded); returns the frames written.
 
-    The offsets are clip_bone_lengths(); the frame time is the median tick interval (the hub ticks on a grid).
+    One frame per tick from the person's first tick to their last, so the clip keeps the recording's time (for
+    sync with video or sound): a tick the person is missing from holds their last pose. The offsets are
+    clip_bone_lengths(); the frame time is the median tick interval (the hub ticks on a grid).
     """
     times, joints, lengths = person_track(messages, person_id)
     if len(times) == 0:
         raise ReaderError("bvh: no fused person in the input (a recording without fused output, or empty)")
-    frame_time_s = float(np.median(np.diff(times))) / 1e9 if len(times) > 1 else 1.0 / 30.0
-    return write_bvh(path, joints, clip_bone_lengths(joints, lengths), frame_time_s, unit_m, stretch)
+    ticks = np.array(sorted({int(m["t_tick_ns"]) for m in messages if m.get("type") == "skeleton"}),
+                     dtype=np.float64)
+    ticks = ticks[(ticks >= times[0]) & (ticks <= times[-1])]
+    held = np.searchsorted(times, ticks, side="right") - 1  # each tick's latest frame of the person
+    frame_time_s = float(np.median(np.diff(ticks))) / 1e9 if len(ticks) > 1 else 1.0 / 30.0
+    return write_bvh(path, joints[held], clip_bone_lengths(joints, lengths), frame_time_s, unit_m, stretch)
 
 
 def export_bvh(recording: str | Path, bvh_path: str | Path, person_id: int | None = None,

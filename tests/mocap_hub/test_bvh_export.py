@@ -75,6 +75,9 @@ def test_recording_export_rereads_exactly(tmp_path: Path) -> None:
 
     out = tmp_path / "take.bvh"
     assert hub_main(["export", str(recording), "--bvh", str(out)]) == 0
+    assert hub_main(["export", str(recording), "--bvh", str(tmp_path / "p7.bvh"), "--person", "7"]) == 2  # none
+    assert hub_main(["export", str(recording), "--bvh", str(tmp_path / "p1.bvh"), "--person", "1"]) == 0
+    assert (tmp_path / "p1.bvh").read_text() == out.read_text()
 
     reread = reread_m(out)
     assert set(UNIFORM.joint_names) <= set(reread)
@@ -89,6 +92,23 @@ def test_recording_export_rereads_exactly(tmp_path: Path) -> None:
     offset_cm = np.array(lines[elbow + 2].split()[1:], dtype=np.float64)
     upper_arm_m = lengths[BONE_OF_JOINT[UNIFORM.index("ElbowLeft")]]
     np.testing.assert_allclose(offset_cm, [upper_arm_m * 100, 0.0, 0.0], atol=1e-3)  # along +X, the actor's left
+
+
+def test_a_tracking_gap_keeps_the_clips_time(tmp_path: Path) -> None:
+    # The person missing from 20 ticks mid-clip: the clip still has a frame per tick (the last pose held), so it
+    # stays in sync with the recording (the gap was squeezed out, a 0.67 s jump).
+    joints, lengths = truth_through_uniform()
+    messages = [tick_message(fused_tick(frame, lengths, k * PERIOD_NS), k + 1) for k, frame in enumerate(joints)]
+    for k in range(20, 40):
+        messages[k]["persons"] = []
+    out = tmp_path / "gap.bvh"
+    assert export_ticks(out, messages) == 60
+    reread = reread_m(out)
+    hand = reread["HandLeft"]
+    j = UNIFORM.index("HandLeft")
+    np.testing.assert_allclose(hand[:20], joints[:20, j], atol=1e-4)
+    np.testing.assert_allclose(hand[20:40], np.repeat(joints[19:20, j], 20, axis=0), atol=1e-4)  # held
+    np.testing.assert_allclose(hand[40:], joints[40:, j], atol=1e-4)
 
 
 def test_offline_engine_export_within_a_millimetre(tmp_path: Path) -> None:
