@@ -180,6 +180,8 @@ async def _serve_async(config: HubConfig) -> int:
 def _serve(args: argparse.Namespace) -> int:
     config = load_config(_flags(args), args.config)
     configure_logging(config.log_level)
+    if config.log_level.lower() != "debug":  # uvicorn logs every WebSocket open and close at INFO, as "error"
+        logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
     log.info("mocap-hub %s: zmq %s, http %s:%d, %g Hz", __version__, config.zmq_endpoint, config.http_host,
              config.http_port, config.output_rate_hz)
     return asyncio.run(_serve_async(config))

@@ -42,6 +42,8 @@ SCHEMA_VERSION = (1, 0)
 FORMATS = ("json", "msgpack")
 #: WebSocket close code for a bad request (RFC 6455 "policy violation")
 CLOSE_BAD_REQUEST = 1008
+#: the stream's query parameters (token: the bearer token, for browsers, which cannot set headers)
+QUERY_PARAMETERS = frozenset({"format", "sensors", "token"})
 #: a directly written client whose transport holds more than this unsent skips the tick (latest wins): asyncio's
 #: default high-water mark, where uvicorn's own send would start waiting
 DIRECT_BUFFER_LIMIT_BYTES = 64 * 1024
@@ -496,6 +498,9 @@ async def skeleton_stream(websocket: WebSocket) -> None:
     await websocket.accept()
     problems = [f"{name} given {len(query.getlist(name))} times" for name in ("format", "sensors")
                 if len(query.getlist(name)) > 1]
+    unknown = sorted(set(query.keys()) - QUERY_PARAMETERS)
+    if unknown:  # (a typo such as sensor=1 would otherwise pass silently with the default)
+        problems.append(f"unknown parameters {unknown}; known: {sorted(QUERY_PARAMETERS)}")
     if format not in FORMATS:
         problems.append(f"format must be one of {FORMATS} (got {format!r})")
     if sensors_flag not in ("0", "1"):

@@ -44,7 +44,8 @@ async def test_malformed_websocket_input(tmp_path: Path) -> None:
         for query, named, not_named in (("format=xml", "format", "sensors"), ("sensors=2", "sensors", "format"),
                                          ("format=%00", "format", "sensors"),
                                          ("sensors=1&format=json;drop", "format", "sensors"),
-                                         ("format=json&format=msgpack", "format given 2 times", "sensors")):
+                                         ("format=json&format=msgpack", "format given 2 times", "sensors"),
+                                         ("sensor=1", "unknown parameters ['sensor']", "format must")):
             async with websockets.connect(f"{hub.ws_url}/ws/skeleton?{query}") as ws:
                 message = json.loads(await ws.recv())
                 assert message["type"] == "error" and "bad query" in message["detail"]
