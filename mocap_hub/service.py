@@ -397,14 +397,17 @@ class HubService:
         if unknown:
             raise ValueError(f"settings {unknown} cannot be changed; allowed: {list(LIVE_SETTINGS)}")
         if changes:
-            self.engine.configure(**changes)
+            engine_changes = dict(changes)
+            if "output_rate_hz" in changes and self.config.deadline_s is None:  # the default deadline: one period
+                engine_changes["deadline_s"] = 1.0 / float(changes["output_rate_hz"])
+            self.engine.configure(**engine_changes)
             if "output_rate_hz" in changes and float(changes["output_rate_hz"]) != self.output_rate_hz:
                 self.output_rate_hz = float(changes["output_rate_hz"])
                 self.broadcaster.output_rate_hz = self.output_rate_hz
                 self._regrid = True
                 if self._tick_sleep is not None:
                     _wake(self._tick_sleep)
-            self._on_event(self._now_ns(), "configure", {"changes": changes})
+            self._on_event(self._now_ns(), "configure", {"changes": engine_changes})  # as the engine got them
         return self.settings()
 
     def set_potential_references(self, sensor_ids: Sequence[str]) -> None:

@@ -46,9 +46,10 @@ async def test_output_rates_outside_1_to_240_hz_are_refused(tmp_path: Path) -> N
         for rate in (1e-300, 0.001, 0.99, 240.5, 1e308):
             r = await http.put("/api/config", json={"output_rate_hz": rate})
             assert r.status_code == 422 and "output_rate_hz" in r.text, (rate, r.text)
-        for rate in (1, 240, 30):
+        for rate in (1, 240, 30, 60):
             r = await http.put("/api/config", json={"output_rate_hz": rate})
             assert r.status_code == 200 and r.json()["output_rate_hz"] == rate
+            assert r.json()["deadline_s"] == 1.0 / rate  # the default deadline follows: one output period
         assert hub.service.running
 
 
