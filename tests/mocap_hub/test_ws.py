@@ -8,7 +8,7 @@ import base64
 import contextlib
 import json
 import socket
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 import websockets
 import zmq.asyncio
-from hub_fixtures import STANDING_M, ScriptedNode, frame, hello, running_hub
+from hub_fixtures import STANDING_M, RunningHub, ScriptedNode, frame, hello, running_hub
 
 from mocap_hub.engine import FusionEngine
-from mocap_hub.ws import LatestSlot, SkeletonBroadcaster
+from mocap_hub.ws import LatestSlot, SkeletonBroadcaster, SkeletonClient
 from shared.kinematics import bone_lengths
 
 IDENTITY = np.eye(4).tolist()
@@ -155,46 +155,52 @@ def _stalled_websocket(port: int, path: str) -> socket.socket:
     return sock
 
 
+@contextlib.asynccontextmanager
+async def _stalled_client(hub: RunningHub) -> AsyncIterator[SkeletonClient]:
+    """Two sensors of six bodies each streaming (every message several kilobytes: the per-sensor skeletons) and a
+    WebSocket client that never reads; yields the hub's record of that client."""
+    ctx = zmq.asyncio.Context()
+    nodes = [ScriptedNode(ctx, hub.zmq_endpoint, f"k{i}") for i in range(2)]
+    stalled: socket.socket | None = None
+    streams = contextlib.AsyncExitStack()
+    try:
+        for node in nodes:
+            await node.join()
+        for node in nodes:
+            await streams.enter_async_context(node.streaming(bodies=6))
+        broadcaster = hub.service.broadcaster
+        port = int(hub.http_url.rsplit(":", 1)[1])
+        stalled = await asyncio.to_thread(_stalled_websocket, port, "/ws/skeleton?sensors=1")
+        await hub.until(lambda: len(broadcaster.clients) == 1)
+        (slow_client,) = broadcaster.clients
+        yield slow_client
+    finally:
+        await streams.aclose()
+        if stalled is not None:
+            stalled.close()
+        for node in nodes:
+            node.close()
+        ctx.destroy(linger=0)
+
+
 async def test_slow_client_does_not_delay_a_fast_one(tmp_path: Path) -> None:
     # A client that stops reading fills its (small) socket buffers within a few ticks; from then on its slot
-    # skips ticks while the fast client still gets every one, and the tick loop never waits. Two sensors of six
-    # bodies each make every message several kilobytes (the per-sensor skeletons).
-    async with running_hub(tmp_path, send_buffer_bytes=4096,
-                           output_rate_hz=60.0, lost_after_s=60.0) as hub:
-        ctx = zmq.asyncio.Context()
-        nodes = [ScriptedNode(ctx, hub.zmq_endpoint, f"k{i}") for i in range(2)]
-        stalled: socket.socket | None = None
-        streams = contextlib.AsyncExitStack()
-        try:
-            for node in nodes:
-                await node.join()
-            for node in nodes:
-                await streams.enter_async_context(node.streaming(bodies=6))
-            broadcaster = hub.service.broadcaster
-            port = int(hub.http_url.rsplit(":", 1)[1])
-            stalled = await asyncio.to_thread(_stalled_websocket, port, "/ws/skeleton?sensors=1")
-            await hub.until(lambda: len(broadcaster.clients) == 1)
-            (slow_client,) = broadcaster.clients
-            async with websockets.connect(f"{hub.ws_url}/ws/skeleton?sensors=1", max_size=None) as fast:
-                seqs: list[int] = []
-                async with asyncio.timeout(20):
-                    while slow_client.slot.replaced < 30:  # the slow client has skipped 30 ticks (0.5 s)
-                        message = json.loads(await fast.recv())
-                        if message["type"] == "skeleton":
-                            seqs.append(message["seq"])
-                # Over the same stretch the fast client got (nearly) every tick: it shares this test's event loop
-                # and the small send buffer, so one may slip past now and then, never dozens.
-                tail = seqs[-30:]
-                assert tail[-1] - tail[0] + 1 - len(tail) <= 3, tail  # at least 90 % of the ticks
-                # meanwhile the tick loop published on: 30 ticks the stalled client never got
-                assert slow_client.sent < 40
-        finally:
-            await streams.aclose()
-            if stalled is not None:
-                stalled.close()
-            for node in nodes:
-                node.close()
-            ctx.destroy(linger=0)
+    # skips ticks while the fast client still gets every one, and the tick loop never waits.
+    async with running_hub(tmp_path, send_buffer_bytes=4096, output_rate_hz=60.0, lost_after_s=60.0) as hub, \
+            _stalled_client(hub) as slow_client, \
+            websockets.connect(f"{hub.ws_url}/ws/skeleton?sensors=1", max_size=None) as fast:
+        seqs: list[int] = []
+        async with asyncio.timeout(20):
+            while slow_client.slot.replaced < 30:  # the slow client has skipped 30 ticks (0.5 s)
+                message = json.loads(await fast.recv())
+                if message["type"] == "skeleton":
+                    seqs.append(message["seq"])
+        # Over the same stretch the fast client got (nearly) every tick: it shares this test's event loop and
+        # the small send buffer, so one may slip past now and then, never dozens.
+        tail = seqs[-30:]
+        assert tail[-1] - tail[0] + 1 - len(tail) <= 3, tail  # at least 90 % of the ticks
+        # meanwhile the tick loop published on: 30 ticks the stalled client never got
+        assert slow_client.sent < 40
 
 
 async def test_a_stalled_client_with_the_systems_buffers_gets_the_newest_not_a_backlog(tmp_path: Path) -> None:
@@ -202,32 +208,11 @@ async def test_a_stalled_client_with_the_systems_buffers_gets_the_newest_not_a_b
     # client's ticks went into it for a minute and it then got them all, stale. The hub caps what the kernel holds
     # unsent (TCP_NOTSENT_LOWAT), so skipping starts once the client's receive buffer, the cap and asyncio's
     # 64 KiB are full.
-    async with running_hub(tmp_path, output_rate_hz=60.0, lost_after_s=60.0) as hub:
-        ctx = zmq.asyncio.Context()
-        nodes = [ScriptedNode(ctx, hub.zmq_endpoint, f"k{i}") for i in range(2)]
-        stalled: socket.socket | None = None
-        streams = contextlib.AsyncExitStack()
-        try:
-            for node in nodes:
-                await node.join()
-            for node in nodes:
-                await streams.enter_async_context(node.streaming(bodies=6))
-            broadcaster = hub.service.broadcaster
-            port = int(hub.http_url.rsplit(":", 1)[1])
-            stalled = await asyncio.to_thread(_stalled_websocket, port, "/ws/skeleton?sensors=1")
-            await hub.until(lambda: len(broadcaster.clients) == 1)
-            (slow_client,) = broadcaster.clients
-            await hub.until(lambda: slow_client.slot.replaced > 0, timeout_s=20)
-            size = len(broadcaster.encoded[("json", True)])
-            backlog = slow_client.sent * size
-            assert backlog < 512 * 1024, (slow_client.sent, size)  # (4 MiB and more without the cap)
-        finally:
-            await streams.aclose()
-            if stalled is not None:
-                stalled.close()
-            for node in nodes:
-                node.close()
-            ctx.destroy(linger=0)
+    async with running_hub(tmp_path, output_rate_hz=60.0, lost_after_s=60.0) as hub, \
+            _stalled_client(hub) as slow_client:
+        await hub.until(lambda: slow_client.slot.replaced > 0, timeout_s=20)
+        size = len(hub.service.broadcaster.encoded[("json", True)])
+        assert slow_client.sent * size < 512 * 1024, (slow_client.sent, size)  # (4 MiB and more without the cap)
 
 
 async def test_clients_are_counted_and_removed(tmp_path: Path) -> None:
