@@ -38,7 +38,8 @@ class DemoPlan:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rig", default="arc3", help="simulated rig: a preset (arc3, ring4, pair30) or a TOML file")
+    parser.add_argument("--rig", default="arc3",
+                        help="simulated rig: a preset (arc3, ring4, pair30, mixed3, single) or a TOML file")
     # (the names checked in plan_demo: importing the simulator to list them would slow every mocap-hub command)
     parser.add_argument("--preset", default="typical",
                         help="sensor error preset: typical, ideal, harsh or measured (default typical)")
@@ -94,6 +95,8 @@ def plan_demo(args: argparse.Namespace) -> DemoPlan:
         rig = load_rig(args.rig)
     except (ValueError, OSError) as exc:
         raise SystemExit(f"mocap-hub demo: {exc}") from None
+    if args.motion and not Path(args.motion).is_file():
+        raise SystemExit(f"mocap-hub demo: --motion {args.motion}: no such BVH file")
     query = f"preset={args.preset}&seed={args.seed}&scenario={args.scenario}"
     if args.motion:
         query += f"&motion={quote(str(Path(args.motion).resolve()))}"

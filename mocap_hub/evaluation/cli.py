@@ -12,11 +12,31 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from pathlib import Path
 from typing import Any
 
 SCENARIO_CHOICES = ("static", "turntable", "walk", "walk_figure8", "occlusion", "sensor_moved", "two_people",
                     "clock_skew")  # fmt: skip
+
+
+def _seconds(low_exclusive: bool) -> Any:
+    def parse(text: str) -> float:
+        value = float(text)
+        if not math.isfinite(value) or value < 0 or (low_exclusive and value == 0):
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a {'positive' if low_exclusive else 'non-negative'} number of seconds")
+        return value
+
+    return parse
+
+
+def _seed(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: a seed is an integer >= 0")
+    return value
 
 
 def register(subcommands: Any) -> argparse.ArgumentParser:
@@ -32,16 +52,16 @@ def register(subcommands: Any) -> argparse.ArgumentParser:
     sim.add_argument("--motion", default="default",
                      help="'default' (the bundled CMU clip 131_01), 'procedural' or a CMU BVH file")
     sim.add_argument("--preset", default="typical", help="sensor error preset: typical, ideal, ... (default typical)")
-    sim.add_argument("--seed", type=int, default=0, help="all randomness (default 0)")
-    sim.add_argument("--duration", dest="duration_s", type=float, metavar="S",
-                     help="seconds of room time (default: per scenario, e.g. 15 for turntable)")
-    sim.add_argument("--settle", dest="settle_s", type=float, default=2.0, metavar="S",
+    sim.add_argument("--seed", type=_seed, default=0, help="all randomness (default 0)")
+    sim.add_argument("--duration", dest="duration_s", type=_seconds(True), metavar="S",
+                     help="seconds of room time (default: per scenario, e.g. 26 for turntable; docs/evaluation.md)")
+    sim.add_argument("--settle", dest="settle_s", type=_seconds(False), default=2.0, metavar="S",
                      help="ticks before this many seconds are left out of the accuracy figures (default 2)")
     sim.add_argument("--encode", action="store_true", help="send every frame through the wire encoding and back")
     parser.add_argument("--replay", nargs="+", metavar="FILE",
                         help="instead of simulating: JSON Lines import files (.jsonl/.jsonl.gz), NTU .skeleton files "
                              "(one per sensor) or one hub recording (.mcap); no ground truth")
-    parser.add_argument("--max-duration", dest="max_duration_s", type=float, metavar="S",
+    parser.add_argument("--max-duration", dest="max_duration_s", type=_seconds(True), metavar="S",
                         help="replay at most this many seconds of the files")
     engine = parser.add_argument_group("engine")
     engine.add_argument("--calibration", choices=("robust", "paper"), default="robust", help="default robust")
@@ -69,6 +89,17 @@ def run(args: argparse.Namespace) -> int:
     from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_replay, run_simulation
 
     progress = sys.stderr.isatty() if args.progress is None else bool(args.progress)
+    # Where the results go, checked before a run of minutes: a folder that is a file, a JSON file in no folder.
+    for folder, flag in ((args.suite, "--suite"), (args.plot, "--plot")):
+        if folder and Path(folder).exists() and not Path(folder).is_dir():
+            print(f"mocap-hub eval: {flag} {folder}: exists and is not a folder", file=sys.stderr)
+            return 2
+    if args.json and args.json != "-" and (Path(args.json).is_dir() or not Path(args.json).parent.is_dir()):
+        print(f"mocap-hub eval: --json {args.json}: not a file in an existing folder", file=sys.stderr)
+        return 2
+    if args.duration_s is not None and args.settle_s >= args.duration_s:  # (allowed: a quick look at the output)
+        print(f"mocap-hub eval: --settle {args.settle_s:g} leaves nothing of --duration {args.duration_s:g}: "
+              f"the accuracy figures will be empty", file=sys.stderr)
     if args.suite:
         from mocap_hub.evaluation.suite import run_suite
 
@@ -77,6 +108,13 @@ def run(args: argparse.Namespace) -> int:
         return 0
     references = tuple(s.strip() for s in args.potential_references.split(",") if s.strip())
     try:
+        if references and not args.replay:  # (a replay's sensors are known once read; its run checks there)
+            from mocap_node.sim import load_rig
+
+            ids = [sensor.sensor_id for sensor in load_rig(args.rig).sensors]
+            unknown = sorted(set(references) - set(ids))
+            if unknown:
+                raise ValueError(f"--potential-references: {unknown} not in rig {args.rig}; its sensors: {ids}")
         config = engine_config(args.calibration, args.merge, args.flip_repair, args.smoothing, references)
         if args.replay:
             evaluation = run_replay(args.replay, config, progress=progress, max_duration_s=args.max_duration_s)

@@ -698,10 +698,13 @@ def run_replay(
     error of the recovered transform against that known one."""
     config = config or EngineConfig()
     if len(paths) == 1 and str(paths[0]).endswith(".mcap"):
-        return _run_recording(paths[0], config, progress)
+        return _run_recording(paths[0], config, progress, max_duration_s)
+    if len({Path(p).resolve() for p in paths}) != len(paths):
+        raise ValueError(f"eval: a replay file is given twice in {', '.join(map(str, paths))}")
     data = _load_replay(paths)
     if not data.frames:
         raise ValueError(f"eval: no frames in {', '.join(map(str, paths))}")
+    _check_references(config, list(data.infos))
     t0 = data.frames[0].t_capture_ns
     t_end = data.frames[-1].t_capture_ns
     if max_duration_s is not None:
@@ -760,11 +763,19 @@ def run_replay(
     return evaluation
 
 
-def _run_recording(path: str | Path, config: EngineConfig, progress: bool) -> Evaluation:
+def _check_references(config: EngineConfig, sensor_ids: list[str]) -> None:
+    unknown = sorted(set(config.potential_references) - set(sensor_ids))
+    if unknown:
+        raise ValueError(f"eval: potential references {unknown} are not sensors of the replay; it has {sensor_ids}")
+
+
+def _run_recording(path: str | Path, config: EngineConfig, progress: bool,
+                   max_duration_s: float | None = None) -> Evaluation:
     from mocap_hub.recording import replay
 
     options = {"calibration_method": config.calibration_method, "merge_mode": config.merge_mode,
-               "flip_repair": config.flip_repair, "smoothing": config.smoothing}  # fmt: skip
+               "flip_repair": config.flip_repair, "smoothing": config.smoothing,
+               "potential_references": config.potential_references}  # fmt: skip
     holder: dict[str, FusionEngine] = {}
 
     def factory(engine_options: dict[str, Any], now_ns: Callable[[], int]) -> FusionEngine:
@@ -774,11 +785,20 @@ def _run_recording(path: str | Path, config: EngineConfig, progress: bool) -> Ev
         holder["engine"] = engine
         return engine
 
-    ticks = [fused[2] for _, fused in replay(path, options, factory) if fused is not None]
+    ticks: list[FusedTick] = []
+    t_first: int | None = None
+    for _, fused in replay(path, options, factory):
+        if fused is None:
+            continue
+        t_first = fused[1] if t_first is None else t_first
+        if max_duration_s is not None and fused[1] - t_first > max_duration_s * 1e9:
+            break
+        ticks.append(fused[2])
     engine = holder.get("engine")
     if engine is None:
         raise ValueError(f"eval: {path} holds no messages")
     sensor_ids = [c.sensor_id for c in engine.calibration()]
+    _check_references(config, sensor_ids)
     frames = engine.stats().get("frames", 0)
     return _replay_summary(engine, ticks, sensor_ids, [str(path)], {}, frames if isinstance(frames, int) else 0)
 

@@ -118,8 +118,21 @@ class SensorSpec:
         sensor_model(self.model)
         if not self.sensor_id:
             raise ValueError("sensor id must not be empty")
-        if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
-            raise ValueError(f"sensor {self.sensor_id}: rate_hz must be > 0, got {self.rate_hz}")
+        where = f"sensor {self.sensor_id}"
+        if not (0 < self.rate_hz <= 120):  # (1e9 Hz once tried to allocate 26 GiB of frames)
+            raise ValueError(f"{where}: rate_hz must be in (0, 120], got {self.rate_hz}")
+        if not -90 <= self.pitch_deg <= 90 or not -180 <= self.roll_deg <= 180:
+            raise ValueError(f"{where}: pitch_deg must be in [-90, 90] and roll_deg in [-180, 180], got "
+                             f"{self.pitch_deg}, {self.roll_deg}")
+        if self.fov_deg is not None and not all(0 < v < 180 for v in self.fov_deg):
+            raise ValueError(f"{where}: fov_deg must be two angles in (0, 180), got {list(self.fov_deg)}")
+        if self.depth_range_m is not None and not 0 <= self.depth_range_m[0] < self.depth_range_m[1] <= 20:
+            raise ValueError(f"{where}: depth_range_m must be [near, far] with 0 <= near < far <= 20, got "
+                             f"{list(self.depth_range_m)}")
+        if self.clock_offset_s is not None and not abs(self.clock_offset_s) <= 86_400:
+            raise ValueError(f"{where}: clock_offset_s must be within a day, got {self.clock_offset_s}")
+        if self.clock_drift_ppm is not None and not abs(self.clock_drift_ppm) <= 1000:
+            raise ValueError(f"{where}: clock_drift_ppm must be within +-1000, got {self.clock_drift_ppm}")
         if self.preset is not None:
             preset(self.preset)
 

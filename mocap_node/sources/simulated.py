@@ -40,9 +40,12 @@ def _int_option(options: dict[str, str], key: str, spec: str) -> int | None:
     if key not in options:
         return None
     try:
-        return int(options[key])
+        value = int(options[key])
     except ValueError:
         raise ValueError(f"{key} must be an integer, got {options[key]!r}") from None  # (the caller names the spec)
+    if not 0 <= value < 2**63:  # nanoseconds and seeds as the clocks and generators take them
+        raise ValueError(f"{key} must be an integer in [0, 2**63), got {options[key]!r}")
+    return value
 
 
 def parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:

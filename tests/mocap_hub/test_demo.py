@@ -81,6 +81,7 @@ async def test_demo_serves_fused_skeletons_and_stops_on_ctrl_c(
     (["--scenario", "nope"], "unknown scenario 'nope'"),
     (["--preset", "nope"], "unknown preset 'nope'"),
     (["--rig", "nope"], "nope"),
+    (["--motion", "nope.bvh"], "no such BVH file"),
 ])
 def test_a_bad_option_stops_the_demo_before_any_process_starts(flags: list[str], named: str) -> None:
     # Checked up front: a node refusing its source used to leave a hub running with no sensors, until killed.

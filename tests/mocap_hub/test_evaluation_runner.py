@@ -196,3 +196,30 @@ def test_replay_of_a_hub_recording(tmp_path: Path) -> None:
     assert s["without_truth"]["person_coverage"] > 0.5
     for sensor in s["sensors"].values():
         assert np.array(sensor["world_from_sensor"], dtype=float).shape == (4, 4)
+
+
+def test_bad_eval_arguments_get_one_line_before_any_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a_file = tmp_path / "taken"
+    a_file.write_text("")
+    for args, named in (
+        (["--duration", "-5"], "positive number of seconds"),  # (an IndexError traceback once)
+        (["--duration", "inf"], "positive number of seconds"),
+        (["--settle", "-1"], "non-negative"),
+        (["--seed", "-1"], "seed"),
+        (["--plot", str(a_file)], "not a folder"),  # (a FileExistsError traceback after the run, once)
+        (["--suite", str(a_file)], "not a folder"),
+        (["--json", str(tmp_path / "no" / "such" / "out.json")], "existing folder"),
+        (["--potential-references", "zz"], "not in rig arc3"),  # (accepted: nothing fused, exit 0)
+    ):
+        try:
+            code = main(["eval", "--no-progress", *args])
+        except SystemExit as exited:  # argparse's own refusals
+            code = exited.code
+        assert code == 2 and named in capsys.readouterr().err, args
+
+
+def test_a_replay_refuses_a_file_given_twice_and_unknown_references() -> None:
+    with pytest.raises(ValueError, match="given twice"):  # (its frames went in twice, as one sensor, once)
+        run_replay([KMT, KMT], engine_config())
+    with pytest.raises(ValueError, match=r"potential references \['zz'\]"):
+        run_replay([KMT], engine_config(potential_references=("zz",)), max_duration_s=1.0)

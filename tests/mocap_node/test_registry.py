@@ -75,6 +75,8 @@ def test_bad_specs() -> None:
     with pytest.raises(ValueError, match=r"^simulated source 'arc3/1\?seed=abc': seed must be an integer") as raised:
         open_source("sim:arc3/1?seed=abc")
     assert str(raised.value).count("simulated source") == 1
+    with pytest.raises(ValueError, match=r"epoch_ns must be an integer in \[0, 2\*\*63\)"):  # (an OverflowError once)
+        open_source("sim:arc3/1?epoch_ns=99999999999999999999999")
 
 
 def test_kinect_v1_without_a_device_says_what_to_check() -> None:

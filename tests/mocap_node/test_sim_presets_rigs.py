@@ -162,6 +162,13 @@ preset = "ideal"
         ("[[sensors]]\nposition_m = [0, 1, 2]\nheight = 3\n", "height"),
         ("[errors]\nnoise_rho = 1.5\n[[sensors]]\nposition_m = [0, 1, 2]\n", "noise_rho"),
         ('name = "x"\n', "at least one"),
+        # values outside what a sensor can be (accepted once, the sensor then seeing nothing, or a traceback)
+        ("[[sensors]]\nposition_m = [0, 1, 2]\nfov_deg = [0, 200]\n", "fov_deg"),
+        ("[[sensors]]\nposition_m = [0, 1, 2]\ndepth_range_m = [4, 0.5]\n", "depth_range_m"),
+        ("[[sensors]]\nposition_m = [0, 1, 2]\npitch_deg = 200\n", "pitch_deg"),
+        ("[[sensors]]\nposition_m = [0, 1, 2]\nrate_hz = 1e9\n", "rate_hz"),
+        ("[[sensors]]\nposition_m = [0, 1, 2]\nclock_offset_s = 1e30\n", "clock_offset_s"),
+        ("[[sensors]]\nposition_m = [0, 1, 2]\nclock_drift_ppm = 1e9\n", "clock_drift_ppm"),
     ],
 )
 def test_a_bad_rig_file_is_refused_naming_the_problem(tmp_path: Path, text: str, message: str) -> None:
