@@ -95,6 +95,8 @@ def plan_demo(args: argparse.Namespace) -> DemoPlan:
         rig = load_rig(args.rig)
     except (ValueError, OSError) as exc:
         raise SystemExit(f"mocap-hub demo: {exc}") from None
+    if args.seed < 0:
+        raise SystemExit(f"mocap-hub demo: --seed {args.seed}: a seed is an integer >= 0")
     if args.motion and not Path(args.motion).is_file():
         raise SystemExit(f"mocap-hub demo: --motion {args.motion}: no such BVH file")
     query = f"preset={args.preset}&seed={args.seed}&scenario={args.scenario}"
