@@ -292,7 +292,8 @@ def load_config(
     Raises ConfigError naming the setting and where its bad value came from.
     """
     env = os.environ if env is None else env
-    given = {name for name, value in (flags or {}).items() if value is not None}
+    flags = flags or {}
+    given = {name for name, value in flags.items() if value is not None}
     values: dict[str, Any] = {}
     if config_file is not None:
         for name, value in _read_toml(config_file).items():
@@ -308,5 +309,5 @@ def load_config(
         if env_name(name) in env and name not in given:
             values[name] = _coerce(name, env[env_name(name)], f"environment {env_name(name)}")
     for name in given:
-        values[name] = _coerce(name, flags[name], f"flag --{name.replace('_', '-')}")  # type: ignore[index]
+        values[name] = _coerce(name, flags[name], f"flag --{name.replace('_', '-')}")
     return NodeConfig(**values)
