@@ -45,31 +45,38 @@ def demo() -> Iterator[tuple[subprocess.Popen[str], str]]:
             process.stdout.close()
 
 
-async def _first_fused_person(url: str) -> dict[str, object]:
+async def _first_fused_person(url: str, n_sensors: int) -> tuple[dict[str, object], list[object]]:
+    """The first fused person the stream sends, and /api/sensors once it lists n_sensors (the nodes are processes
+    of their own: the first skeletons may come before the last node has joined; asked again after each tick)."""
     ws_url = url.replace("http://", "ws://") + "/ws/skeleton"
-    async with asyncio.timeout(START_TIMEOUT_S), websockets.connect(ws_url) as ws:
+    person: dict[str, object] | None = None
+    async with (asyncio.timeout(START_TIMEOUT_S), websockets.connect(ws_url) as ws,
+                httpx.AsyncClient(base_url=url) as client):
         hello = json.loads(await ws.recv())
         assert hello["type"] == "hello"
         while True:
             message = json.loads(await ws.recv())
-            if message["type"] == "skeleton" and message["persons"]:
-                person: dict[str, object] = message["persons"][0]
-                return person
+            if person is None and message["type"] == "skeleton" and message["persons"]:
+                person = message["persons"][0]
+            if person is not None:
+                listed = (await client.get("/api/sensors")).json()
+                sensors = listed if isinstance(listed, list) else listed["sensors"]
+                if len(sensors) >= n_sensors:
+                    return person, sensors
 
 
 async def test_demo_serves_fused_skeletons_and_stops_on_ctrl_c(
     demo: tuple[subprocess.Popen[str], str],
 ) -> None:
     process, url = demo
-    person = await _first_fused_person(url)
+    person, sensors = await _first_fused_person(url, 3)  # arc3: one node per sensor
     joints = person["joints_m"]
     assert isinstance(joints, list) and len(joints) == 20
+    assert len(sensors) == 3
 
     async with httpx.AsyncClient(base_url=url) as client:
         page = await client.get("/")
-        sensors = (await client.get("/api/sensors")).json()
     assert page.status_code == 200 and "<html" in page.text.lower()
-    assert len(sensors if isinstance(sensors, list) else sensors["sensors"]) == 3  # arc3: one node per sensor
 
     process.send_signal(signal.SIGINT)
     assert process.wait(timeout=20) == 0
