@@ -36,6 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mocap_hub.calibration import CalibrationState
+from mocap_hub.config import HubConfig
 from mocap_hub.engine import STAGES, EngineConfig, FusionEngine
 from shared import protocol
 from shared.packets import pack_bodies
@@ -96,7 +97,7 @@ def pack_ring_frames(
 def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator, live: bool = False) -> dict[str, np.ndarray]:
     if live:
         return bench_live(n_sensors, n_people, ticks, rng)
-    engine = FusionEngine(EngineConfig(render_delay_s=0.0))
+    engine = FusionEngine(EngineConfig(render_delay_s=0.0, ray_bias_mm=HubConfig.ray_bias_mm))  # as the hub runs it
     # At least 0.8 m between neighbours: the engine resets a calibration that puts two sensors within 0.6 m
     # (mocap_hub.engine._COLLISION_M), so a crowded ring would measure mostly reset sensors.
     poses = _ring(n_sensors, radius_m=max(3.0, 0.8 * n_sensors / (2 * np.pi)))
@@ -126,7 +127,7 @@ def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator, l
 def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator,
                lock_timeout_ticks: int = 3000) -> dict[str, np.ndarray]:
     """bench() as the live hub runs (see --live in the module docstring)."""
-    engine = FusionEngine(EngineConfig())
+    engine = FusionEngine(EngineConfig(ray_bias_mm=HubConfig.ray_bias_mm))
     poses = _ring(n_sensors, radius_m=max(3.0, 0.8 * n_sensors / (2 * np.pi)))
     ids = [f"s{i:03d}" for i in range(n_sensors)]
     for sensor_id in ids:

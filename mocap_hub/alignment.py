@@ -433,6 +433,17 @@ _PACKET = _P_STATUS.stop
 _T, _T_AFTER, _SEQ, _STALE = 0, 1, 2, 3
 
 
+def _move_back_along_rays(joints: FloatArray, lengths: FloatArray, bias_m: float) -> None:
+    """In place: every joint (N, 20, 3) bias_m further from the sensor along its ray, j (1 + d / |j|) (at most
+    doubled, for a joint nearer than d), and each measured bone length (N, 19) by the change of its bone."""
+    before = joints[:, BONE_CHILD] - joints[:, BONE_PARENT]
+    distance = np.sqrt(np.einsum("nji,nji->nj", joints, joints))[..., None]
+    joints *= 1.0 + bias_m / np.maximum(distance, bias_m)
+    after = joints[:, BONE_CHILD] - joints[:, BONE_PARENT]
+    ratio = np.sqrt(np.einsum("nbi,nbi->nb", after, after) / np.maximum(np.einsum("nbi,nbi->nb", before, before), 1e-18))
+    lengths *= ratio
+
+
 class FrameAligner:
     """The ring buffers of every sensor and the per-tick alignment.
 
@@ -440,6 +451,8 @@ class FrameAligner:
     deadline_ns: a frame serves a tick only within this distance of the tick's time. own_lengths: rebuild each
     body with the bone lengths its packet carries where it has them (which gives back the sensor's own joints),
     the lookup's lengths only for the others; False: the lookup's lengths for every bone (section 4.4).
+    ray_bias_m: every rebuilt joint is moved this far away from the sensor along its viewing ray (the trackers
+    place joints that far in front of the true joint centres; mocap_hub.engine.EngineConfig.ray_bias_mm); 0: not.
 
     Each frame is rebuilt (forward kinematics) once, at the first tick that needs it, with the lengths then; all
     frames a tick needs are rebuilt in one batch. With own_lengths the lookup is asked only for the bodies that
@@ -451,7 +464,8 @@ class FrameAligner:
     """
 
     def __init__(
-        self, capacity: int = 8, max_bodies: int = 6, deadline_ns: int = 33_333_333, own_lengths: bool = False
+        self, capacity: int = 8, max_bodies: int = 6, deadline_ns: int = 33_333_333, own_lengths: bool = False,
+        ray_bias_m: float = 0.0,
     ) -> None:
         if capacity < 2 or max_bodies < 1 or deadline_ns <= 0:
             raise ValueError(
@@ -463,6 +477,7 @@ class FrameAligner:
         self._body_slots = np.arange(max_bodies)
         self.deadline_ns = int(deadline_ns)
         self.own_lengths = own_lengths
+        self.ray_bias_m = float(ray_bias_m)
         self.sensor_ids: list[str] = []
         self._slot: dict[str, int] = {}
         self._next: list[int] = []  # per sensor, the ring slot the next frame goes to
@@ -613,12 +628,15 @@ class FrameAligner:
         rotvec = packet[:, _P_ROTVEC].reshape(n, N_BONES, 3).transpose(2, 1, 0).take(_LEVEL_ORDER, axis=1)
         level_rebuilt = rebuilt if every_bone else rebuilt.T.take(_LEVEL_ORDER, axis=0)  # read only if not every_bone
         built = np.empty((n, _BUILT.stop))
+        joints = built[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3)
         _forward_kinematics(
             packet[:, _P_ROOT].T, rotvec, level_rebuilt, every_bone, lengths.T.take(_LEVEL_ORDER, axis=0),
             None if every_bone else self._raw[at].reshape(n, N_UNIFORM_JOINTS, 3),
-            out=built[:, _JOINTS].reshape(n, N_UNIFORM_JOINTS, 3).transpose(2, 1, 0),
+            out=joints.transpose(2, 1, 0),
         )  # fmt: skip
         built[:, _BONES] = packet[:, _P_BONES]
+        if self.ray_bias_m:
+            _move_back_along_rays(joints, built[:, _BONES], self.ray_bias_m)
         if every_bone:
             built[:, _STATUS] = JointStatus.TRACKED
             built[:, _STATUS.start + ROOT] = raw_status[:, ROOT]

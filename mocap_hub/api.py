@@ -141,6 +141,7 @@ class Settings(BaseModel):
     flip_repair: bool
     deadline_s: float
     potential_references: list[str]
+    ray_bias_mm: float = Field(description="joints moved back this far along each sensor's viewing ray (hub.toml)")
 
 
 class SettingsChange(Strict):

@@ -62,6 +62,8 @@ def _add_engine_options(parser: argparse.ArgumentParser) -> None:
                        help="One Euro smoothing of the fused joints (default off)")
     group.add_argument("--flip-repair", action=argparse.BooleanOptionalAction, default=None,
                        help="repair left/right flips of back-facing sensors (default on)")
+    group.add_argument("--ray-bias", dest="ray_bias_mm", type=float, metavar="MM",
+                       help="move every sensor's joints back this far along its viewing ray, 0-200 (default 20)")
     group.add_argument("--potential-references", metavar="IDS",
                        help="comma-separated sensor ids allowed as calibration reference (default: all)")
 
@@ -205,7 +207,7 @@ def _fuse(args: argparse.Namespace) -> int:
 
     options = {k: v for k, v in _flags(args).items() if k in
                ("output_rate_hz", "deadline_s", "merge_mode", "calibration_method", "calibration_path",
-                "smoothing", "flip_repair", "potential_references")}
+                "smoothing", "flip_repair", "ray_bias_mm", "potential_references")}
     if isinstance(options.get("potential_references"), str):
         options["potential_references"] = tuple(
             s.strip() for s in str(options["potential_references"]).split(",") if s.strip())

@@ -52,6 +52,10 @@ class HubConfig:
     smoothing: bool = False
     #: repair left/right flips of back-facing sensors before merging.
     flip_repair: bool = True
+    #: depth trackers place each joint a few cm in front of its true centre, toward the sensor along the joint's
+    #: viewing ray; the hub moves every sensor's joints back by this much (mm) before calibration and merge (0: off).
+    #: 20 mm is SENSORS.md's typical tracker; measure yours with docs/fusion.md's recipe.
+    ray_bias_mm: float = 20.0
     #: sensor ids allowed to serve as the calibration reference; empty: every sensor.
     potential_references: tuple[str, ...] = ()
     #: directory for recordings (MCAP files), created when the first recording starts.
@@ -103,6 +107,7 @@ class HubConfig:
         _check(self.merge_mode, self.merge_mode in MERGE_MODES, "merge_mode", f"one of {MERGE_MODES}")
         _check(self.calibration_method, self.calibration_method in CALIBRATION_METHODS, "calibration_method",
                f"one of {CALIBRATION_METHODS}")
+        _check(self.ray_bias_mm, 0 <= self.ray_bias_mm <= 200, "ray_bias_mm", "in [0, 200] mm")
         _check(self.lost_after_s, 0 < self.lost_after_s <= 60, "lost_after_s", "in (0, 60] s")
         if self.ingest_batch_ms is not None:
             _check(self.ingest_batch_ms, 0 <= self.ingest_batch_ms <= 20, "ingest_batch_ms", "in [0, 20] ms")
@@ -136,6 +141,7 @@ class HubConfig:
             "calibration_method": self.calibration_method,
             "merge_mode": self.merge_mode,
             "flip_repair": self.flip_repair,
+            "ray_bias_mm": self.ray_bias_mm,
             "smoothing": self.smoothing,
             "potential_references": self.potential_references,
             "calibration_path": self.calibration_path,

@@ -141,6 +141,12 @@ class EngineConfig:
     views_own_lengths: rebuild each sensor's view with the bone lengths its packet carries (its own joints back)
     and impose the person's lengths once, on the fused skeleton; False: every view rebuilt with the person's
     lengths (section 4.4), which walks each view's length errors out to its hands and feet before the merge.
+    ray_bias_mm: the trackers place each joint this far in front of its true centre, toward the sensor along the
+    joint's viewing ray (a joint is found from the visible surface pushed back by a learned offset, SENSORS.md);
+    every view's joints are moved back by it as they are rebuilt, before anything else sees them. Two sensors on
+    opposite sides then agree instead of disagreeing by twice this, and the fused skeleton is not pulled toward
+    the reference. 0 (the engine's default, for inputs that are not a tracker's) turns it off; the hub's default
+    (mocap_hub.config.HubConfig) is 20 mm, the simulator's typical preset.
     buffer_frames: frames kept per sensor for alignment. max_bodies: bodies per sensor frame used.
     dejitter: de-jitter capture stamps against the sensor's frame rate before mapping them to hub time.
     render_delay_s: a tick at hub time t fuses the skeletons captured at t - render_delay_s, so that frames have
@@ -161,6 +167,7 @@ class EngineConfig:
     calibration_path: str | None = None
     rebuild_fused: bool = True
     views_own_lengths: bool = True
+    ray_bias_mm: float = 0.0
     buffer_frames: int = 8
     max_bodies: int = 6
     dejitter: bool = True
@@ -179,6 +186,8 @@ class EngineConfig:
             raise ValueError(f"switch_angle_deg must be in (0, 180], got {self.switch_angle_deg}")
         if self.render_delay_s is not None and not (0 <= self.render_delay_s <= 5):
             raise ValueError(f"render_delay_s must be in [0, 5] or None, got {self.render_delay_s}")
+        if not (0 <= self.ray_bias_mm <= 200):  # (also refuses NaN)
+            raise ValueError(f"ray_bias_mm must be in [0, 200] mm, got {self.ray_bias_mm}")
         if self.locality_k is not None and self.locality_k < 0:
             raise ValueError(f"locality_k must be >= 0 or None, got {self.locality_k}")
         object.__setattr__(self, "potential_references", tuple(self.potential_references))
@@ -275,6 +284,7 @@ class FusionEngine:
             self._config.max_bodies,
             round(self._config.deadline_s * 1e9),
             own_lengths=self._config.views_own_lengths,
+            ray_bias_m=self._config.ray_bias_mm / 1000.0,
         )
         self._calibrator = RuntimeCalibrator(method=self._config.calibration_method)
         self._selector = ReferenceSelector(self._config.potential_references, self._config.switch_angle_deg)
@@ -344,6 +354,7 @@ class FusionEngine:
         if new.deadline_s != old.deadline_s:
             self._aligner.deadline_ns = round(new.deadline_s * 1e9)
         self._aligner.own_lengths = new.views_own_lengths  # frames rebuilt from now on
+        self._aligner.ray_bias_m = new.ray_bias_mm / 1000.0
         if new.calibration_method != old.calibration_method:
             self._calibrator.method = new.calibration_method
         if new.potential_references != old.potential_references or new.switch_angle_deg != old.switch_angle_deg:

@@ -314,7 +314,7 @@ class RecordingManager:
 # --- offline replay through the engine ---------------------------------------------------------------------------
 #: engine settings the replay takes from the command line; the rest of a recording's events are applied as they were
 REPLAY_SETTINGS = ("output_rate_hz", "deadline_s", "merge_mode", "calibration_method", "calibration_path",
-                   "smoothing", "flip_repair", "potential_references")
+                   "smoothing", "flip_repair", "ray_bias_mm", "potential_references")
 EngineFactory = Callable[[dict[str, Any], Callable[[], int]], Any]
 
 

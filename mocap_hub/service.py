@@ -389,6 +389,7 @@ class HubService:
             "flip_repair": bool(config.flip_repair),
             "deadline_s": float(config.deadline_s),
             "potential_references": list(config.potential_references),
+            "ray_bias_mm": float(config.ray_bias_mm),
         }
 
     def configure(self, **changes: Any) -> dict[str, Any]:

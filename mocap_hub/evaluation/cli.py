@@ -39,6 +39,13 @@ def _seed(text: str) -> int:
     return value
 
 
+def _ray_bias(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 200:  # (NaN fails too)
+        raise argparse.ArgumentTypeError(f"{text!r}: the ray bias is in [0, 200] mm")
+    return value
+
+
 def register(subcommands: Any) -> argparse.ArgumentParser:
     parser = subcommands.add_parser(
         "eval", help="evaluate the fusion engine offline: simulator with ground truth, replays, the default suite",
@@ -68,6 +75,9 @@ def register(subcommands: Any) -> argparse.ArgumentParser:
     engine.add_argument("--merge", choices=("weighted", "table"), default="weighted", help="default weighted")
     engine.add_argument("--flip-repair", action=argparse.BooleanOptionalAction, default=True, help="default on")
     engine.add_argument("--smoothing", action=argparse.BooleanOptionalAction, default=False, help="default off")
+    engine.add_argument("--ray-bias-mm", type=_ray_bias, metavar="MM",
+                        help="joints moved back this far along each sensor's viewing ray (default: the preset's "
+                             "bias along the ray, typical 20 and ideal 0; 20, the hub's default, for replays)")
     engine.add_argument("--potential-references", metavar="IDS", default="",
                         help="comma-separated sensor ids that may be the reference (default: every sensor)")
     out = parser.add_argument_group("output")
@@ -85,8 +95,15 @@ def register(subcommands: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mocap_hub.config import HubConfig
     from mocap_hub.evaluation.report import format_table, plot_evaluation
-    from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_replay, run_simulation
+    from mocap_hub.evaluation.runner import (
+        SimulationSpec,
+        engine_config,
+        preset_ray_bias_mm,
+        run_replay,
+        run_simulation,
+    )
 
     progress = sys.stderr.isatty() if args.progress is None else bool(args.progress)
     # Where the results go, checked before a run of minutes: a folder that is a file, a JSON file in no folder.
@@ -115,7 +132,10 @@ def run(args: argparse.Namespace) -> int:
             unknown = sorted(set(references) - set(ids))
             if unknown:
                 raise ValueError(f"--potential-references: {unknown} not in rig {args.rig}; its sensors: {ids}")
-        config = engine_config(args.calibration, args.merge, args.flip_repair, args.smoothing, references)
+        ray_bias_mm = args.ray_bias_mm
+        if ray_bias_mm is None:
+            ray_bias_mm = HubConfig.ray_bias_mm if args.replay else preset_ray_bias_mm(args.preset)
+        config = engine_config(args.calibration, args.merge, args.flip_repair, args.smoothing, references, ray_bias_mm)
         if args.replay:
             evaluation = run_replay(args.replay, config, progress=progress, max_duration_s=args.max_duration_s)
         else:

@@ -31,7 +31,8 @@ def _rows_simulation(s: dict[str, Any]) -> list[tuple[str, str]]:
     rows = [
         ("run", f"{s['input']['rig']} / {s['input']['scenario']} / {s['input']['preset']} / seed {s['input']['seed']}"),
         ("engine", f"calibration {s['input']['engine']['calibration_method']}, merge {s['input']['engine']['merge_mode']}, "
-                   f"flip repair {fmt(s['input']['engine']['flip_repair'])}, smoothing {fmt(s['input']['engine']['smoothing'])}"),
+                   f"flip repair {fmt(s['input']['engine']['flip_repair'])}, smoothing {fmt(s['input']['engine']['smoothing'])}, "
+                   f"ray bias {fmt(s['input']['engine'].get('ray_bias_mm'), ' mm')}"),
         ("ticks / frames", f"{s['ticks']} / {s['frames']}"),
         ("reference sensor", str(s["reference_sensor"])),
     ]  # fmt: skip

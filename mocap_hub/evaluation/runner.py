@@ -90,9 +90,19 @@ def engine_config(
     flip_repair: bool = True,
     smoothing: bool = False,
     potential_references: Sequence[str] = (),
+    ray_bias_mm: float = 0.0,
 ) -> EngineConfig:
     return EngineConfig(calibration_method=calibration, merge_mode=merge, flip_repair=flip_repair,
-                        smoothing=smoothing, potential_references=tuple(potential_references))  # fmt: skip
+                        smoothing=smoothing, potential_references=tuple(potential_references),
+                        ray_bias_mm=ray_bias_mm)  # fmt: skip
+
+
+def preset_ray_bias_mm(preset_name: str) -> float:
+    """The ray bias an engine fed by the simulator's `preset_name` trackers corrects: the preset's own (typical 20
+    mm, ideal 0), as a user sets `ray_bias_mm` for the trackers they have."""
+    from mocap_node.sim.presets import preset
+
+    return float(preset(preset_name).bias_ray_mm)
 
 
 class _RecordingEngine(FusionEngine):
@@ -178,7 +188,8 @@ def _cost_section(engine: FusionEngine) -> dict[str, Any]:
 
 
 def _config_section(config: EngineConfig) -> dict[str, Any]:
-    keep = ("output_rate_hz", "calibration_method", "merge_mode", "flip_repair", "smoothing", "potential_references")
+    keep = ("output_rate_hz", "calibration_method", "merge_mode", "flip_repair", "smoothing", "potential_references",
+            "ray_bias_mm")
     raw = asdict(config)
     return {k: (list(raw[k]) if isinstance(raw[k], tuple) else raw[k]) for k in keep}
 
@@ -775,7 +786,7 @@ def _run_recording(path: str | Path, config: EngineConfig, progress: bool,
 
     options = {"calibration_method": config.calibration_method, "merge_mode": config.merge_mode,
                "flip_repair": config.flip_repair, "smoothing": config.smoothing,
-               "potential_references": config.potential_references}  # fmt: skip
+               "potential_references": config.potential_references, "ray_bias_mm": config.ray_bias_mm}  # fmt: skip
     holder: dict[str, FusionEngine] = {}
 
     def factory(engine_options: dict[str, Any], now_ns: Callable[[], int]) -> FusionEngine:

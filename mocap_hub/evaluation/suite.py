@@ -18,8 +18,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from mocap_hub.config import HubConfig
 from mocap_hub.evaluation.report import fmt, markdown_table, plot_evaluation
-from mocap_hub.evaluation.runner import Evaluation, SimulationSpec, engine_config, run_replay, run_simulation
+from mocap_hub.evaluation.runner import (
+    Evaluation,
+    SimulationSpec,
+    engine_config,
+    preset_ray_bias_mm,
+    run_replay,
+    run_simulation,
+)
 
 REGENERATE = ".venv/bin/python -m mocap_hub eval --suite docs/report"
 SEED = 1
@@ -91,7 +99,8 @@ def run_suite(out_dir: str | Path, progress: bool = False, runs: list[SuiteRun] 
         iterator = tqdm(chosen, desc="suite", unit="run")
     for run in iterator:
         config = engine_config(run.calibration, run.merge, run.flip_repair,
-                               potential_references=run.potential_references)
+                               potential_references=run.potential_references,
+                               ray_bias_mm=preset_ray_bias_mm(run.preset))
         results[run.key] = run_simulation(run.spec, config)
         if run.plots:
             plot_evaluation(results[run.key], out, run.key)
@@ -99,7 +108,8 @@ def run_suite(out_dir: str | Path, progress: bool = False, runs: list[SuiteRun] 
             log(f"{run.key}: {time.perf_counter() - started:.0f} s")
     kmt: Evaluation | None = None
     if replay:
-        kmt = run_replay([kinectmultitrack_path()], engine_config(potential_references=("kmt_front",)))
+        kmt = run_replay([kinectmultitrack_path()], engine_config(potential_references=("kmt_front",),
+                                                                   ray_bias_mm=HubConfig.ray_bias_mm))
         plot_evaluation(kmt, out, "kinectmultitrack")
     elapsed = time.perf_counter() - started
     summaries = {k: v.summary for k, v in results.items()}
@@ -333,9 +343,11 @@ def render_report(runs: list[SuiteRun], results: dict[str, Evaluation], kmt: Eva
         "run's full summary: [suite.json](suite.json).",
         "",
         "Run names are `rig-scenario-preset-calibration[-merge/-noflip]`; merge is weighted unless the name says "
-        "`table`. The reference sensor is the engine's world anchor (its first reference). Single sensors are "
-        "scored alone: their own skeleton through their true extrinsics, without flip repair; \"best single\" is an "
-        "oracle choosing the sensor with the lowest error in each frame. Accuracy figures leave out the first 2 s.",
+        "`table`. The reference sensor is the engine's world anchor (its first reference). The engine takes out "
+        "the trackers' bias along the viewing ray as much as the preset has (typical 20 mm, ideal 0; the real "
+        "recording the hub's default, 20 mm). Single sensors are scored alone: their own skeleton (ray bias taken "
+        "out likewise) through their true extrinsics, without flip repair; \"best single\" is an oracle choosing "
+        "the sensor with the lowest error in each frame. Accuracy figures leave out the first 2 s.",
         "",
         "## Headline figures",
         "",

@@ -102,6 +102,8 @@ async def running_hub(tmp_path: Any, send_buffer_bytes: int | None = None,
     send_buffer_bytes: SO_SNDBUF of the listening socket, which accepted connections inherit (small: a client
     that stops reading pushes back at once). settings: HubConfig fields.
     """
+    # The scripted nodes send exact joints, not a tracker's (no bias to correct) unless the test says otherwise.
+    settings.setdefault("ray_bias_mm", 0.0)
     config = HubConfig(zmq_endpoint="tcp://127.0.0.1:0", http_port=0, recordings_dir=str(tmp_path / "recordings"),
                        **settings)
     service = HubService(config)

@@ -22,10 +22,12 @@ HAND_L, HAND_R = UNIFORM.index("HandLeft"), UNIFORM.index("HandRight")
 class Room:
     """arc3's three sensors at their true poses, one actor standing at the origin facing k2 (+Z)."""
 
-    def __init__(self, engine: FusionEngine, rng: np.random.Generator, noise_m: float = 0.01) -> None:
+    def __init__(self, engine: FusionEngine, rng: np.random.Generator, noise_m: float = 0.01,
+                 ray_bias_m: float = 0.0) -> None:
         self.engine = engine
         self.rng = rng
         self.noise_m = noise_m
+        self.ray_bias_m = ray_bias_m  # every joint reported this far toward its sensor, as depth trackers do
         self.poses = {s.sensor_id: s.world_from_sensor() for s in load_rig("arc3").sensors}
         self.mirrored: set[str] = set()
         for sensor_id, pose in self.poses.items():
@@ -44,6 +46,7 @@ class Room:
         for sensor_id, pose in self.poses.items():
             inverse = np.linalg.inv(pose)
             local = truth @ inverse[:3, :3].T + inverse[:3, 3] + self.rng.normal(0, self.noise_m, (20, 3))
+            local -= self.ray_bias_m * local / np.linalg.norm(local, axis=-1, keepdims=True)
             if sensor_id in self.mirrored:
                 local = local[UNIFORM.mirror]
             bodies = pack_bodies([3], local[None], np.full((1, 20), JointStatus.TRACKED, dtype=np.int8))
@@ -81,6 +84,26 @@ def test_fused_person_follows_the_truth(mode: str, rng: np.random.Generator) -> 
     assert views["k2"].lead and views["k2"].reference and views["k2"].rank_upper == 1
     assert abs(views["k2"].alpha_deg) < 10 and 35 < abs(views["k1"].alpha_deg) < 55
     assert views["k1"].joints_world_m.shape == (1, 20, 3) and views["k1"].person_of_body.tolist() == [0]
+
+
+def test_the_trackers_bias_along_the_viewing_ray_is_moved_back(rng: np.random.Generator) -> None:
+    """Every sensor reports the joints 30 mm toward itself: with ray_bias_mm 30 the views agree and the fused
+    skeleton is the truth; without, each view sits 30 mm off toward its sensor and the fused skeleton with them."""
+    errors = {}
+    for bias_mm in (30.0, 0.0):
+        room = Room(FusionEngine(EngineConfig(render_delay_s=0.01, ray_bias_mm=bias_mm)), rng, noise_m=0.0,
+                    ray_bias_m=0.03)
+        last = [room.step(k) for k in range(30)][-1]
+        truth = room.truth(last.t_sample_ns)
+        views = {v.sensor_id: v.joints_world_m[0] for v in last.sensors}
+        errors[bias_mm] = (_error_m(room, last), max(np.linalg.norm(j - truth, axis=-1).mean() for j in views.values()))
+    assert errors[30.0][0] < 0.001 and errors[30.0][1] < 0.001
+    assert errors[0.0][1] == pytest.approx(0.03, abs=0.003)  # each view: 30 mm (the rays fan out a little)
+    assert errors[0.0][0] > 0.02  # three views from a 90 deg arc: pulled 30 mm x |mean of their rays|
+    with pytest.raises(ValueError, match="ray_bias_mm"):
+        EngineConfig(ray_bias_mm=-1.0)
+    with pytest.raises(ValueError, match="ray_bias_mm"):
+        EngineConfig(ray_bias_mm=float("nan"))
 
 
 def test_a_mirrored_view_is_swapped_back(rng: np.random.Generator) -> None:

@@ -198,6 +198,25 @@ def test_replay_of_a_hub_recording(tmp_path: Path) -> None:
         assert np.array(sensor["world_from_sensor"], dtype=float).shape == (4, 4)
 
 
+def test_the_ray_bias_of_the_simulated_trackers_is_corrected(tmp_path: Path) -> None:
+    """arc3 ideal but for SENSORS.md's bias along the viewing ray (20 mm toward each sensor): --ray-bias-mm 20 (the
+    preset's own, the default) takes it out of the calibration and the fused skeleton; 0 leaves it in."""
+    rig = (Path(__file__).parents[2] / "mocap_node" / "sim" / "rigs" / "arc3.toml").read_text()
+    assert rig.count('model = "kinect_v1"\n') == 1
+    biased = tmp_path / "arc3_ray.toml"
+    biased.write_text(rig.replace('model = "kinect_v1"\n', 'model = "kinect_v1"\n[errors]\nbias_ray_mm = 20.0\n'))
+    common = ("--rig", str(biased), "--preset", "ideal", "--scenario", "static", "--duration", "4", "--settle", "2",
+              "--seed", "3")  # fmt: skip
+    results = {bias: _eval_json(tmp_path, f"{bias}.json", *common, "--ray-bias-mm", bias) for bias in ("20", "0")}
+    assert results["20"]["input"]["engine"]["ray_bias_mm"] == 20.0
+    corrected, left_in = results["20"], results["0"]
+    for sensor in ("k1", "k3"):
+        assert corrected["calibration"][sensor]["final_translation_error_mm"] < 2.0
+        assert left_in["calibration"][sensor]["final_translation_error_mm"] > 5.0
+    assert corrected["accuracy"]["fused"]["mpjpe_mm"] < 6.0 < 15.0 < left_in["accuracy"]["fused"]["mpjpe_mm"]
+    assert corrected["accuracy"]["reference_alone"]["mpjpe_mm"] < 3.0  # single sensors are scored corrected too
+
+
 def test_bad_eval_arguments_get_one_line_before_any_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     a_file = tmp_path / "taken"
     a_file.write_text("")
@@ -206,6 +225,7 @@ def test_bad_eval_arguments_get_one_line_before_any_run(tmp_path: Path, capsys: 
         (["--duration", "inf"], "positive number of seconds"),
         (["--settle", "-1"], "non-negative"),
         (["--seed", "-1"], "seed"),
+        (["--ray-bias-mm", "-3"], "ray bias"),
         (["--plot", str(a_file)], "not a folder"),  # (a FileExistsError traceback after the run, once)
         (["--suite", str(a_file)], "not a folder"),
         (["--json", str(tmp_path / "no" / "such" / "out.json")], "existing folder"),

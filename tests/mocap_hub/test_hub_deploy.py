@@ -89,6 +89,10 @@ def test_bad_settings_name_the_setting_and_the_source(tmp_path: Path) -> None:
         load_config({}, None, {"MOCAP_HUB_HTTP_PORT": "eighty"})
     with pytest.raises(ConfigError, match="merge_mode"):
         load_config({"merge_mode": "median"}, None, {})
+    assert load_config({}, None, {"MOCAP_HUB_RAY_BIAS_MM": "35"}).engine_options()["ray_bias_mm"] == 35.0
+    for bias in ("-1", "250", "nan"):
+        with pytest.raises(ConfigError, match="ray_bias_mm"):
+            load_config({}, None, {"MOCAP_HUB_RAY_BIAS_MM": bias})
     for rate in ("0", "0.05"):  # (0.05 Hz once passed this check and failed later, on the deadline it implies)
         result = subprocess.run([sys.executable, "-m", "mocap_hub", "serve", "--output-rate", rate],
                                 capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
