@@ -334,7 +334,7 @@ def render_report(runs: list[SuiteRun], results: dict[str, Evaluation], kmt: Eva
     parts = [
         "# Evaluation report: the fusion engine on the simulator and on a real two-Kinect recording",
         "",
-        "Regenerate (from the repository root, about 5 minutes on 2 cores):",
+        "Regenerate (from the repository root, about 1.5 minutes on 2 cores):",
         "",
         f"    {REGENERATE}",
         "",
