@@ -75,6 +75,8 @@ class SensorOut(BaseModel):
     topology: str
     software_version: str
     nominal_rate_hz: float
+    fov_deg: list[float] | None = Field(default=None, description="(horizontal, vertical) as the node said; null: not said")
+    depth_range_m: list[float] | None = Field(default=None, description="(near, far) as the node said; null: not said")
     state: str = Field(description="connected | lost (silent > lost_after_s) | stopped (said BYE)")
     connected: bool
     last_seen_s_ago: float

@@ -162,6 +162,8 @@ class SensorState:
             "topology": self.hello.topology,
             "software_version": self.hello.software_version,
             "nominal_rate_hz": self.hello.rate_hz,
+            "fov_deg": None if self.hello.fov_deg is None else list(self.hello.fov_deg),
+            "depth_range_m": None if self.hello.depth_range_m is None else list(self.hello.depth_range_m),
             "state": self.state,
             "connected": self.connected,
             "last_seen_s_ago": (now_ns - self.last_seen_ns) / 1e9,

@@ -169,6 +169,13 @@ def test_viewer_draws_the_moving_skeleton_and_lists_the_sensors(hub_with_nodes: 
             assert sorted(page.evaluate("() => window.mocapViewer.sensors")) == sensors
             assert sorted(page.locator("#sensors .sensor .id").all_inner_texts()) == sensors
             assert page.locator("#connection").inner_text() == "connected"
+            # The frusta open with each sensor's own field of view, as its node said (arc3: Kinect v1, 57 x 43 deg),
+            # learnt from /api/sensors with the status poll.
+            assert {s["fov_deg"][0] for s in _get(http_url + "/api/sensors")} == {57.0}
+            frusta = _wait(page, "() => { const f = window.mocapViewer.frusta; "
+                                 "return Object.keys(f).length === 3 && Object.values(f).every(d => d[0] === 57) && f; }",
+                           SENSORS_MS, http_url, logs)
+            assert sorted(frusta) == sensors and {tuple(d) for d in frusta.values()} == {(57.0, 43.0)}
 
             # Two screenshots some ticks apart: the joints moved, so did the pixels. (The fused person may be re-found
             # under a new id in between, so the second sample takes whoever is drawn.)

@@ -197,9 +197,14 @@ function updatePerson(person, joints) {
 const sensorSkeletons = new Map(); // sensor id -> LineSegments (all its bodies)
 const frusta = new Map(); // sensor id -> Group
 
-function frustumGeometry() {
-  // A pyramid opening along the sensor's +Z (Kinect v2 field of view, about 70 x 60 deg), 0.4 m deep.
-  const z = 0.4, x = Math.tan((35 * Math.PI) / 180) * z, y = Math.tan((30 * Math.PI) / 180) * z;
+// Each sensor's field of view (horizontal, vertical degrees) as its node told the hub (/api/sensors, polled with the
+// status); a Kinect v2's until the hub says.
+const DEFAULT_FOV_DEG = [70.6, 60.0];
+const sensorFov = new Map(); // sensor id -> [h, v]
+
+function frustumGeometry([hDeg, vDeg]) {
+  // A pyramid opening along the sensor's +Z with the sensor's field of view, 0.4 m deep.
+  const z = 0.4, x = Math.tan((hDeg / 2) * (Math.PI / 180)) * z, y = Math.tan((vDeg / 2) * (Math.PI / 180)) * z;
   const corners = [[x, y, z], [-x, y, z], [-x, -y, z], [x, -y, z]];
   const v = [];
   for (const c of corners) v.push(0, 0, 0, ...c);
@@ -222,12 +227,20 @@ function updateSensors(sensors) {
       frustum = new THREE.Group();
       frustum.matrixAutoUpdate = false;
       const material = new THREE.LineBasicMaterial({ color: colour });
-      frustum.add(new THREE.LineSegments(frustumGeometry(), material));
+      frustum.userData.fov = DEFAULT_FOV_DEG;
+      frustum.userData.pyramid = new THREE.LineSegments(frustumGeometry(DEFAULT_FOV_DEG), material);
+      frustum.add(frustum.userData.pyramid);
       const body = new THREE.Mesh(new THREE.BoxGeometry(0.25, 0.06, 0.06),
         new THREE.MeshStandardMaterial({ color: colour }));
       frustum.add(body);
       sensorGroup.add(frustum);
       frusta.set(sensor.id, frustum);
+    }
+    const fov = sensorFov.get(sensor.id) ?? DEFAULT_FOV_DEG;
+    if (fov[0] !== frustum.userData.fov[0] || fov[1] !== frustum.userData.fov[1]) {
+      frustum.userData.pyramid.geometry.dispose();
+      frustum.userData.pyramid.geometry = frustumGeometry(fov);
+      frustum.userData.fov = fov;
     }
     const m = sensor.world_from_sensor;
     const valid = Array.isArray(m) && m.flat().every((v) => typeof v === "number");
@@ -342,6 +355,7 @@ async function post(path, body) {
     body: JSON.stringify(body),
   });
   const data = await response.json().catch(() => ({}));
+  if (response.status === 401 && !token) throw new Error("this hub needs its token: open the viewer as /?token=TOKEN");
   if (!response.ok) throw new Error(typeof data.detail === "string" ? data.detail : `HTTP ${response.status}`);
   return data;
 }
@@ -379,6 +393,19 @@ async function pollStatus() {
   try {
     const response = await fetch("/api/status", { headers: authHeaders });
     if (response.ok) showRecording((await response.json()).recording ?? null);
+    else if (response.status === 401 || response.status === 403) {
+      messageEl.textContent = token ? "the hub refused this page's token" : "this hub needs its token: open the viewer as /?token=TOKEN";
+      return;
+    }
+    const sensors = await fetch("/api/sensors", { headers: authHeaders });
+    if (sensors.ok) {
+      for (const s of await sensors.json()) {
+        const fov = s.fov_deg;
+        if (Array.isArray(fov) && fov.length === 2 && fov.every((d) => Number.isFinite(d) && d > 0 && d < 180)) {
+          sensorFov.set(s.id, fov);
+        }
+      }
+    }
   } catch {
     // the hub is away; the WebSocket status says so
   }
@@ -489,4 +516,5 @@ window.mocapViewer = {
   get persons() { return (state.latest?.persons ?? []).map((p) => ({ id: p.id, joints_m: p.joints_m })); },
   get sensors() { return [...panels.keys()]; },
   get floorY() { return grid.position.y; },
+  get frusta() { return Object.fromEntries([...frusta].map(([id, f]) => [id, f.userData.fov])); },
 };
