@@ -433,6 +433,9 @@ _PACKET = _P_STATUS.stop
 _T, _T_AFTER, _SEQ, _STALE = 0, 1, 2, 3
 
 
+_ONE_SCALE = np.ones((1, 1))  # (the looked-up lengths' scale without a ray bias; never indexed then)
+
+
 def _move_back_along_rays(joints: FloatArray, lengths: FloatArray, bias_m: float) -> None:
     """In place: every joint (N, 20, 3) bias_m further from the sensor along its ray, j (1 + d / |j|) (at most
     doubled, for a joint nearer than d), and each measured bone length (N, 19) by the change of its bone."""
@@ -606,6 +609,14 @@ class FrameAligner:
         valid = packet[:, _P_VALID]  # 1.0 or 0.0: logical_and reads it as the flag
         raw_status = packet[:, _P_STATUS]
         lengths = packet[:, _P_BONES]
+        # Looked-up lengths are the person's true ones, but the body is built from the tracker's root, which the ray
+        # bias puts nearer the sensor, and then moved back, which enlarges it by about 1 + d / distance: the
+        # looked-up lengths are shrunk by that first, so the body comes out at their size.
+        lookup_scale = _ONE_SCALE
+        if self.ray_bias_m:
+            root = packet[:, _P_ROOT]
+            lookup_scale = 1.0 / (1.0 + self.ray_bias_m / np.maximum(np.sqrt(np.einsum("ni,ni->n", root, root)),
+                                                                       self.ray_bias_m))[:, None]
         if self.own_lengths:
             rebuilt = np.logical_and(valid, np.isfinite(lengths))
             every_bone = _count_nonzero(rebuilt) == rebuilt.size
@@ -615,6 +626,8 @@ class FrameAligner:
                 if len(ask):
                     s_b = np.broadcast_arrays(*at)[0].reshape(-1)
                     looked_up = bone_length_of(s_b[ask].astype(np.intp), (body_keys[ask] - 1).astype(np.intp))
+                    if self.ray_bias_m:
+                        looked_up = looked_up * lookup_scale[ask]
                     lengths = lengths.copy()  # the row keeps the packet's own lengths
                     lengths[ask] = np.where(missing[ask], looked_up, lengths[ask])
                     rebuilt = np.logical_and(valid, np.isfinite(lengths))
@@ -622,6 +635,8 @@ class FrameAligner:
         else:
             s_b = np.broadcast_arrays(*at)[0].reshape(-1)
             lengths = np.asarray(bone_length_of(s_b.astype(np.intp), (body_keys - 1).astype(np.intp)), dtype=np.float64)
+            if self.ray_bias_m:
+                lengths = lengths * lookup_scale
             rebuilt = np.logical_and(valid, np.isfinite(lengths))
             every_bone = _count_nonzero(rebuilt) == rebuilt.size
         # Rotation vectors in level order, components before bodies (see _forward_kinematics).

@@ -103,6 +103,8 @@ def plan_demo(args: argparse.Namespace) -> DemoPlan:
     if args.motion:
         query += f"&motion={quote(str(Path(args.motion).resolve()))}"
     sources = tuple(f"sim:{args.rig}/{i + 1}?{query}" for i in range(len(rig.sensors)))
+    # The hub corrects the simulated trackers' own bias along the viewing ray (a --hub-arg=--ray-bias=... wins).
+    hub_args = (*hub_args[:4], "--ray-bias", f"{rig.ray_bias_mm(args.preset):g}", *hub_args[4:])
     return DemoPlan(hub_args, sources, f"simulated rig {args.rig}: {len(sources)} sensors, {args.preset} preset, "
                                        f"scenario {args.scenario}")
 

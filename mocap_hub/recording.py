@@ -327,6 +327,10 @@ def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, A
     except json.JSONDecodeError:
         recorded = {}
     known: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in recorded.items() if k in FIELDS}
+    if "ray_bias_mm" not in known:
+        # Made before the hub corrected the trackers' ray bias (or saying nothing): it fused without, and its
+        # calibration snapshot was fitted to uncorrected views. (`fuse --ray-bias MM` replays with one.)
+        known["ray_bias_mm"] = 0.0
     try:
         config = HubConfig(**known)
     except (TypeError, ValueError):  # a setting today's checks refuse (an older hub's range): drop it, keep the rest

@@ -100,9 +100,9 @@ def run(args: argparse.Namespace) -> int:
     from mocap_hub.evaluation.runner import (
         SimulationSpec,
         engine_config,
-        preset_ray_bias_mm,
-        run_replay,
+                run_replay,
         run_simulation,
+        simulated_ray_bias_mm,
     )
 
     progress = sys.stderr.isatty() if args.progress is None else bool(args.progress)
@@ -134,10 +134,13 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"--potential-references: {unknown} not in rig {args.rig}; its sensors: {ids}")
         ray_bias_mm = args.ray_bias_mm
         if ray_bias_mm is None:
-            ray_bias_mm = HubConfig.ray_bias_mm if args.replay else preset_ray_bias_mm(args.preset)
+            ray_bias_mm = HubConfig.ray_bias_mm if args.replay else simulated_ray_bias_mm(args.rig, args.preset)
         config = engine_config(args.calibration, args.merge, args.flip_repair, args.smoothing, references, ray_bias_mm)
         if args.replay:
-            evaluation = run_replay(args.replay, config, progress=progress, max_duration_s=args.max_duration_s)
+            # a hub recording keeps the ray bias it was made with unless --ray-bias-mm says otherwise
+            keep = () if args.ray_bias_mm is not None else ("ray_bias_mm",)
+            evaluation = run_replay(args.replay, config, progress=progress, max_duration_s=args.max_duration_s,
+                                    keep_recorded=keep)
         else:
             spec = SimulationSpec(rig=args.rig, scenario=args.scenario, preset=args.preset, seed=args.seed,
                                   motion=args.motion, duration_s=args.duration_s, settle_s=args.settle_s,

@@ -97,12 +97,12 @@ def engine_config(
                         ray_bias_mm=ray_bias_mm)  # fmt: skip
 
 
-def preset_ray_bias_mm(preset_name: str) -> float:
-    """The ray bias an engine fed by the simulator's `preset_name` trackers corrects: the preset's own (typical 20
-    mm, ideal 0), as a user sets `ray_bias_mm` for the trackers they have."""
-    from mocap_node.sim.presets import preset
+def simulated_ray_bias_mm(rig: str, preset_name: str) -> float:
+    """The ray bias an engine fed by the simulated rig's trackers corrects: theirs (the preset's, typical 20 mm and
+    ideal 0, with the rig file's overrides; their mean), as a user sets `ray_bias_mm` for the trackers they have."""
+    from mocap_node.sim import load_rig
 
-    return float(preset(preset_name).bias_ray_mm)
+    return load_rig(rig).ray_bias_mm(preset_name)
 
 
 class _RecordingEngine(FusionEngine):
@@ -702,14 +702,15 @@ def skeleton_fit(data: _ReplayInput, anchor: str, sensor_id: str) -> FloatArray 
 
 def run_replay(
     paths: Sequence[str | Path], config: EngineConfig | None = None, progress: bool = False,
-    max_duration_s: float | None = None,
+    max_duration_s: float | None = None, keep_recorded: Sequence[str] = (),
 ) -> Evaluation:  # fmt: skip
     """Replay files (JSON Lines import format, NTU .skeleton, or one hub recording .mcap) through a fresh engine;
     the metrics that need no ground truth, and, where a sensor record carries `truth_sensor_from_recorded`, the
-    error of the recovered transform against that known one."""
+    error of the recovered transform against that known one. keep_recorded: settings a hub recording's own values
+    keep (config's are not applied for them)."""
     config = config or EngineConfig()
     if len(paths) == 1 and str(paths[0]).endswith(".mcap"):
-        return _run_recording(paths[0], config, progress, max_duration_s)
+        return _run_recording(paths[0], config, progress, max_duration_s, keep_recorded)
     if len({Path(p).resolve() for p in paths}) != len(paths):
         raise ValueError(f"eval: a replay file is given twice in {', '.join(map(str, paths))}")
     data = _load_replay(paths)
@@ -781,12 +782,13 @@ def _check_references(config: EngineConfig, sensor_ids: list[str]) -> None:
 
 
 def _run_recording(path: str | Path, config: EngineConfig, progress: bool,
-                   max_duration_s: float | None = None) -> Evaluation:
+                   max_duration_s: float | None = None, keep_recorded: Sequence[str] = ()) -> Evaluation:
     from mocap_hub.recording import replay
 
     options = {"calibration_method": config.calibration_method, "merge_mode": config.merge_mode,
                "flip_repair": config.flip_repair, "smoothing": config.smoothing,
                "potential_references": config.potential_references, "ray_bias_mm": config.ray_bias_mm}  # fmt: skip
+    options = {k: v for k, v in options.items() if k not in keep_recorded}
     holder: dict[str, FusionEngine] = {}
 
     def factory(engine_options: dict[str, Any], now_ns: Callable[[], int]) -> FusionEngine:

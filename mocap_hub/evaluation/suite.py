@@ -24,9 +24,9 @@ from mocap_hub.evaluation.runner import (
     Evaluation,
     SimulationSpec,
     engine_config,
-    preset_ray_bias_mm,
     run_replay,
     run_simulation,
+    simulated_ray_bias_mm,
 )
 
 REGENERATE = ".venv/bin/python -m mocap_hub eval --suite docs/report"
@@ -100,7 +100,7 @@ def run_suite(out_dir: str | Path, progress: bool = False, runs: list[SuiteRun] 
     for run in iterator:
         config = engine_config(run.calibration, run.merge, run.flip_repair,
                                potential_references=run.potential_references,
-                               ray_bias_mm=preset_ray_bias_mm(run.preset))
+                               ray_bias_mm=simulated_ray_bias_mm(run.rig, run.preset))
         results[run.key] = run_simulation(run.spec, config)
         if run.plots:
             plot_evaluation(results[run.key], out, run.key)

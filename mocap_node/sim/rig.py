@@ -168,6 +168,13 @@ class Rig:
     sensors: tuple[SensorSpec, ...]
     description: str = ""
 
+    def ray_bias_mm(self, room_preset: str) -> float:
+        """The sensors' bias along the viewing ray under room_preset (with the rig's overrides), their mean: what a
+        hub fed by them corrects (its ray_bias_mm is one number for every sensor)."""
+        if not self.sensors:
+            return float(preset(room_preset).bias_ray_mm)
+        return float(np.mean([s.error_model(room_preset).bias_ray_mm for s in self.sensors]))
+
     def __post_init__(self) -> None:
         if not self.sensors:
             raise ValueError(f"rig {self.name}: no sensors")

@@ -63,6 +63,7 @@ async def test_every_endpoint(tmp_path: Path) -> None:
 
                 config = (await http.get("/api/config")).json()
                 assert config["merge_mode"] == "weighted" and config["output_rate_hz"] == 30.0
+                assert config["ray_bias_mm"] == hub.engine.config.ray_bias_mm == 0.0  # (the fixture's: exact joints)
                 changed = await http.put("/api/config", json={"merge_mode": "table", "output_rate_hz": 60})
                 assert changed.json()["merge_mode"] == "table" and changed.json()["output_rate_hz"] == 60.0
                 assert hub.engine.config.merge_mode == "table" and hub.service.output_rate_hz == 60.0
@@ -129,6 +130,8 @@ async def test_bad_input_gets_4xx_with_a_json_reason(tmp_path: Path) -> None:
                 assert r.status_code == 422 and "output_rate_hz" in _detail(r)
                 r = await http.put("/api/config", json={"colour": "red"})
                 assert r.status_code == 422 and "colour" in _detail(r)
+                r = await http.put("/api/config", json={"ray_bias_mm": 30})  # hub.toml's, not a live setting
+                assert r.status_code == 422 and "ray_bias_mm" in _detail(r)
                 r = await http.put("/api/config", content=b"{not json", headers={"content-type": "application/json"})
                 assert r.status_code == 422
                 r = await http.post("/api/recordings", json={"action": "pause"})

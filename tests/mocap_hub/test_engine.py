@@ -86,13 +86,16 @@ def test_fused_person_follows_the_truth(mode: str, rng: np.random.Generator) -> 
     assert views["k1"].joints_world_m.shape == (1, 20, 3) and views["k1"].person_of_body.tolist() == [0]
 
 
-def test_the_trackers_bias_along_the_viewing_ray_is_moved_back(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("own_lengths", [True, False])
+def test_the_trackers_bias_along_the_viewing_ray_is_moved_back(own_lengths: bool, rng: np.random.Generator) -> None:
     """Every sensor reports the joints 30 mm toward itself: with ray_bias_mm 30 the views agree and the fused
-    skeleton is the truth; without, each view sits 30 mm off toward its sensor and the fused skeleton with them."""
+    skeleton is the truth; without, each view sits 30 mm off toward its sensor and the fused skeleton with them.
+    Views rebuilt with the person's lengths (views_own_lengths False) come out at the person's size too (those
+    lengths are measured after the correction: they were once enlarged by it a second time, 1 %)."""
     errors = {}
     for bias_mm in (30.0, 0.0):
-        room = Room(FusionEngine(EngineConfig(render_delay_s=0.01, ray_bias_mm=bias_mm)), rng, noise_m=0.0,
-                    ray_bias_m=0.03)
+        config = EngineConfig(render_delay_s=0.01, ray_bias_mm=bias_mm, views_own_lengths=own_lengths)
+        room = Room(FusionEngine(config), rng, noise_m=0.0, ray_bias_m=0.03)
         last = [room.step(k) for k in range(30)][-1]
         truth = room.truth(last.t_sample_ns)
         views = {v.sensor_id: v.joints_world_m[0] for v in last.sensors}

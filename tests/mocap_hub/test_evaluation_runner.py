@@ -199,17 +199,18 @@ def test_replay_of_a_hub_recording(tmp_path: Path) -> None:
 
 
 def test_the_ray_bias_of_the_simulated_trackers_is_corrected(tmp_path: Path) -> None:
-    """arc3 ideal but for SENSORS.md's bias along the viewing ray (20 mm toward each sensor): --ray-bias-mm 20 (the
-    preset's own, the default) takes it out of the calibration and the fused skeleton; 0 leaves it in."""
+    """arc3 ideal but for SENSORS.md's bias along the viewing ray (20 mm toward each sensor, the rig file says):
+    by default eval corrects the rig's own (20 mm here, though the ideal preset's is 0), which takes it out of the
+    calibration and the fused skeleton; --ray-bias-mm 0 leaves it in."""
     rig = (Path(__file__).parents[2] / "mocap_node" / "sim" / "rigs" / "arc3.toml").read_text()
     assert rig.count('model = "kinect_v1"\n') == 1
     biased = tmp_path / "arc3_ray.toml"
     biased.write_text(rig.replace('model = "kinect_v1"\n', 'model = "kinect_v1"\n[errors]\nbias_ray_mm = 20.0\n'))
     common = ("--rig", str(biased), "--preset", "ideal", "--scenario", "static", "--duration", "4", "--settle", "2",
               "--seed", "3")  # fmt: skip
-    results = {bias: _eval_json(tmp_path, f"{bias}.json", *common, "--ray-bias-mm", bias) for bias in ("20", "0")}
-    assert results["20"]["input"]["engine"]["ray_bias_mm"] == 20.0
-    corrected, left_in = results["20"], results["0"]
+    corrected = _eval_json(tmp_path, "default.json", *common)
+    left_in = _eval_json(tmp_path, "0.json", *common, "--ray-bias-mm", "0")
+    assert corrected["input"]["engine"]["ray_bias_mm"] == 20.0 and left_in["input"]["engine"]["ray_bias_mm"] == 0.0
     for sensor in ("k1", "k3"):
         assert corrected["calibration"][sensor]["final_translation_error_mm"] < 2.0
         assert left_in["calibration"][sensor]["final_translation_error_mm"] > 5.0

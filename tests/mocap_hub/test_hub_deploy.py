@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from mocap_hub.config import ENV_PREFIX, FIELDS, load_config, read_env
+from mocap_hub.service import HubService
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 UNIT = DEPLOY / "mocap-hub.service"
@@ -90,6 +91,7 @@ def test_bad_settings_name_the_setting_and_the_source(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="merge_mode"):
         load_config({"merge_mode": "median"}, None, {})
     assert load_config({}, None, {"MOCAP_HUB_RAY_BIAS_MM": "35"}).engine_options()["ray_bias_mm"] == 35.0
+    assert HubService(load_config({"ray_bias_mm": 12.5}, None, {})).engine.config.ray_bias_mm == 12.5
     for bias in ("-1", "250", "nan"):
         with pytest.raises(ConfigError, match="ray_bias_mm"):
             load_config({}, None, {"MOCAP_HUB_RAY_BIAS_MM": bias})
@@ -104,7 +106,7 @@ def test_help_lists_every_subcommand_and_setting() -> None:
                             timeout=60, cwd=Path(__file__).resolve().parents[2])
     assert result.returncode == 0
     for flag in ("--config", "--zmq-endpoint", "--http-port", "--output-rate", "--merge-mode", "--calibration-method",
-                 "--recordings-dir", "--ports-file", "--potential-references"):
+                 "--recordings-dir", "--ports-file", "--potential-references", "--ray-bias"):
         assert flag in result.stdout, flag
     top = subprocess.run([sys.executable, "-m", "mocap_hub", "--help"], capture_output=True, text=True, timeout=60,
                          cwd=Path(__file__).resolve().parents[2])

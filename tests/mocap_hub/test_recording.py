@@ -165,6 +165,21 @@ def test_replay_with_other_settings_and_a_new_rate(session: tuple[Path, HubServi
         next(replay(path, {"http_port": 1}))
 
 
+def test_fuse_replays_with_another_ray_bias(session: tuple[Path, HubService],
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """The recording says the hub's ray bias (20 mm, recorded as a setting); `fuse --ray-bias 0` replays without
+    it: the fused joints move by about that much (the views nearer their sensors), the person stays."""
+    path, hub = session
+    assert hub.engine.config.ray_bias_mm == 20.0
+    live = [m.json() for m in RecordingReader(path).messages() if m.kind == "fused"]
+    assert hub_main(["fuse", str(path), "--ray-bias", "0", "--json"]) == 0
+    replayed = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    moved = [np.linalg.norm(np.array(b["persons"][0]["joints_m"], dtype=float)
+                            - np.array(a["persons"][0]["joints_m"], dtype=float), axis=-1).mean()
+             for a, b in zip(live, replayed, strict=True) if a["persons"] and b["persons"]]
+    assert len(moved) > len(live) // 2 and 0.01 < float(np.median(moved)) < 0.04
+
+
 def test_export_to_json_lines(session: tuple[Path, HubService], tmp_path: Path) -> None:
     path, _ = session
     out = tmp_path / "frames.jsonl"
@@ -303,6 +318,10 @@ def test_an_older_recordings_settings_survive_one_that_todays_checks_refuse() ->
     options = _recorded_engine_options({"mocap-hub": {"config": json.dumps(config)}})
     assert options["merge_mode"] == "table" and options["flip_repair"] is False  # (all dropped, once)
     assert options["output_rate_hz"] == 30.0 and options["calibration_path"] is None
+    # Made before the hub corrected the trackers' ray bias: it fused without, so the replay does too.
+    assert options["ray_bias_mm"] == 0.0
+    recorded = _recorded_engine_options({"mocap-hub": {"config": json.dumps({**config, "ray_bias_mm": 35.0})}})
+    assert recorded["ray_bias_mm"] == 35.0
 
 
 def test_a_recording_killed_at_its_start_is_readable(tmp_path: Path) -> None:
