@@ -22,7 +22,7 @@ from fastapi import Body, FastAPI, HTTPException, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -434,6 +434,13 @@ def create_app(
         except KeyError:
             raise HTTPException(404, detail=f"no recording {recording_id!r}") from None
         return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+    @app.api_route("/api/{rest:path}/", methods=["GET", "HEAD", "PUT", "POST", "DELETE"], include_in_schema=False)
+    async def without_trailing_slash(request: Request, rest: str) -> RedirectResponse:
+        """/api/sensors/ is /api/sensors (307: the method and body go along). Without this the viewer's files,
+        mounted at /, answered every such path with a bare 404."""
+        query = f"?{request.url.query}" if request.url.query else ""
+        return RedirectResponse(f"/api/{rest}{query}", status_code=307)
 
     if STATIC_DIR.is_dir():
         app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="viewer")

@@ -132,6 +132,14 @@ async def test_bad_input_gets_4xx_with_a_json_reason(tmp_path: Path) -> None:
                 assert r.status_code == 422 and "colour" in _detail(r)
                 r = await http.put("/api/config", json={"ray_bias_mm": 30})  # hub.toml's, not a live setting
                 assert r.status_code == 422 and "ray_bias_mm" in _detail(r)
+                # A trailing slash is the same endpoint (it was a bare 404 from the viewer's files), method and all.
+                r = await http.get("/api/sensors/?x=1")
+                assert r.status_code == 307 and r.headers["location"] == "/api/sensors?x=1"
+                followed = await http.get("/api/sensors/", follow_redirects=True)  # (last_seen_s_ago moves on)
+                assert followed.status_code == 200 and [s["id"] for s in followed.json()] == ["k1"]
+                r = await http.put("/api/config/", json={"smoothing": True}, follow_redirects=True)
+                assert r.status_code == 200 and r.json()["smoothing"] is True
+                assert (await http.put("/api/config", json={"smoothing": False})).status_code == 200
                 r = await http.put("/api/config", content=b"{not json", headers={"content-type": "application/json"})
                 assert r.status_code == 422
                 r = await http.post("/api/recordings", json={"action": "pause"})
