@@ -75,7 +75,8 @@ class Recorder:
                  flush_period_s: float = FLUSH_PERIOD_S) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.messages = 0
+        self._queued = 0  # messages handed to the writer
+        self._written = 0  # messages in chunks flushed to disk (the writer thread's count)
         self.started_wall_ns = time.time_ns()
         self._flush_period_s = flush_period_s
         self._queue: queue.SimpleQueue[tuple[str, int, int, int, bytes] | None] = queue.SimpleQueue()
@@ -119,13 +120,18 @@ class Recorder:
     def _put(self, topic: str, log_time_ns: int, publish_time_ns: int, sequence: int, data: bytes) -> None:
         if self._error is not None:
             return
-        self.messages += 1
+        self._queued += 1
         self._queue.put((topic, log_time_ns, publish_time_ns, sequence, data))
 
     def close(self) -> None:
         """Finish the file (blocking: call through asyncio.to_thread from async code)."""
         self._queue.put(None)
         self._thread.join()
+
+    @property
+    def messages(self) -> int:
+        """Messages recorded: handed to the writer, or once it has failed, those in the chunks it got to disk."""
+        return self._written if self._error is not None else self._queued
 
     @property
     def error(self) -> BaseException | None:
@@ -152,6 +158,7 @@ class Recorder:
         next_flush = time.monotonic() + self._flush_period_s
         period_ns = round(self._flush_period_s * 1e9)
         chunk_start_ns: int | None = None
+        pending = 0  # messages added since the last flush
         try:
             while True:
                 try:
@@ -164,14 +171,19 @@ class Recorder:
                 if item:
                     topic, log_time_ns, publish_time_ns, sequence, data = item
                     self._writer.add_message(self._channel(topic), log_time_ns, data, publish_time_ns, sequence)
+                    pending += 1
                     chunk_start_ns = log_time_ns if chunk_start_ns is None else chunk_start_ns
                     recorded_span_due = log_time_ns - chunk_start_ns >= period_ns
                 if recorded_span_due or time.monotonic() >= next_flush:
                     chunk_start_ns = None
                     self._writer.flush()  # closes the open chunk: a crash now loses at most one period
+                    self._file.flush()  # (out of Python's buffer too: a full disk shows here, on this chunk)
+                    self._written += pending
+                    pending = 0
                     self.flushed.set()
                     next_flush = time.monotonic() + self._flush_period_s
             self._writer.finish()
+            self._written += pending
         except BaseException as exc:  # disk full, permissions: stop recording, keep the hub running
             self._error = exc
             log.error("recording %s failed: %s; it is readable up to its last flushed chunk", self.path, exc)

@@ -269,7 +269,10 @@ async def test_the_disk_fills_during_a_recording(tmp_path: Path) -> None:
         log = (tmp_path / "hub.log").read_text()
         assert "recording full stopped" in log and "File too large" in log, log[-2000:]
         reader = RecordingReader(tmp_path / "rec" / "full.mcap")
-        assert sum(1 for _ in reader.messages()) > 0  # what was written before the disk filled is readable
+        readable = sum(1 for _ in reader.messages())
+        assert readable > 0  # what was written before the disk filled is readable
+        # ... and the hub counts those, not the ones it queued after (it once did)
+        assert listed["full"]["messages"] == readable, (listed["full"], readable)
     finally:
         for process in processes:
             await _reap(process)
