@@ -39,6 +39,25 @@ def _seed(text: str) -> int:
     return value
 
 
+#: the simulation group's and the engine group's flags: (dest, default), filled by register()
+_SIMULATION_ONLY: dict[str, tuple[str, Any]] = {}
+_ENGINE: dict[str, tuple[str, Any]] = {}
+
+
+def _ignored(args: argparse.Namespace) -> list[str]:
+    """The flags given that this run does not use: simulation flags with --replay or --suite (the suite runs its
+    own rigs and seeds), --max-duration without --replay."""
+    ignored = []
+    if args.replay or args.suite:
+        ignored += [flag for flag, (dest, default) in _SIMULATION_ONLY.items() if getattr(args, dest) != default]
+    if args.suite:
+        ignored += [flag for flag, (dest, default) in _ENGINE.items() if getattr(args, dest) != default]
+        ignored += ["--replay"] if args.replay else []
+    if args.max_duration_s is not None and not args.replay:
+        ignored.append("--max-duration")
+    return ignored
+
+
 def _ray_bias(text: str) -> float:
     value = float(text)
     if not 0 <= value <= 200:  # (NaN fails too)
@@ -70,6 +89,8 @@ def register(subcommands: Any) -> argparse.ArgumentParser:
                              "(one per sensor) or one hub recording (.mcap); no ground truth")
     parser.add_argument("--max-duration", dest="max_duration_s", type=_seconds(True), metavar="S",
                         help="replay at most this many seconds of the files")
+    # What each kind of run ignores, to say so when given (the flag, and its value when not given).
+    _SIMULATION_ONLY.update({f"--{a.option_strings[0][2:]}": (a.dest, a.default) for a in sim._group_actions})
     engine = parser.add_argument_group("engine")
     engine.add_argument("--calibration", choices=("robust", "paper"), default="robust", help="default robust")
     engine.add_argument("--merge", choices=("weighted", "table"), default="weighted", help="default weighted")
@@ -80,6 +101,7 @@ def register(subcommands: Any) -> argparse.ArgumentParser:
                              "bias along the ray, typical 20 and ideal 0; 20, the hub's default, for replays)")
     engine.add_argument("--potential-references", metavar="IDS", default="",
                         help="comma-separated sensor ids that may be the reference (default: every sensor)")
+    _ENGINE.update({f"--{a.option_strings[0][2:]}": (a.dest, a.default) for a in engine._group_actions})
     out = parser.add_argument_group("output")
     out.add_argument("--json", nargs="?", const="-", metavar="FILE",
                      help="write the result as JSON to FILE, or to stdout with no FILE or '-' (the table then goes "
@@ -117,6 +139,10 @@ def run(args: argparse.Namespace) -> int:
     if args.duration_s is not None and args.settle_s >= args.duration_s:  # (allowed: a quick look at the output)
         print(f"mocap-hub eval: --settle {args.settle_s:g} leaves nothing of --duration {args.duration_s:g}: "
               f"the accuracy figures will be empty", file=sys.stderr)
+    ignored = _ignored(args)
+    if ignored:
+        kind = "the suite" if args.suite else ("a replay" if args.replay else "a simulation")
+        print(f"mocap-hub eval: {', '.join(ignored)} not used by {kind}", file=sys.stderr)
     if args.suite:
         from mocap_hub.evaluation.suite import run_suite
 

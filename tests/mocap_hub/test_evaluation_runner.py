@@ -239,6 +239,18 @@ def test_bad_eval_arguments_get_one_line_before_any_run(tmp_path: Path, capsys: 
         assert code == 2 and named in capsys.readouterr().err, args
 
 
+def test_flags_a_run_does_not_use_are_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A replay takes no rig or seed, a simulation no --max-duration: said on stderr (they were silently
+    ignored), and the run goes on."""
+    assert main(["eval", "--replay", str(KMT), "--max-duration", "1", "--rig", "ring4", "--seed", "3",
+                 "--no-progress", "--json", str(tmp_path / "r.json")]) == 0
+    err = capsys.readouterr().err
+    assert "--rig, --seed not used by a replay" in err and "--max-duration" not in err
+    assert main(["eval", "--rig", "pair30", "--scenario", "static", "--duration", "1.5", "--max-duration", "1",
+                 "--no-progress", "--json", str(tmp_path / "s.json")]) == 0
+    assert "--max-duration not used by a simulation" in capsys.readouterr().err
+
+
 def test_a_replay_refuses_a_file_given_twice_and_unknown_references() -> None:
     with pytest.raises(ValueError, match="given twice"):  # (its frames went in twice, as one sensor, once)
         run_replay([KMT, KMT], engine_config())
