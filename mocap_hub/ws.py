@@ -496,7 +496,7 @@ async def skeleton_stream(websocket: WebSocket) -> None:
     format = query.get("format", "json")
     sensors_flag = query.get("sensors", "0")
     await websocket.accept()
-    problems = [f"{name} given {len(query.getlist(name))} times" for name in ("format", "sensors")
+    problems = [f"{name} given {len(query.getlist(name))} times" for name in ("format", "sensors", "token")
                 if len(query.getlist(name)) > 1]
     unknown = sorted(set(query.keys()) - QUERY_PARAMETERS)
     if unknown:  # (a typo such as sensor=1 would otherwise pass silently with the default)

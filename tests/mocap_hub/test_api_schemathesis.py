@@ -45,6 +45,7 @@ async def test_malformed_websocket_input(tmp_path: Path) -> None:
                                          ("format=%00", "format", "sensors"),
                                          ("sensors=1&format=json;drop", "format", "sensors"),
                                          ("format=json&format=msgpack", "format given 2 times", "sensors"),
+                                         ("token=a&token=b", "token given 2 times", "format"),
                                          ("sensor=1", "unknown parameters ['sensor']", "format must")):
             async with websockets.connect(f"{hub.ws_url}/ws/skeleton?{query}") as ws:
                 message = json.loads(await ws.recv())
