@@ -121,6 +121,11 @@ _WATCH_EVERY_TICKS = 3
 _WATCH_RATE = _WATCH_EVERY_TICKS / 30.0
 _WATCH_TICKS = 30 // _WATCH_EVERY_TICKS
 _WATCH_RESIDUAL_M = 0.2
+#: ... unless the other watched sensors disagree nearly as much (noisier trackers than SENSORS.md's typical: under
+#: the harsh preset every honest side view sits at 0.18-0.26 m and was reset again and again): then the limit is
+#: this many times their median, up to _WATCH_RESIDUAL_CAP_M
+_WATCH_RELATIVE = 1.5
+_WATCH_RESIDUAL_CAP_M = 0.35
 _WATCH_MATCHED = 0.4
 _ONES3 = np.ones(3)
 
@@ -1124,7 +1129,14 @@ class FusionEngine:
         average += _WATCH_RATE * (sample - average)
         state = np.where(watched[:, None], np.concatenate([state[:, :1] + 1, average], axis=1), 0.0)
         self._watch_state = state
-        bad = (state[:, 0] >= _WATCH_TICKS) & ((state[:, 1] > _WATCH_RESIDUAL_M) | (state[:, 2] < _WATCH_MATCHED))
+        settled = state[:, 0] >= _WATCH_TICKS
+        over = settled & (state[:, 1] > _WATCH_RESIDUAL_M)
+        for s in np.flatnonzero(over).tolist():  # (rarely any)
+            others = state[settled & (np.arange(n_sensors) != s), 1]
+            if len(others):
+                limit = min(_WATCH_RESIDUAL_CAP_M, max(_WATCH_RESIDUAL_M, _WATCH_RELATIVE * float(np.median(others))))
+                over[s] = state[s, 1] > limit
+        bad = settled & (over | (state[:, 2] < _WATCH_MATCHED))
         for s in np.flatnonzero(bad).tolist():
             if self._calibrator.is_manual(sensor_ids[s]):
                 continue  # a pose set by hand is the user's word until they reset it (docs/calibration.md)
@@ -1134,7 +1146,7 @@ class FusionEngine:
             self._calibrator.reset(sensor_ids[s])
             self._tracker.forget_sensor(sensor_ids[s])  # its bodies may have started a person of their own
             self._report_cache = None
-            if state[s, 1] > _WATCH_RESIDUAL_M and not was_locked:
+            if over[s] and not was_locked:
                 # views that disagree (typically of the back) stay out a while; views that merely match no one
                 # (a sensor moved) are what re-calibrates it, and so are a locked sensor's: views of the back
                 # rarely lock, and a locked pose that goes wrong is a sensor moved (ring4 typical: k2 moved 0.5 m

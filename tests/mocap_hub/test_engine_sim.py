@@ -179,3 +179,19 @@ def test_a_moved_world_anchor_is_re_estimated_and_relocks() -> None:
           f"final {moved['final_rotation_error_deg']} deg / {moved['final_translation_error_mm']} mm")
     assert moved["final_state"] == "locked"
     assert moved["relock_s"] is not None and moved["relock_s"] <= 3.0
+
+
+def test_noisier_trackers_keep_their_calibration() -> None:
+    """Under the harsh preset (typical's noise and bias doubled) an honest side view disagrees with the fused
+    skeleton by 0.18-0.26 m: the pose watch's fixed 0.2 m reset arc3's side sensors again and again (seed 1, k3 the
+    reference: nine resets, neither k1 nor k2 placed at the end of the 26 s turn). Its limit follows the other watched sensors now (1.5 x
+    their median, at most 0.35 m), so both are placed and locked; a moved sensor still stands out."""
+    from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_simulation
+
+    evaluation = run_simulation(SimulationSpec(rig="arc3", scenario="turntable", preset="harsh", seed=1),
+                                engine_config(ray_bias_mm=40.0))
+    others = {k: c for k, c in evaluation.summary["calibration"].items() if not c["anchor"]}
+    print("\narc3 harsh:", {k: (c["final_state"], c["final_rotation_error_deg"], c["final_translation_error_mm"])
+                           for k, c in others.items()})
+    assert len(others) == 2 and all(c["final_state"] == "locked" for c in others.values())
+    assert all(c["final_rotation_error_deg"] < 5.0 and c["final_translation_error_mm"] < 200.0 for c in others.values())
