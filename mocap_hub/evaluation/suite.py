@@ -77,6 +77,9 @@ def default_runs() -> list[SuiteRun]:
     runs.append(SuiteRun("ring4-two_people-typical-robust", "ring4", "two_people"))
     runs.append(SuiteRun("pair30-two_people-typical-robust", "pair30", "two_people"))
     runs.append(SuiteRun("arc3-clock_skew-typical-robust", "arc3", "clock_skew"))
+    # robustness: typical's noise and bias doubled, always mirrored beyond 100 deg (no target; SENSORS.md)
+    for rig in ("arc3", "ring4"):
+        runs.append(SuiteRun(f"{rig}-turntable-harsh-robust", rig, "turntable", "harsh"))
     return runs
 
 
