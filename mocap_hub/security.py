@@ -183,6 +183,15 @@ def authorised_keys(directory: Path) -> dict[bytes, str]:
     return keys
 
 
+def _read_or_error(path: Path) -> bytes | str:
+    """The file's bytes, or the error reading it (one unreadable key file, say root's after `sudo mocap-hub keys`
+    added a node, must not drop every other key: authorised_keys skips it with a warning)."""
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        return f"{type(exc).__name__}: {exc}"
+
+
 # --- the ZAP handler ------------------------------------------------------------------------------------------------
 RefusalHook = Callable[[str], None]
 """(reason): one refused connection; reasons "unauthorised_key" (ZAP) or "handshake" (any other failure)."""
@@ -220,9 +229,9 @@ class NodeAuthenticator(AsyncioAuthenticator):
         # timestamp granularity keeps even the file's time. A few hundred bytes a key, on handshakes and new HELLOs.
         try:
             files = sorted(self.authorized_dir.glob(f"*{PUBLIC_SUFFIX}"))
-            signature: Any = tuple((p.name, p.read_bytes()) for p in files)
-        except OSError:
-            signature = None
+        except OSError:  # the folder itself unreadable: no key is known
+            files = None
+        signature: Any = None if files is None else tuple((p.name, _read_or_error(p)) for p in files)
         if signature != self._keys_signature or signature is None:
             self._keys = authorised_keys(self.authorized_dir) if signature is not None else {}
             self._keys_signature = signature

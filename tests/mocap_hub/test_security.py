@@ -318,3 +318,23 @@ def test_a_key_rewritten_in_place_is_read_again(tmp_path: Path) -> None:
         assert new != old and authenticator.keys() == {new: "k1"}
     finally:
         context.destroy(linger=0)
+
+
+def test_one_unreadable_key_file_does_not_drop_the_others(tmp_path: Path) -> None:
+    # `sudo mocap-hub keys DIR k3` adds k3's key as root, mode 0600: a hub running as another user cannot read
+    # that one file. It must keep admitting k1 and k2 (every key was dropped once, every node cut off). An entry
+    # that no one can read as a file stands for it here (the tests may run as root, which reads any mode).
+    from mocap_hub.security import NodeAuthenticator
+
+    keys = create_keys(tmp_path / "keys", ["k1", "k2"])
+    known = {_z85_public(keys.authorized[name]).encode(): name for name in ("k1", "k2")}
+    (keys.keys_dir / AUTHORIZED_DIR / "k3.key").mkdir()
+    context = zmq.asyncio.Context()
+    try:
+        authenticator = NodeAuthenticator(context, keys.keys_dir / AUTHORIZED_DIR)
+        assert authenticator.keys() == known
+        (keys.keys_dir / AUTHORIZED_DIR / "k3.key").rmdir()
+        create_keys(tmp_path / "keys", ["k3"])
+        assert set(authenticator.keys().values()) == {"k1", "k2", "k3"}  # readable now: taken in
+    finally:
+        context.destroy(linger=0)
