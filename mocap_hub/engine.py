@@ -123,9 +123,10 @@ _WATCH_TICKS = 30 // _WATCH_EVERY_TICKS
 _WATCH_RESIDUAL_M = 0.2
 #: ... unless the other watched sensors disagree nearly as much (noisier trackers than SENSORS.md's typical: under
 #: the harsh preset every honest side view sits at 0.18-0.26 m and was reset again and again): then the limit is
-#: this many times their median, up to _WATCH_RESIDUAL_CAP_M
+#: this many times their median, up to _WATCH_RESIDUAL_CAP_M (below the 0.3 m that each joint's distance is
+#: capped at in _update_agreement, which is the most an average can reach: a pose wrong enough still fails it)
 _WATCH_RELATIVE = 1.5
-_WATCH_RESIDUAL_CAP_M = 0.35
+_WATCH_RESIDUAL_CAP_M = 0.27
 _WATCH_MATCHED = 0.4
 _ONES3 = np.ones(3)
 

@@ -185,7 +185,7 @@ def test_noisier_trackers_keep_their_calibration() -> None:
     """Under the harsh preset (typical's noise and bias doubled) an honest side view disagrees with the fused
     skeleton by 0.18-0.26 m: the pose watch's fixed 0.2 m reset arc3's side sensors again and again (seed 1, k3 the
     reference: nine resets, neither k1 nor k2 placed at the end of the 26 s turn). Its limit follows the other watched sensors now (1.5 x
-    their median, at most 0.35 m), so both are placed and locked; a moved sensor still stands out."""
+    their median, at most 0.27 m), so both are placed and locked; a moved sensor still stands out."""
     from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_simulation
 
     evaluation = run_simulation(SimulationSpec(rig="arc3", scenario="turntable", preset="harsh", seed=1),
