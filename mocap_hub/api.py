@@ -439,8 +439,11 @@ def create_app(
     async def without_trailing_slash(request: Request, rest: str) -> RedirectResponse:
         """/api/sensors/ is /api/sensors (307: the method and body go along). Without this the viewer's files,
         mounted at /, answered every such path with a bare 404."""
+        # From the path as sent (percent-escapes kept: a decoded %3F would become the query), every trailing / off.
+        raw = request.scope.get("raw_path") or request.url.path.encode()
+        target = raw.decode("latin-1").split("?", 1)[0].rstrip("/")
         query = f"?{request.url.query}" if request.url.query else ""
-        return RedirectResponse(f"/api/{rest}{query}", status_code=307)
+        return RedirectResponse(f"{target}{query}", status_code=307)
 
     if STATIC_DIR.is_dir():
         app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="viewer")

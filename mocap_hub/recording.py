@@ -158,7 +158,8 @@ class Recorder:
         next_flush = time.monotonic() + self._flush_period_s
         period_ns = round(self._flush_period_s * 1e9)
         chunk_start_ns: int | None = None
-        pending = 0  # messages added since the last flush
+        pending = 0  # messages added since the last chunk went to the file
+        position = self._file.tell()
         try:
             while True:
                 try:
@@ -172,12 +173,17 @@ class Recorder:
                     topic, log_time_ns, publish_time_ns, sequence, data = item
                     self._writer.add_message(self._channel(topic), log_time_ns, data, publish_time_ns, sequence)
                     pending += 1
+                    if self._file.tell() != position:  # the writer closed a full chunk (this message its last)
+                        position = self._file.tell()
+                        self._written += pending
+                        pending = 0
                     chunk_start_ns = log_time_ns if chunk_start_ns is None else chunk_start_ns
                     recorded_span_due = log_time_ns - chunk_start_ns >= period_ns
                 if recorded_span_due or time.monotonic() >= next_flush:
                     chunk_start_ns = None
                     self._writer.flush()  # closes the open chunk: a crash now loses at most one period
                     self._file.flush()  # (out of Python's buffer too: a full disk shows here, on this chunk)
+                    position = self._file.tell()
                     self._written += pending
                     pending = 0
                     self.flushed.set()

@@ -47,13 +47,18 @@ _ENGINE: dict[str, tuple[str, Any]] = {}
 def _ignored(args: argparse.Namespace) -> list[str]:
     """The flags given that this run does not use: simulation flags with --replay or --suite (the suite runs its
     own rigs and seeds), --max-duration without --replay."""
+    def given(flags: dict[str, tuple[str, Any]]) -> list[str]:
+        # (a --no- form given shows as such: --flip-repair's False is --no-flip-repair)
+        return [flag.replace("--", "--no-", 1) if getattr(args, dest) is False and default is True else flag
+                for flag, (dest, default) in flags.items() if getattr(args, dest) != default]
+
     ignored = []
     if args.replay or args.suite:
-        ignored += [flag for flag, (dest, default) in _SIMULATION_ONLY.items() if getattr(args, dest) != default]
+        ignored += given(_SIMULATION_ONLY)
     if args.suite:
-        ignored += [flag for flag, (dest, default) in _ENGINE.items() if getattr(args, dest) != default]
-        ignored += ["--replay"] if args.replay else []
-    if args.max_duration_s is not None and not args.replay:
+        ignored += given(_ENGINE) + ["--replay"] * bool(args.replay)
+        ignored += [flag for flag, value in (("--json", args.json), ("--plot", args.plot)) if value]
+    if args.max_duration_s is not None and (args.suite or not args.replay):
         ignored.append("--max-duration")
     return ignored
 

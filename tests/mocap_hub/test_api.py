@@ -135,6 +135,8 @@ async def test_bad_input_gets_4xx_with_a_json_reason(tmp_path: Path) -> None:
                 # A trailing slash is the same endpoint (it was a bare 404 from the viewer's files), method and all.
                 r = await http.get("/api/sensors/?x=1")
                 assert r.status_code == 307 and r.headers["location"] == "/api/sensors?x=1"
+                r = await http.get("/api/sensors/%3Fx%23//")  # an escaped ? stays escaped, every / goes
+                assert r.status_code == 307 and r.headers["location"] == "/api/sensors/%3Fx%23"
                 followed = await http.get("/api/sensors/", follow_redirects=True)  # (last_seen_s_ago moves on)
                 assert followed.status_code == 200 and [s["id"] for s in followed.json()] == ["k1"]
                 r = await http.put("/api/config/", json={"smoothing": True}, follow_redirects=True)

@@ -338,3 +338,31 @@ def test_a_recording_killed_at_its_start_is_readable(tmp_path: Path) -> None:
     reader = RecordingReader(empty)
     assert list(reader.messages()) == [] and reader.truncated is not None and "empty" in reader.truncated
     assert hub_main(["fuse", str(empty), "--json"]) == 0
+
+
+_FILLS_THE_DISK = """
+import os, resource, sys
+from mocap_hub.recording import Recorder, RecordingReader
+resource.setrlimit(resource.RLIMIT_FSIZE, (2 << 20, 2 << 20))  # a 2 MiB disk: a write past it fails (EFBIG)
+recorder = Recorder(sys.argv[1], flush_period_s=60.0)  # only full chunks (512 KiB) reach the file
+for k in range(600):  # 4.8 MB, incompressible
+    recorder.write_packet(k, b"k1", b"FRAME", os.urandom(8000))
+recorder.close()
+readable = sum(1 for _ in RecordingReader(sys.argv[1]).messages())
+print(recorder.messages, readable, type(recorder.error).__name__)
+"""
+
+
+def test_a_recording_the_disk_stopped_counts_what_it_holds(tmp_path: Path) -> None:
+    """Messages in full chunks the writer closed itself count as recorded (they once did not, until the next
+    periodic flush: 0 claimed of 173 readable), and none after the failure."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "full.mcap"
+    result = subprocess.run([sys.executable, "-c", _FILLS_THE_DISK, str(path)], capture_output=True, text=True,
+                            timeout=120, cwd=Path(__file__).resolve().parents[2])
+    assert result.returncode == 0, result.stderr
+    claimed, readable, error = result.stdout.split()
+    assert error == "OSError" and 0 < int(readable) < 600
+    assert int(claimed) == int(readable)
