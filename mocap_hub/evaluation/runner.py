@@ -731,6 +731,7 @@ def run_replay(
     ticks: list[FusedTick] = []
     next_ping = t0 - period
     next_tick = t0 + period
+    pushed = 0
     try:
         for frame in data.frames:
             t_recv = frame.t_capture_ns + _REPLAY_LATENCY_NS
@@ -748,11 +749,12 @@ def run_replay(
             message = node_frame(frame, seq[frame.sensor_id], data.infos[frame.sensor_id].topology)
             seq[frame.sensor_id] += 1
             engine.push_frame(message, t_recv)
+            pushed += 1
     finally:
         close()
     sensor_ids = list(data.infos)
     evaluation = _replay_summary(engine, ticks, sensor_ids, [str(p) for p in paths], data.known_world_from_sensor,
-                                 len(data.frames))  # fmt: skip
+                                 pushed)  # fmt: skip
     anchor = engine.world_anchor
     known = evaluation.summary["known_transform"]
     views = _per_sensor_views(ticks, sensor_ids)

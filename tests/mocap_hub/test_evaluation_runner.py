@@ -116,6 +116,8 @@ def test_replay_of_the_kinectmultitrack_file_reports_the_known_transform(tmp_pat
     evaluation = run_replay([KMT], engine_config(potential_references=("kmt_front",)), max_duration_s=6.0)
     s = evaluation.summary
     assert s["kind"] == "replay" and s["reference_sensor"] == "kmt_front"
+    # the frames replayed, not the file's 3732 (both sensors at about 28 Hz over the 6 s)
+    assert 170 <= s["ticks"] <= 180 and 250 < s["frames"] < 400
     assert set(s["sensors"]) == {"kmt_front", "kmt_side"}
     side = s["known_transform"]["kmt_side"]
     assert side["final_rotation_error_deg"] is not None
