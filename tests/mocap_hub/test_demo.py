@@ -102,3 +102,23 @@ def test_a_duration_must_be_positive() -> None:
     result = subprocess.run([sys.executable, "-m", "mocap_hub", "demo", "--duration", "-1"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "positive number of seconds" in result.stderr
+
+
+def test_the_demo_hub_corrects_the_simulated_trackers_own_ray_bias() -> None:
+    """The hub of a simulated demo takes out the preset's bias along the viewing ray (ideal 0, typical 20, harsh
+    40 mm); a --hub-arg given after it wins."""
+    import argparse
+
+    from mocap_hub.demo import add_arguments, plan_demo
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+
+    def hub_args(*args: str) -> list[str]:
+        return list(plan_demo(parser.parse_args(list(args))).hub_args)
+
+    for args, bias in (((), "20"), (("--preset", "ideal"), "0"), (("--preset", "harsh"), "40")):
+        given = hub_args(*args)
+        assert given[given.index("--ray-bias") + 1] == bias, args
+    given = hub_args("--hub-arg=--ray-bias=5")  # (argparse takes the last of a flag given twice)
+    assert given.index("--ray-bias") < given.index("--ray-bias=5")
