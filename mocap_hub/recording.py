@@ -173,8 +173,9 @@ class Recorder:
                     topic, log_time_ns, publish_time_ns, sequence, data = item
                     self._writer.add_message(self._channel(topic), log_time_ns, data, publish_time_ns, sequence)
                     pending += 1
-                    if self._file.tell() != position:  # the writer closed a full chunk (this message its last)
-                        position = self._file.tell()
+                    now_at = self._file.tell()
+                    if now_at != position:  # the writer closed a full chunk (this message its last)
+                        position = now_at
                         self._written += pending
                         pending = 0
                     chunk_start_ns = log_time_ns if chunk_start_ns is None else chunk_start_ns

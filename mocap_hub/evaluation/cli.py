@@ -46,7 +46,7 @@ _ENGINE: dict[str, tuple[str, Any]] = {}
 
 def _ignored(args: argparse.Namespace) -> list[str]:
     """The flags given that this run does not use: simulation flags with --replay or --suite (the suite runs its
-    own rigs and seeds), --max-duration without --replay."""
+    own rigs, seeds and settings), engine and output flags with --suite, --max-duration without --replay."""
     def given(flags: dict[str, tuple[str, Any]]) -> list[str]:
         # (a --no- form given shows as such: --flip-repair's False is --no-flip-repair)
         return [flag.replace("--", "--no-", 1) if getattr(args, dest) is False and default is True else flag
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     from mocap_hub.evaluation.runner import (
         SimulationSpec,
         engine_config,
-                run_replay,
+        run_replay,
         run_simulation,
         simulated_ray_bias_mm,
     )
