@@ -103,6 +103,11 @@ SEQ_RESTART_GAP = 1000
 RESEND_HELLO_PERIOD_NS = 500_000_000
 WARNING_PERIOD_NS = 5_000_000_000
 _FRAME_TYPE = protocol.MessageType.FRAME.value
+# pyzmq's constants are enums, and `&` on them builds a new enum member (some microseconds a message on the
+# drain's path, as mocap_node/transport.py found): the hot path uses them as plain ints.
+_EVENTS = int(zmq.EVENTS)
+_POLLIN = int(zmq.POLLIN)
+_NOBLOCK = int(zmq.NOBLOCK)
 
 PacketHook = Callable[[int, bytes, bytes, bytes], None]
 """(t_hub_recv_ns, identity, type, body): every received message, as wire bytes, before decoding."""
@@ -367,7 +372,7 @@ class Ingest:
         raw = self._raw
         # The descriptor also signals ZeroMQ's own commands (a send's acknowledgements, a new connection): defer
         # only for messages. Reading EVENTS takes in the signal; with nothing queued, the next arrival signals anew.
-        if raw is None or not int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+        if raw is None or not raw.getsockopt(_EVENTS) & _POLLIN:
             return
         loop = self._loop if self._loop is not None else asyncio.get_running_loop()
         self._watch(False)
@@ -384,7 +389,7 @@ class Ingest:
             return  # the drain in progress, or the one scheduled, reads on until the socket is empty
         if self._loop is None:  # not running (offline use): nothing waits on the descriptor
             return
-        if int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+        if raw.getsockopt(_EVENTS) & _POLLIN:
             self._on_readable()
 
     def _drain(self, handle_all: bool = False) -> None:
@@ -425,15 +430,15 @@ class Ingest:
                 try:
                     for _ in range(min(DRAIN_CHUNK, budget - taken)):
                         try:
-                            if ask and not int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+                            if ask and not raw.getsockopt(_EVENTS) & _POLLIN:
                                 empty = True
                                 break
                             if self._peer_keys:
-                                parts = raw.recv_multipart(zmq.NOBLOCK, copy=False)
+                                parts = raw.recv_multipart(_NOBLOCK, copy=False)
                                 peer_key = str(parts[0].get("User-Id"))
                                 chunk.append(([p.bytes for p in parts], now_ns(), peer_key))
                             else:
-                                chunk.append((raw.recv_multipart(zmq.NOBLOCK), now_ns(), None))
+                                chunk.append((raw.recv_multipart(_NOBLOCK), now_ns(), None))
                         except zmq.Again:
                             empty = True
                             break
@@ -466,7 +471,7 @@ class Ingest:
                 # A reply sent while handling (a HELLO's ack, a resend_hello) may have taken in the descriptor's
                 # signal of messages that arrived after the socket was found empty: ask the socket, as _look_again
                 # does (without this a flood from unknown peers drained at the housekeeping's pace).
-                if empty and self._sends != sends0 and int(raw.getsockopt(zmq.EVENTS)) & zmq.POLLIN:
+                if empty and self._sends != sends0 and raw.getsockopt(_EVENTS) & _POLLIN:
                     empty = False
                 if empty:
                     self._last_drain_ns = end_ns
