@@ -64,6 +64,10 @@ class HubConfig:
     record_on_start: bool = False
     #: a sensor silent for this long is marked lost; fusion carries on without it.
     lost_after_s: float = 1.0
+    #: the most sensors the hub takes; a HELLO under a new id beyond it is refused (counted as `capacity`), unless
+    #: a sensor has been silent for 60 s: that one is forgotten to make room. The calibration's memory grows with
+    #: the square of the sensors (the hub about 0.26 GB at 128, some 1 GB at 256).
+    max_sensors: int = 128
     #: ingest drains in batches: a message arriving this soon after the last drain waits for the next one (its
     #: receive stamp is late by at most this; clock pongs never wait). Larger saves CPU (the first message of a
     #: drain costs about twice the others, its code cold); 0 drains on every wake-up. None: 2 ms.
@@ -109,6 +113,7 @@ class HubConfig:
                f"one of {CALIBRATION_METHODS}")
         _check(self.ray_bias_mm, 0 <= self.ray_bias_mm <= 200, "ray_bias_mm", "in [0, 200] mm")
         _check(self.lost_after_s, 0 < self.lost_after_s <= 60, "lost_after_s", "in (0, 60] s")
+        _check(self.max_sensors, 1 <= self.max_sensors <= 256, "max_sensors", "in [1, 256]")
         if self.ingest_batch_ms is not None:
             _check(self.ingest_batch_ms, 0 <= self.ingest_batch_ms <= 20, "ingest_batch_ms", "in [0, 20] ms")
         _check(self.max_request_bytes, self.max_request_bytes >= 1024, "max_request_bytes", "at least 1024")

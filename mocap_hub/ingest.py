@@ -102,6 +102,11 @@ SEQ_RESTART_GAP = 1000
 #: resend_hello requests to one unknown peer at most this often
 RESEND_HELLO_PERIOD_NS = 500_000_000
 WARNING_PERIOD_NS = 5_000_000_000
+#: sensors the hub takes at most (hub.toml `max_sensors`): the calibration's pair tables grow with the square of
+#: the sensors ever seen, so HELLOs under ever new ids from a broken or hostile node would exhaust the memory
+MAX_SENSORS = 128
+#: at that limit, a new sensor takes the place of the one silent the longest, if it has been silent this long
+EVICT_SILENT_NS = 60_000_000_000
 _FRAME_TYPE = protocol.MessageType.FRAME.value
 # pyzmq's constants are enums, and `&` on them builds a new enum member (some microseconds a message on the
 # drain's path, as mocap_node/transport.py found): the hot path uses them as plain ints.
@@ -121,6 +126,8 @@ class IngestEngine(Protocol):
     def add_sensor(self, hello: protocol.Hello) -> None: ...
 
     def mark_lost(self, sensor_id: str) -> None: ...
+
+    def remove_sensor(self, sensor_id: str) -> None: ...
 
     def clock_sample(
         self, sensor_id: str, t_hub_send_ns: int, t_node_recv_ns: int, t_node_send_ns: int, t_hub_recv_ns: int
@@ -207,8 +214,12 @@ class Ingest:
         on_packet: PacketHook | None = None,
         on_event: EventHook | None = None,
         min_drain_gap_s: float | None = None,
+        max_sensors: int = MAX_SENSORS,
     ) -> None:
+        if max_sensors < 1:
+            raise ValueError(f"max_sensors must be at least 1, got {max_sensors}")
         self.engine = engine
+        self.max_sensors = max_sensors
         self.sensors: dict[str, SensorState] = {}
         #: rejects that belong to no known sensor (unknown peers, undecodable identities)
         self.rejects: collections.Counter[str] = collections.Counter()
@@ -655,6 +666,11 @@ class Ingest:
             self._warn("claim", "HELLO for sensor %r with key %s refused: the id has an authorised key of its own",
                        sensor_id, peer_key)
             return
+        if sensor is None and len(self.sensors) >= self.max_sensors and not self._make_room(t_ns):
+            self.rejects["capacity"] += 1
+            self._warn("capacity", "HELLO for new sensor %r refused: the hub has its max_sensors (%d), none of "
+                       "them silent for %.0f s", sensor_id, self.max_sensors, EVICT_SILENT_NS / 1e9)  # fmt: skip
+            return
         try:
             # Again on a repeated HELLO: the node restarted or reconnected, so the engine restarts its clock
             # model (its calibration stays).
@@ -680,6 +696,20 @@ class Ingest:
         self._resend_hello_at.pop(identity, None)
         self._event(t_ns, "hello", sensor_id, model=hello.sensor_model)
         self._send(identity, protocol.Config(settings={"hello_ack": True}))
+
+    def _make_room(self, t_ns: int) -> bool:
+        """At max_sensors: forget the sensor silent the longest, if it is not connected and has been silent for
+        EVICT_SILENT_NS (a sensor replaced or renamed long ago); whether there is room now."""
+        silent = [s for s in self.sensors.values() if s.state != "connected" and t_ns - s.last_seen_ns >= EVICT_SILENT_NS]
+        if not silent:
+            return False
+        gone = min(silent, key=lambda s: s.last_seen_ns)
+        log.warning("sensor %s forgotten (silent for %.0f s) to make room for a new one (max_sensors %d)",
+                    gone.sensor_id, (t_ns - gone.last_seen_ns) / 1e9, self.max_sensors)  # fmt: skip
+        del self.sensors[gone.sensor_id]
+        self.engine.remove_sensor(gone.sensor_id)
+        self._event(t_ns, "forgotten", gone.sensor_id)
+        return True
 
     def _on_frame(self, sensor: SensorState, frame: protocol.Frame, t_hub_recv_ns: int) -> None:
         if sensor.last_seq is not None:

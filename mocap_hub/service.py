@@ -126,7 +126,7 @@ class HubService:
             metadata={"config": json.dumps(jsonable(config.redacted()))},
         )
         batch_ms = getattr(config, "ingest_batch_ms", None)
-        self.ingest = Ingest(self.engine, lost_after_s=config.lost_after_s, now_ns=now_ns,
+        self.ingest = Ingest(self.engine, lost_after_s=config.lost_after_s, now_ns=now_ns, max_sensors=config.max_sensors,
                              on_packet=self._on_packet, on_event=self._on_event,
                              min_drain_gap_s=None if batch_ms is None else batch_ms / 1e3)
         #: CURVE on the node link when keys are configured (ConfigError now if they are unusable)

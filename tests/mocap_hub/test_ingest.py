@@ -198,3 +198,37 @@ def test_pings_are_fast_at_first_then_2_hz() -> None:
     late = [t for t in sent if t >= 3_100_000_000]
     assert len(early) == pytest.approx(3_000_000_000 / PING_FAST_PERIOD_NS, abs=1)
     assert len(late) == pytest.approx(2 * 2.9, abs=1)  # 2 Hz over the last 2.9 s
+
+
+def test_sensors_beyond_max_sensors_are_refused_and_counted_until_one_has_been_silent_a_minute() -> None:
+    # HELLOs under ever new ids (a broken or hostile node) once grew the calibration's pair tables with the square
+    # of the ids seen, until the hub ran out of memory.
+    clock = [0]
+    engine = FusionEngine()
+    events: list[str] = []
+    ingest = Ingest(engine, now_ns=lambda: clock[0], max_sensors=2, on_event=lambda t, e, d: events.append(e))
+
+    def deliver(message: protocol.Message, sensor_id: str, t_ns: int) -> None:
+        clock[0] = t_ns
+        ingest.receive([sensor_id.encode(), *protocol.encode(message)], t_ns)
+
+    deliver(hello("k1"), "k1", 0)
+    deliver(hello("k2"), "k2", 0)
+    deliver(hello("k3"), "k3", 1_000_000)
+    assert sorted(ingest.sensors) == ["k1", "k2"] and engine.sensor_slots() == ["k1", "k2"]
+    assert ingest.rejects["capacity"] == 1
+    deliver(hello("k2"), "k2", 2_000_000)  # a known sensor's HELLO again is no new sensor
+    assert ingest.rejects["capacity"] == 1 and ingest.sensors["k2"].state == "connected"
+    # k1 falls silent: lost after 1 s, but still kept (it may come back) until it has been silent for 60 s
+    for t_ns in range(0, 61_000_000_000, 500_000_000):
+        clock[0] = t_ns
+        ingest.sensors["k2"].last_seen_ns = t_ns  # k2 lives on
+        ingest.housekeeping(t_ns)
+        if t_ns == 30_000_000_000:
+            deliver(hello("k3"), "k3", t_ns)
+            assert "k3" not in ingest.sensors and ingest.rejects["capacity"] == 2
+    deliver(hello("k3"), "k3", 61_000_000_000)
+    assert sorted(ingest.sensors) == ["k2", "k3"] and sorted(engine.sensor_slots()) == ["k2", "k3"]
+    assert ingest.rejects["capacity"] == 2 and "forgotten" in events
+    with pytest.raises(ValueError, match="max_sensors"):
+        Ingest(engine, max_sensors=0)
