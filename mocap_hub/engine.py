@@ -129,6 +129,10 @@ _WATCH_RELATIVE = 1.5
 _WATCH_RESIDUAL_CAP_M = 0.27
 _WATCH_MATCHED = 0.4
 _ONES3 = np.ones(3)
+#: the times (ns, either clock) and body ids the engine takes: its clock mapping and alignment keep them in int64,
+#: with room for offsets and the alignment's key (id + 1)
+_TIME_LIMIT_NS = 2**62
+_MAX_BODY_ID = 2**63 - 2
 
 
 @dataclass(frozen=True)
@@ -420,11 +424,21 @@ class FusionEngine:
         self, sensor_id: str, t_hub_send_ns: int, t_node_recv_ns: int, t_node_send_ns: int, t_hub_recv_ns: int
     ) -> None:
         sensor = self._require(sensor_id)
+        times = (t_hub_send_ns, t_node_recv_ns, t_node_send_ns, t_hub_recv_ns)
+        if not all(-_TIME_LIMIT_NS <= t <= _TIME_LIMIT_NS for t in times):
+            raise ValueError(f"clock sample times must be within +-2**62 ns (146 years), got {times}")
         sensor.clock.add_ping(t_hub_send_ns, t_node_recv_ns, t_node_send_ns, t_hub_recv_ns)
 
     def push_frame(self, frame: protocol.Frame, t_hub_recv_ns: int) -> None:
-        """A decoded frame received at t_hub_recv_ns. ValueError for a sensor without HELLO."""
+        """A decoded frame received at t_hub_recv_ns. ValueError for a sensor without HELLO, and for times or body
+        ids the engine's int64 arithmetic cannot hold (the wire allows any int64 time and uint64 id; nothing of
+        the frame is kept then)."""
         sensor = self._require(frame.sensor_id)
+        if not -_TIME_LIMIT_NS <= frame.t_capture_ns <= _TIME_LIMIT_NS:
+            raise ValueError(f"capture time {frame.t_capture_ns} ns is beyond +-2**62 ns (146 years)")
+        for body in frame.bodies:
+            if body.body_id > _MAX_BODY_ID:
+                raise ValueError(f"body id {body.body_id} is above {_MAX_BODY_ID} (the engine keeps ids as int64)")
         sensor.lost = False
         sensor.frames += 1
         self._frames += 1

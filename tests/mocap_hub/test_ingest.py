@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
@@ -232,3 +233,38 @@ def test_sensors_beyond_max_sensors_are_refused_and_counted_until_one_has_been_s
     assert ingest.rejects["capacity"] == 2 and "forgotten" in events
     with pytest.raises(ValueError, match="max_sensors"):
         Ingest(engine, max_sensors=0)
+
+
+@pytest.mark.parametrize("case", ["t_capture_max", "t_capture_min", "body_id_uint64", "body_id_int64_max"])
+def test_wire_valid_extremes_the_engine_cannot_hold_are_refused_on_the_sensor_not_crashed_on(case: str) -> None:
+    # The wire takes any int64 time and uint64 body id; the engine's clock mapping and alignment keys are int64,
+    # where these once raised OverflowError deep inside (counted as the hub's own 'internal' failure, after the
+    # aligner had half-written its slot and the clock model restarted).
+    engine = FusionEngine()
+    ingest = Ingest(engine, now_ns=lambda: 10**9)
+    ingest.receive([b"k1", *protocol.encode(hello("k1"))], 10**9)
+    good = frame("k1", 1, 10**9)
+    ingest.receive([b"k1", *protocol.encode(good)], 10**9)
+    t_capture, body_id = {
+        "t_capture_max": (2**63 - 1, 0), "t_capture_min": (-(2**63), 0),
+        "body_id_uint64": (10**9, 2**64 - 1), "body_id_int64_max": (10**9, 2**63 - 1),
+    }[case]  # fmt: skip
+    bad = frame("k1", 2, t_capture)
+    bad = protocol.Frame("k1", 2, t_capture, (dataclasses.replace(bad.bodies[0], body_id=body_id),))
+    ingest.receive([b"k1", *protocol.encode(bad)], 10**9 + 1)
+    sensor = ingest.sensors["k1"]
+    assert sensor.rejects["engine"] == 1 and ingest.rejects["internal"] == 0
+    ingest.receive([b"k1", *protocol.encode(frame("k1", 3, 10**9 + 33_000_000))], 10**9 + 2)
+    assert _sensor_stats(engine, "k1")["frames"] == 2  # the frames before and after, not the bad one
+    views = engine.tick(10**9 + 40_000_000).sensors  # and the sensor's frames still align
+    assert [v.sensor_id for v in views] == ["k1"] and views[0].body_ids.tolist() == [0]
+
+
+def test_clock_pongs_with_times_beyond_the_engine_are_refused_as_invalid() -> None:
+    engine = FusionEngine()
+    ingest = Ingest(engine, now_ns=lambda: 10**9)
+    ingest.receive([b"k1", *protocol.encode(hello("k1"))], 10**9)
+    for t_node in (-(2**63), 2**63 - 1):
+        ingest.receive([b"k1", *protocol.encode(protocol.ClockPong("k1", 1, 10**9 - 1000, t_node, t_node))], 10**9)
+    assert ingest.sensors["k1"].rejects["pong_invalid"] == 2 and ingest.rejects["internal"] == 0
+    assert not _sensor_stats(engine, "k1")["clock_synced"]
