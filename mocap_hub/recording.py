@@ -49,7 +49,7 @@ FLUSH_PERIOD_S = 1.0
 CHUNK_SIZE_BYTES = 512 * 1024
 SUFFIX = ".mcap"
 #: recording ids are file stems: letters, digits, dot, dash, underscore (no path separators)
-RECORDING_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
+RECORDING_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")  # fullmatch: "$" also matched before a final "\n"
 
 
 @dataclass(frozen=True)
@@ -285,7 +285,7 @@ class RecordingManager:
             raise RuntimeError(f"recording {self.active_id} is already running")
         if name is None:
             name = dt.datetime.now(dt.UTC).strftime("rec-%Y%m%dT%H%M%S.%fZ")
-        if not RECORDING_ID.match(name) or name.endswith(SUFFIX):
+        if not RECORDING_ID.fullmatch(name) or name.endswith(SUFFIX):
             raise ValueError(f"recording name {name!r}: a letter or digit, then letters, digits, '.', '-', '_' "
                              f"(at most 100 in all; not ending in {SUFFIX})")
         recorder = Recorder(self.directory / f"{name}{SUFFIX}", metadata=self._metadata)
@@ -306,7 +306,7 @@ class RecordingManager:
 
     def path(self, recording_id: str) -> Path:
         """The file of a recording; KeyError if there is none of that id."""
-        if not RECORDING_ID.match(recording_id):
+        if not RECORDING_ID.fullmatch(recording_id):
             raise KeyError(recording_id)
         path = self.directory / f"{recording_id}{SUFFIX}"
         if not path.is_file():
@@ -327,7 +327,7 @@ class RecordingManager:
         if not self.directory.is_dir():
             return []
         ids = sorted(p.name[: -len(SUFFIX)] for p in self.directory.glob(f"*{SUFFIX}") if p.is_file())
-        return [self.info(i) for i in ids if RECORDING_ID.match(i)]
+        return [self.info(i) for i in ids if RECORDING_ID.fullmatch(i)]
 
 
 # --- offline replay through the engine ---------------------------------------------------------------------------

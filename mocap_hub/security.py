@@ -60,7 +60,7 @@ AUTHORIZED_DIR = "authorized_nodes"
 PUBLIC_SUFFIX = ".key"
 SECRET_SUFFIX = ".key_secret"
 #: node names become file names: letters, digits, dot, dash, underscore
-NODE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+NODE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")  # fullmatch: "$" also matches before a final "\n"
 DIR_MODE = 0o700
 FILE_MODE = 0o600
 ZAP_DOMAIN = "mocap"
@@ -109,7 +109,7 @@ def create_keys(keys_dir: str | Path, nodes: list[str] | tuple[str, ...] = (), *
     """
     if not zmq.has("curve"):
         raise ConfigError("this libzmq was built without CURVE support; keys would be useless")
-    bad = [n for n in nodes if not NODE_NAME.match(n) or n == HUB_KEY_NAME]
+    bad = [n for n in nodes if not NODE_NAME.fullmatch(n) or n == HUB_KEY_NAME]
     if bad:
         raise ConfigError(f"node names {bad}: use letters, digits, '.', '-', '_' (not {HUB_KEY_NAME!r})")
     root = Path(keys_dir)

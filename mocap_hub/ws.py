@@ -42,6 +42,15 @@ SCHEMA_VERSION = (1, 0)
 FORMATS = ("json", "msgpack")
 #: WebSocket close code for a bad request (RFC 6455 "policy violation")
 CLOSE_BAD_REQUEST = 1008
+#: a close frame's reason: at most 123 bytes of UTF-8 (RFC 6455 5.5: control frames carry 125, the code takes 2)
+CLOSE_REASON_BYTES = 123
+
+
+def close_reason(text: str) -> str:
+    """text cut to fit a close frame (CLOSE_REASON_BYTES of UTF-8), on a character boundary: the full message goes
+    in the error message before it. Cut by characters, a query of emoji once made the close frame too long, and
+    the client got no close at all."""
+    return text.encode(errors="replace")[:CLOSE_REASON_BYTES].decode(errors="ignore")
 #: the stream's query parameters (token: the bearer token, for browsers, which cannot set headers)
 QUERY_PARAMETERS = frozenset({"format", "sensors", "token"})
 #: a directly written client whose transport holds more than this unsent skips the tick (latest wins): asyncio's
@@ -508,7 +517,7 @@ async def skeleton_stream(websocket: WebSocket) -> None:
     if problems:
         reason = "bad query: " + "; ".join(problems)
         await websocket.send_text(json.dumps({"type": "error", "detail": reason}))
-        await websocket.close(code=CLOSE_BAD_REQUEST, reason=reason[:120])
+        await websocket.close(code=CLOSE_BAD_REQUEST, reason=close_reason(reason))
         return
     sensors = sensors_flag == "1"
     client = broadcaster.add(format, sensors)

@@ -148,8 +148,9 @@ async def test_bad_input_gets_4xx_with_a_json_reason(tmp_path: Path) -> None:
                 assert r.status_code == 422 and "action" in _detail(r)
                 r = await http.post("/api/recordings", json={"action": "stop"})
                 assert r.status_code == 409 and "no recording" in _detail(r)
-                r = await http.post("/api/recordings", json={"action": "start", "name": "../escape"})
-                assert r.status_code == 422 and "name" in _detail(r)
+                for bad_name in ("../escape", "take1\n", "x.mcap\n"):  # ("$" matched before a final newline)
+                    r = await http.post("/api/recordings", json={"action": "start", "name": bad_name})
+                    assert r.status_code == 422 and "name" in _detail(r)
                 assert (await http.post("/api/recordings", json={"action": "start", "name": "a"})).status_code == 200
                 r = await http.post("/api/recordings", json={"action": "start", "name": "b"})
                 assert r.status_code == 409 and "already running" in _detail(r)

@@ -46,7 +46,9 @@ async def test_malformed_websocket_input(tmp_path: Path) -> None:
                                          ("sensors=1&format=json;drop", "format", "sensors"),
                                          ("format=json&format=msgpack", "format given 2 times", "sensors"),
                                          ("token=a&token=b", "token given 2 times", "format"),
-                                         ("sensor=1", "unknown parameters ['sensor']", "format must")):
+                                         ("sensor=1", "unknown parameters ['sensor']", "format must"),
+                                         # the close frame's reason cut to 123 bytes, not 120 characters of 4 bytes
+                                         ("sensors=" + "%F0%9F%8E%A5" * 40, "sensors must be 0 or 1", "format")):
             async with websockets.connect(f"{hub.ws_url}/ws/skeleton?{query}") as ws:
                 message = json.loads(await ws.recv())
                 assert message["type"] == "error" and "bad query" in message["detail"]
