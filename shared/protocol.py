@@ -849,9 +849,12 @@ class Hello:
         fov = f.optional_pair("fov_deg", ((0.0, 180.0), (0.0, 180.0)))
         if fov is not None and min(fov) <= 0.0:
             _reject("value", f"HELLO.fov_deg: {fov} must be positive")
+        sensor_id = f.text("sensor_id")
+        if "/" in sensor_id:  # the hub's REST API names a sensor in one path segment (/api/sensors/{id})
+            _reject("value", f"HELLO.sensor_id: {sensor_id!r} must not contain '/'")
         return cls(
             node_id=f.text("node_id"),
-            sensor_id=f.text("sensor_id"),
+            sensor_id=sensor_id,
             sensor_model=f.text("sensor_model"),
             topology=topology,
             software_version=f.text("software_version"),

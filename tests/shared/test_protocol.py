@@ -512,6 +512,7 @@ def _status_with(joint: str, value: int) -> np.ndarray:
         (lambda: Hello("", "s", "kinect_v1", "kinect_v1", "1"), "value"),
         (lambda: Hello("n", "s" * 65, "kinect_v1", "kinect_v1", "1"), "value"),
         (lambda: Hello("n", "s\n", "kinect_v1", "kinect_v1", "1"), "value"),
+        (lambda: Hello("n", "rack1/k1", "kinect_v1", "kinect_v1", "1"), "value"),  # the REST API path segment
         (lambda: Hello("n", bad(b"s"), "kinect_v1", "kinect_v1", "1"), "field"),
         (lambda: Hello("n", "s", "kinect_v1", "kinect_v9", "1"), "value"),
         (lambda: Hello("n", "s", "kinect_v1", "kinect_v1", "1", rate_hz=0.0), "value"),
