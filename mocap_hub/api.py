@@ -247,6 +247,10 @@ def _rigid_transform(matrix: list[list[float]]) -> np.ndarray:
     if np.abs(m[:3, 3]).max() > MAX_TRANSLATION_M or np.linalg.norm(m[:3, 3]) > MAX_TRANSLATION_M:  # (no overflow)
         raise HTTPException(422, detail=f"world_from_sensor's translation must be within {MAX_TRANSLATION_M:g} m "
                                         f"of the world origin (metres, not millimetres)")
+    # A matrix typed or printed with a few decimals is a rotation within the tolerance, not within the engine's
+    # 1e-6: the nearest rotation (polar decomposition) is what is set.
+    u, _, vt = np.linalg.svd(rotation)
+    m[:3, :3] = u @ vt
     return m
 
 

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 import httpx
+import numpy as np
 import zmq.asyncio
 from hub_fixtures import ScriptedNode, running_hub
 
@@ -51,6 +53,14 @@ async def test_every_endpoint(tmp_path: Path) -> None:
                 assert calibration["k2"]["state"] == "locked"
                 assert calibration["k1"]["world_from_sensor"][0] == [None] * 4  # NaN travels as null
 
+                # a rotation printed with four decimals is one within the API's 1e-3 (the engine wants 1e-6):
+                # the nearest rotation is set, not a 422 from the engine
+                c, s = round(math.cos(0.3), 4), round(math.sin(0.3), 4)
+                typed = [[c, 0.0, s, 0.5], [0.0, 1.0, 0.0, 1.2], [-s, 0.0, c, -2.0], [0.0, 0.0, 0.0, 1.0]]
+                put = await http.put("/api/calibration/k1", json={"world_from_sensor": typed})
+                assert put.status_code == 200, put.text
+                got = np.array(put.json()["world_from_sensor"])
+                assert np.allclose(got, typed, atol=1e-4) and np.allclose(got[:3, :3] @ got[:3, :3].T, np.eye(3), atol=1e-12)
                 await http.put("/api/calibration/k1", json={"world_from_sensor": IDENTITY})
                 reset = await http.post("/api/calibration/reset", json={"sensor_id": "k2"})
                 assert {c["sensor_id"]: c["state"] for c in reset.json()} == {"k1": "locked", "k2": "uncalibrated"}
