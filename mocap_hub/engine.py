@@ -628,6 +628,14 @@ class FusionEngine:
                 predicted = np.where(backwards[:, None, None], predicted[:, UNIFORM.mirror], predicted)
             self._motion.forget(person_keys)
 
+        # Each person's facing angles to every sensor, from the prediction: upper (alpha) and lower (beta) body in
+        # one pass, rows 0..P-1 and P..2P-1 (for flip repair's witnesses and for the ranking).
+        facing: FloatArray | None = None
+        if n_persons and n:
+            root = predicted[:, ROOT]
+            forward = forward_directions_upper_lower(predicted)
+            facing = facing_angles_deg(forward, np.concatenate([root, root]), world_from_sensor[:, :3, 3])
+
         # 3. Flip repair (in the world frame, against each person's predicted skeleton).
         mirrored = np.zeros(n, dtype=bool)
         # The views placed in the world with a person (usually all of them: then no selection is copied).
@@ -645,7 +653,9 @@ class FusionEngine:
                 )  # fmt: skip
                 every_key = self._tracker.body_keys(sensor_ids, s_of, aligned.body_id)
                 keys = every_key if every_view else [every_key[i] for i in idx.tolist()]
-                mirrored[idx] = self._flip.decide(keys, world_idx, target, consensus_forward=hint, person=person_idx)
+                witness = None if facing is None else facing[person_idx, s_of if every_view else s_of[idx]]
+                mirrored[idx] = self._flip.decide(keys, world_idx, target, consensus_forward=hint, person=person_idx,
+                                                  facing_deg=witness)  # fmt: skip
             if mirrored.any():
                 local = np.where(mirrored[:, None, None], local[:, UNIFORM.mirror], local)
                 world = np.where(mirrored[:, None, None], world[:, UNIFORM.mirror], world)
@@ -663,11 +673,7 @@ class FusionEngine:
         # ... but once a person has a fused skeleton, the facing angles to every calibrated sensor come from it:
         # one skeleton seen by all, rather than each view's own noisy shoulder and hip triangles (a side view's
         # hidden shoulder is a guess, and a mirrored view always claims to face its sensor).
-        if n_persons and n:
-            # Upper (alpha) and lower (beta) body in one pass: rows 0..P-1 and P..2P-1.
-            root = predicted[:, ROOT]
-            forward = forward_directions_upper_lower(predicted)
-            facing = facing_angles_deg(forward, np.concatenate([root, root]), world_from_sensor[:, :3, 3])
+        if facing is not None:
             rows = slice(None) if every_view else idx
             p_rows, s_rows = person_index[rows], s_of[rows]
             a_f = facing[p_rows, s_rows]

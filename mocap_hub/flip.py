@@ -53,6 +53,17 @@ JITTER_SETTLE_TICKS = 10
 #: labels at +4 to +12).
 EVIDENCE_LEAK = 0.97
 TURN_EVIDENCE = 6.0
+#: ... where, given each view's facing angle to the fused person (decide's facing_deg), only a view that sees
+#: the person's front within this angle witnesses for the views taken as unmirrored, and one that sees the back
+#: within it (180 deg minus it, or more) for those taken as mirrored. A side view jitters nearly as much as a
+#: view of the back (typical: 48 mm at 75 deg, 50 from behind), and a view in the trackers' 90-120 deg zone
+#: flips back and forth: their jitters witness nothing, and they turned right persons over, which then stayed
+#: turned (the views of the front that followed all judged against it). Without this, arc3 turntable (typical)
+#: seeds 4, 5 and 6 of 10 had 156, 143 and 90 mirrored output frames (MPJPE 116, 111, 86 mm), sensor_moved seeds 4
+#: and 5 (the front sensor bumped: the person then seen from the side and the back only) 139 and 136; with it
+#: 1, 0, 0 and 0, 0 (47.6, 46.4, 45.6 and 40.0, 39.3 mm). The one run it made worse: ring4 two_people seed 1,
+#: 47 -> 59 mirrored frames (38.6 -> 41.5 mm).
+WITNESS_DEG = 50.0
 _CENTRAL = np.flatnonzero(UNIFORM.mirror == np.arange(UNIFORM.n_joints))
 _PAIR_LEFT = np.array([j for j in _LATERAL if j < UNIFORM.mirror[j]], dtype=np.intp)
 _PAIR_RIGHT = UNIFORM.mirror[_PAIR_LEFT]
@@ -176,6 +187,7 @@ class FlipRepair:
         fused_world_m: npt.ArrayLike,
         consensus_forward: npt.ArrayLike | None = None,
         person: npt.ArrayLike | None = None,
+        facing_deg: npt.ArrayLike | None = None,
     ) -> BoolArray:
         """Which of N sensor bodies are mirrored this tick (and remember it).
 
@@ -183,7 +195,9 @@ class FlipRepair:
         the fused skeleton of the person each body belongs to (NaN where there is none yet);
         consensus_forward: (N, 3) the person's forward direction from the other views (NaN where unknown), used
         where there is no fused skeleton; person: (N,) which person each body belongs to (default: bodies with
-        the same fused skeleton). Returns (N,) bool.
+        the same fused skeleton); facing_deg: (N,) the facing angle of each body's sensor to the fused person
+        (degrees, 0 face-on, NaN unknown; default: every view may witness in the jitter test, WITNESS_DEG).
+        Returns (N,) bool.
 
         A person's views all changing state at once, when some were mirrored and some not, means the fused
         skeleton they are judged against swapped its labels, not that every tracker changed its mind in the same
@@ -247,7 +261,8 @@ class FlipRepair:
             # midpoints of the left/right pairs (a central joint is its own partner: half of twice it is itself).
             label_free = 0.5 * (free_a + free_b)
             any_decided = any(decided_list) if decided is unchanged and decided_list is not None else bool(decided.any())
-            decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit, all_fit, any_decided)
+            decided = self._turn_by_jitter(keys, group, label_free, decided, have_fit, all_fit, any_decided,
+                                           facing_deg)  # fmt: skip
         if consensus_forward is not None:
             hint = np.asarray(consensus_forward, dtype=np.float64)
             forward = forward_direction(joints)
@@ -282,11 +297,12 @@ class FlipRepair:
         have_fit: BoolArray,
         all_fit: bool,
         any_decided: bool,
+        facing_deg: npt.ArrayLike | None = None,
     ) -> BoolArray:
         """decided, with every person turned over whose evidence of wrong labels passed TURN_EVIDENCE.
 
         label_free: (N, 12, 3) each view's label-free points of joints - fused (see decide), NaN where either is
-        unknown; all_fit: have_fit.all(); any_decided: decided.any().
+        unknown; all_fit: have_fit.all(); any_decided: decided.any(); facing_deg: decide's (which views witness).
 
         Fit to the fused skeleton cannot tell a person whose labels are right from one whose labels and every
         view's state are all the wrong way round (a person born from a mirrored view keeps it): each labelling
@@ -338,9 +354,14 @@ class FlipRepair:
         settled = (ticks >= JITTER_SETTLE_TICKS) & have_fit
         n_groups = int(group.max()) + 1
         member = group[None, :] == np.arange(n_groups)[:, None]  # (G, N)
-        usable = np.where(member & settled, jitter, np.inf)
-        clean_kept = np.where(decided, np.inf, usable).min(axis=1)
-        clean_mirrored = np.where(decided, usable, np.inf).min(axis=1)
+        if facing_deg is None:
+            kept_witness, mirrored_witness = settled & ~decided, settled & decided
+        else:
+            facing = np.abs(np.asarray(facing_deg, dtype=np.float64))  # (NaN compares False: no witness)
+            kept_witness = settled & ~decided & (facing <= WITNESS_DEG)
+            mirrored_witness = settled & decided & (facing >= 180.0 - WITNESS_DEG)
+        clean_kept = np.where(member & kept_witness, jitter, np.inf).min(axis=1)
+        clean_mirrored = np.where(member & mirrored_witness, jitter, np.inf).min(axis=1)
         both = np.isfinite(clean_kept) & np.isfinite(clean_mirrored) & (clean_mirrored > 0)
         tick_evidence = np.zeros(n_groups)
         tick_evidence[both] = np.log(clean_kept[both] / clean_mirrored[both])

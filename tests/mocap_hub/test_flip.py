@@ -122,3 +122,37 @@ def test_a_person_with_the_right_labels_is_never_turned_over(rng: np.random.Gene
         decided = repair.decide(keys, _front_and_back_views(rng, truth), np.stack([truth] * 2), person=[3, 3])
         assert decided.tolist() == [False, True]
     assert repair.turned_persons == 0
+
+
+def _side_and_back_views(rng: np.random.Generator, truth: np.ndarray) -> np.ndarray:
+    """(2, 20, 3) a tracker seeing the side (sigma 60 mm, typical at 90 deg) and one seeing the back, which
+    reports a mirrored front (sigma 50 mm): the side view jitters more."""
+    side = truth + rng.normal(0, 0.06, (20, 3))
+    back = (truth + rng.normal(0, 0.05, (20, 3)))[UNIFORM.mirror]
+    return np.stack([side, back])
+
+
+@pytest.mark.parametrize("with_facing", [False, True])
+def test_a_side_view_noisier_than_a_back_view_turns_no_one_given_the_facing_angles(
+    rng: np.random.Generator, with_facing: bool
+) -> None:
+    """The labels are right: the side view is taken as unmirrored, the back view as mirrored. The back view is
+    the cleaner of the two, which without the facing angles reads as the labels being the wrong way round (the
+    person is turned over, wrongly: arc3 turntable seeds 4-6 before WITNESS_DEG). A side view witnesses
+    nothing: given the facing angles, nobody turns. The person seen from the front and the back (wrong labels)
+    still turns with them."""
+    truth = standing_skeleton(yaw_deg=80.0)
+    repair = FlipRepair()
+    keys = [("side", 0), ("back", 0)]
+    facing = np.array([80.0, 170.0]) if with_facing else None
+    for _ in range(120):
+        decided = repair.decide(keys, _side_and_back_views(rng, truth), np.stack([truth] * 2), person=[0, 0],
+                                facing_deg=facing)  # fmt: skip
+    assert repair.turned_persons == (0 if with_facing else 1)
+    assert decided.tolist() == ([False, True] if with_facing else [True, False])
+
+    wrong = FlipRepair()  # front and back, judged against swapped labels: the front faces 10 deg, the back 170
+    for _ in range(30):
+        turned = wrong.decide([("front", 0), ("back", 0)], _front_and_back_views(rng, truth),
+                              np.stack([truth[UNIFORM.mirror]] * 2), facing_deg=np.array([170.0, 10.0]))  # fmt: skip
+    assert turned.tolist() == [False, True] and wrong.turned_persons == 1
