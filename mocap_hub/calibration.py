@@ -84,6 +84,7 @@ from mocap_hub.posegraph import (
 )
 from shared.errors import CalibrationError
 from shared.kinematics import confidence_angles
+from shared.protocol import MAX_TILT_DEG
 from shared.topology import N_UNIFORM_JOINTS, UNIFORM
 
 FloatArray = npt.NDArray[np.float64]
@@ -1610,7 +1611,7 @@ class RuntimeCalibrator:
         source = Path(path)
         try:
             document = json.loads(source.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as error:
+        except (OSError, ValueError, RecursionError) as error:  # (ValueError: bad JSON, bad UTF-8)
             raise CalibrationError(f"{source}: cannot read calibration: {error}") from error
         self.restore(document, str(source))
 
@@ -1624,14 +1625,18 @@ class RuntimeCalibrator:
         parsed: dict[str, tuple[FloatArray | None, CalibrationState, Any]] = {}
         for sensor_id, entry in sensors.items():
             try:
-                pose = None if entry["world_from_sensor"] is None else _check_pose(entry["world_from_sensor"], "")
+                pose = None if entry["world_from_sensor"] is None else _saved_pose(entry["world_from_sensor"])
                 state = CalibrationState(entry["state"])
                 tilt = entry.get("tilt_deg")
                 tilt = None if tilt is None else (float(tilt[0]), float(tilt[1]))
-            except (KeyError, TypeError, ValueError, IndexError) as error:
+                if tilt is not None and not (abs(tilt[0]) <= MAX_TILT_DEG[0] and abs(tilt[1]) <= MAX_TILT_DEG[1]):
+                    raise ValueError(f"tilt_deg {tilt} is not a (pitch, roll) within +-{MAX_TILT_DEG} deg")
+            except (KeyError, TypeError, ValueError, IndexError, OverflowError) as error:
                 raise CalibrationError(f"{source}: sensor {sensor_id!r}: bad entry ({error})") from error
             parsed[str(sensor_id)] = (pose, state, tilt)
         anchor = document.get("world_anchor")
+        if anchor is not None and not isinstance(anchor, str):
+            raise CalibrationError(f"{source}: 'world_anchor' must be a sensor id or null, got {anchor!r}")
         for sensor_id, (pose, state, tilt) in parsed.items():
             self.add_sensor(sensor_id, tilt)
             k = self._index[sensor_id]
@@ -1654,6 +1659,18 @@ _STATES = tuple(CalibrationState)
 _GRAPH_EDGES_PER_SENSOR = 8
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
+
+
+def _saved_pose(value: Any) -> FloatArray:
+    """A pose from a calibration file: a rotation part within 1e-3 of one (a file edited by hand, with a few
+    decimals) becomes the nearest rotation, then the engine's own check (_check_pose)."""
+    pose = np.array(value, dtype=np.float64)
+    if pose.shape == (4, 4) and np.all(np.isfinite(pose)):
+        rotation = pose[:3, :3]
+        if np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) and np.linalg.det(rotation) > 0:
+            u, _, vt = np.linalg.svd(rotation)
+            pose[:3, :3] = u @ vt
+    return _check_pose(pose, "world_from_sensor")
 
 
 def _check_pose(value: npt.ArrayLike, what: str) -> FloatArray:

@@ -276,6 +276,22 @@ def _wrap_deg(angle_deg: FloatArray) -> FloatArray:
     return 180.0 - np.mod(180.0 - angle_deg, 360.0)
 
 
+def _keep_aside(path: Path) -> Path:
+    """Rename an unreadable file to PATH.unreadable-<UTC time> (the first free such name); returns the new name.
+    When it cannot be renamed, the calibration is not saved over it either (see _maybe_save)."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    for n in range(100):
+        aside = path.with_name(f"{path.name}.unreadable-{stamp}" + (f"-{n}" if n else ""))
+        if not aside.exists():
+            try:
+                os.replace(path, aside)
+            except OSError as error:
+                log.warning("could not keep %s aside: %s", path, error)
+                return path
+            return aside
+    return path
+
+
 def _apply(transforms: FloatArray, points: FloatArray) -> FloatArray:
     """transforms (N, 4, 4) applied to points (N, J, 3)."""
     # A batched matmul: about ten times cheaper than the equivalent einsum at 128 bodies (same sums).
@@ -340,12 +356,19 @@ class FusionEngine:
         self._latency_count = 0
         self._render_delay_ns = _INITIAL_RENDER_DELAY_NS
         self.last_aligned: AlignedBodies | None = None  # the last tick's, for diagnostics and evaluation
+        #: the calibration file could not be read nor kept aside: it is not saved over (the user's to look at)
+        self._save_blocked = False
         if self._config.calibration_path and Path(self._config.calibration_path).is_file():
             try:
                 self._calibrator.load(self._config.calibration_path)
                 log.info("calibration loaded from %s", self._config.calibration_path)
             except CalibrationError as error:
-                log.warning("calibration not loaded: %s", error)
+                # The first save would write over it, and a file that one bad entry spoils still holds the
+                # user's other poses: it is kept aside, under a name that says why.
+                kept = _keep_aside(Path(self._config.calibration_path))
+                self._save_blocked = kept == Path(self._config.calibration_path)
+                log.warning("calibration not loaded: %s; the file is kept as %s, and a new one is saved as the "
+                            "sensors calibrate", error, kept)  # fmt: skip
 
     # --- configuration -----------------------------------------------------------------------------------------
     @property
@@ -1254,7 +1277,7 @@ class FusionEngine:
 
     def _maybe_save(self, t: int, report: dict[str, SensorCalibration]) -> None:
         path = self._config.calibration_path
-        if not path:
+        if not path or self._save_blocked:
             return
         summary = tuple(sorted((s, c.state.value) for s, c in report.items()))
         due = self._last_saved_ns is None or t - self._last_saved_ns >= _SAVE_INTERVAL_NS

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 from skeletons import standing_skeleton
 
+from mocap_hub.calibration import CalibrationState
 from mocap_hub.engine import STAGES, EngineConfig, FusedTick, FusionEngine, impose_bone_lengths
 from mocap_node.sim import load_rig
 from shared import protocol
@@ -288,3 +290,35 @@ def test_a_joint_no_sensor_has_is_held_from_the_prediction(rng: np.random.Genera
     assert person.status[foot] == JointStatus.UNKNOWN and person.confidence[foot] == 0.0
     assert np.linalg.norm(person.joints_m[foot] - truth[foot]) < 0.05
     np.testing.assert_allclose(bone_lengths(person.joints_m), person.bone_length_m, atol=1e-9)
+
+
+def test_a_calibration_file_that_does_not_load_is_kept_aside_not_saved_over(
+    rng: np.random.Generator, tmp_path: Path
+) -> None:
+    path = tmp_path / "calibration.json"
+    room, _ = _run(EngineConfig(render_delay_s=0.01, calibration_path=str(path)), rng, ticks=10)
+    document = json.loads(path.read_text())
+    good = json.dumps(document)
+    # Hand-edited with four decimals: a rotation within 1e-3 loads (as the nearest rotation).
+    pose = np.array(document["sensors"]["k3"]["world_from_sensor"])
+    document["sensors"]["k3"]["world_from_sensor"] = np.round(pose, 4).tolist()
+    path.write_text(json.dumps(document))
+    reloaded = {c.sensor_id: c.world_from_sensor for c in FusionEngine(EngineConfig(calibration_path=str(path))).calibration()}
+    np.testing.assert_allclose(reloaded["k3"], room.poses["k3"], atol=1e-3)
+    # One entry spoilt (a skewed matrix, an infinite tilt, a list for the anchor, bad UTF-8): the file is refused
+    # whole, and renamed aside with everything in it, so the first save writes a new file rather than over it.
+    for spoil in ("skew", "tilt", "anchor", "utf8"):
+        bad = json.loads(good)
+        if spoil == "skew":
+            bad["sensors"]["k1"]["world_from_sensor"][0][1] = 0.2
+        elif spoil == "tilt":
+            bad["sensors"]["k1"]["tilt_deg"] = [1e400, 0.0]
+        elif spoil == "anchor":
+            bad["world_anchor"] = ["k1"]
+        text = json.dumps(bad).encode() + (b"\xff" if spoil == "utf8" else b"")
+        path.write_bytes(text)
+        engine = FusionEngine(EngineConfig(calibration_path=str(path)))
+        assert all(c.state == CalibrationState.UNCALIBRATED for c in engine.calibration())
+        kept = sorted(tmp_path.glob("calibration.json.unreadable-*"))
+        assert not path.exists() and len(kept) == 1 and kept[0].read_bytes() == text, spoil
+        kept[0].unlink()
