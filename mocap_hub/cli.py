@@ -35,7 +35,7 @@ from typing import Any
 
 from mocap_hub import __version__
 from mocap_hub.config import CALIBRATION_METHODS, FIELDS, MERGE_MODES, HubConfig, load_config
-from shared.errors import MocapError
+from shared.errors import ConfigError, MocapError
 
 log = logging.getLogger("mocap_hub")
 
@@ -148,7 +148,10 @@ async def _serve_async(config: HubConfig) -> int:
 
     from mocap_hub.api import create_app
 
-    sock = listening_socket(config.http_host, config.http_port)
+    try:
+        sock = listening_socket(config.http_host, config.http_port)
+    except OSError as exc:  # (a name that does not resolve, the port in use, not an address of this host)
+        raise ConfigError(f"http_host/http_port {config.http_host}:{config.http_port}: cannot listen: {exc}") from None
     host, port = sock.getsockname()[:2]
     http_url = f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
@@ -179,8 +182,33 @@ async def _serve_async(config: HubConfig) -> int:
     return 0
 
 
+def _preflight(config: HubConfig) -> None:
+    """What would otherwise fail inside the server's start-up, with a traceback, as the reason (ConfigError): the
+    ZeroMQ endpoint (bound once here and released), the VMC host, the ports file's folder, the recordings folder."""
+    import zmq
+
+    probe: zmq.Socket[bytes] = zmq.Context.instance().socket(zmq.ROUTER)
+    try:
+        probe.bind(config.zmq_endpoint)
+    except zmq.ZMQError as exc:
+        raise ConfigError(f"zmq_endpoint {config.zmq_endpoint}: cannot bind: {exc.strerror}") from None
+    finally:
+        probe.close(linger=0)
+    if config.vmc_enabled:
+        try:
+            socket.getaddrinfo(config.vmc_host, config.vmc_port, type=socket.SOCK_DGRAM)
+        except OSError as exc:
+            raise ConfigError(f"vmc_host {config.vmc_host!r}: {exc}") from None
+    if config.ports_file and not Path(config.ports_file).resolve().parent.is_dir():
+        raise ConfigError(f"ports_file {config.ports_file}: its folder does not exist")
+    recordings = Path(config.recordings_dir)
+    if recordings.exists() and not recordings.is_dir():
+        raise ConfigError(f"recordings_dir {config.recordings_dir}: exists and is not a folder")
+
+
 def _serve(args: argparse.Namespace) -> int:
     config = load_config(_flags(args), args.config)
+    _preflight(config)
     configure_logging(config.log_level)
     if config.log_level.lower() != "debug":  # uvicorn logs every WebSocket open and close at INFO, as "error"
         logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
@@ -211,6 +239,9 @@ def _fuse(args: argparse.Namespace) -> int:
     if isinstance(options.get("potential_references"), str):
         options["potential_references"] = tuple(
             s.strip() for s in str(options["potential_references"]).split(",") if s.strip())
+    load_config(options, None, {})  # the settings' ranges, as serve checks them (ConfigError: the reason)
+    if args.out is not None and Path(args.out).exists():
+        raise ConfigError(f"--out {args.out}: exists; fuse writes a new recording and never replaces a file")
     ticks = fuse_recording(args.recording, options, out=args.out, json_lines=sys.stdout if args.json else None)
     log.info("fused %d ticks from %s", ticks, args.recording)
     return 0

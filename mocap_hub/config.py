@@ -126,6 +126,12 @@ class HubConfig:
             raise ConfigError("protect_reads needs a token (config file or MOCAP_HUB_TOKEN)")
         if not self.zmq_endpoint.startswith(("tcp://", "ipc://", "inproc://")):
             raise ConfigError(f"zmq_endpoint: {self.zmq_endpoint!r} is not a tcp://, ipc:// or inproc:// endpoint")
+        if self.zmq_endpoint.startswith("tcp://"):
+            # (ZeroMQ takes a port past 65535 modulo 65536: tcp://host:99999 bound 34463)
+            host, colon, port = self.zmq_endpoint[len("tcp://"):].rpartition(":")
+            if not host or not colon or not (port == "*" or (port.isdigit() and int(port) <= 65535)):
+                raise ConfigError(f"zmq_endpoint: {self.zmq_endpoint!r} must be tcp://HOST:PORT with a port 0-65535 "
+                                  f"(or *; 0 and * pick a free one)")
 
     def redacted(self) -> dict[str, Any]:
         """Every setting as a dict, the token replaced by "***" (for recordings' metadata and logs)."""
@@ -211,11 +217,17 @@ def read_toml(path: str | Path) -> dict[str, object]:
             data = tomllib.load(file)
     except OSError as exc:
         raise ConfigError(f"config file {path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"config file {path}: {exc}") from None
-    table = data.get("hub", data)
-    if not isinstance(table, dict):
+    # Settings at the top level and under [hub] alike (a [hub] table once hid every top-level setting).
+    table = dict(data)
+    hub = table.pop("hub", {})
+    if not isinstance(hub, dict):
         raise ConfigError(f"config file {path}: [hub] must be a table")
+    twice = sorted(set(table) & set(hub))
+    if twice:
+        raise ConfigError(f"config file {path}: {twice} given both at the top level and under [hub]")
+    table.update(hub)
     unknown = sorted(set(table) - set(FIELDS))
     if unknown:
         raise ConfigError(f"config file {path}: unknown settings {unknown}; known: {sorted(FIELDS)}")

@@ -383,7 +383,7 @@ class Ingest:
         raw = self._raw
         # The descriptor also signals ZeroMQ's own commands (a send's acknowledgements, a new connection): defer
         # only for messages. Reading EVENTS takes in the signal; with nothing queued, the next arrival signals anew.
-        if raw is None or not raw.getsockopt(_EVENTS) & _POLLIN:
+        if raw is None or not int(raw.getsockopt(_EVENTS)) & _POLLIN:
             return
         loop = self._loop if self._loop is not None else asyncio.get_running_loop()
         self._watch(False)
@@ -400,7 +400,7 @@ class Ingest:
             return  # the drain in progress, or the one scheduled, reads on until the socket is empty
         if self._loop is None:  # not running (offline use): nothing waits on the descriptor
             return
-        if raw.getsockopt(_EVENTS) & _POLLIN:
+        if int(raw.getsockopt(_EVENTS)) & _POLLIN:
             self._on_readable()
 
     def _drain(self, handle_all: bool = False) -> None:
@@ -441,7 +441,7 @@ class Ingest:
                 try:
                     for _ in range(min(DRAIN_CHUNK, budget - taken)):
                         try:
-                            if ask and not raw.getsockopt(_EVENTS) & _POLLIN:
+                            if ask and not int(raw.getsockopt(_EVENTS)) & _POLLIN:
                                 empty = True
                                 break
                             if self._peer_keys:
@@ -482,7 +482,7 @@ class Ingest:
                 # A reply sent while handling (a HELLO's ack, a resend_hello) may have taken in the descriptor's
                 # signal of messages that arrived after the socket was found empty: ask the socket, as _look_again
                 # does (without this a flood from unknown peers drained at the housekeeping's pace).
-                if empty and self._sends != sends0 and raw.getsockopt(_EVENTS) & _POLLIN:
+                if empty and self._sends != sends0 and int(raw.getsockopt(_EVENTS)) & _POLLIN:
                     empty = False
                 if empty:
                     self._last_drain_ns = end_ns

@@ -111,3 +111,55 @@ def test_help_lists_every_subcommand_and_setting() -> None:
     top = subprocess.run([sys.executable, "-m", "mocap_hub", "--help"], capture_output=True, text=True, timeout=60,
                          cwd=Path(__file__).resolve().parents[2])
     assert all(name in top.stdout for name in ("serve", "fuse", "export"))
+
+
+def test_settings_at_the_top_level_and_under_hub_are_both_read(tmp_path: Path) -> None:
+    from shared.errors import ConfigError
+
+    toml = tmp_path / "hub.toml"
+    toml.write_text('http_port = 9001\nmerge_mode = "table"\n[hub]\nsmoothing = true\n')  # [hub] once hid the rest
+    config = load_config({}, toml, {})
+    assert config.http_port == 9001 and config.merge_mode == "table" and config.smoothing is True
+    toml.write_text("http_port = 9001\n[hub]\nhttp_port = 9002\n")
+    with pytest.raises(ConfigError, match="both at the top level and under"):
+        load_config({}, toml, {})
+    toml.write_bytes(b'merge_mode = "caf\xe9"\n')
+    with pytest.raises(ConfigError, match=r"hub\.toml: .*utf-8"):
+        load_config({}, toml, {})
+    for endpoint in ("tcp://127.0.0.1:99999", "tcp://127.0.0.1", "tcp://:7600"):  # (99999 once bound 34463)
+        with pytest.raises(ConfigError, match="zmq_endpoint"):
+            load_config({"zmq_endpoint": endpoint}, None, {})
+
+
+def test_serve_names_what_keeps_it_from_starting(tmp_path: Path) -> None:
+    import zmq
+
+    taken = zmq.Context.instance().socket(zmq.ROUTER)
+    port = taken.bind_to_random_port("tcp://127.0.0.1")
+    (tmp_path / "a-file").write_text("")
+    cases = {
+        "zmq_endpoint": ["--zmq-endpoint", f"tcp://127.0.0.1:{port}"],  # in use
+        "ports_file": ["--ports-file", str(tmp_path / "missing" / "ports.json")],
+        "recordings_dir": ["--recordings-dir", str(tmp_path / "a-file")],
+    }
+    try:
+        for name, flags in cases.items():
+            result = subprocess.run([sys.executable, "-m", "mocap_hub", "serve", "--http-port", "0", *flags],
+                                    capture_output=True, text=True, timeout=60,
+                                    cwd=Path(__file__).resolve().parents[2])  # fmt: skip
+            assert result.returncode == 2 and name in result.stderr, (name, result.stderr[-500:])
+            assert "Traceback" not in result.stderr, name
+    finally:
+        taken.close(linger=0)
+
+
+def test_fuse_checks_its_settings_as_serve_does_and_never_replaces_a_file(tmp_path: Path) -> None:
+    recording = tmp_path / "take.mcap"
+    recording.write_bytes(b"not read: the settings are checked first")
+    for flags, named in ((["--deadline", "-1"], "deadline_s"), (["--ray-bias", "nan"], "ray_bias_mm"),
+                         (["--out", str(recording)], "exists")):  # fmt: skip
+        output = ["--json"] if "--out" not in flags else []
+        result = subprocess.run([sys.executable, "-m", "mocap_hub", "fuse", str(recording), *output, *flags],
+                                capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
+        assert result.returncode == 2 and named in result.stderr and "Traceback" not in result.stderr, result.stderr
+    assert recording.read_bytes() == b"not read: the settings are checked first"
