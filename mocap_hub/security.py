@@ -86,6 +86,8 @@ class KeyFiles:
 
 
 def _private_dir(path: Path) -> None:
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{path}: exists and is not a folder")
     path.mkdir(mode=DIR_MODE, parents=True, exist_ok=True)
     os.chmod(path, DIR_MODE)  # mkdir's mode is filtered by the umask, and an existing folder keeps its own
 
@@ -120,6 +122,8 @@ def create_keys(keys_dir: str | Path, nodes: list[str] | tuple[str, ...] = (), *
     if overwrite or not hub_secret.is_file():
         hub_public, hub_secret = _create_pair(root, HUB_KEY_NAME)
         log.info("hub key pair written to %s", hub_secret)
+    else:
+        HubKeys.load(root)  # the hub's key kept: it must be one the hub can use (ConfigError names the problem)
     existing = [n for n in nodes if (nodes_dir / f"{n}{SECRET_SUFFIX}").exists()]
     if existing and not overwrite:
         raise ConfigError(f"keys for nodes {existing} exist in {nodes_dir}; use --force to replace them")

@@ -338,3 +338,14 @@ def test_one_unreadable_key_file_does_not_drop_the_others(tmp_path: Path) -> Non
         assert set(authenticator.keys().values()) == {"k1", "k2", "k3"}  # readable now: taken in
     finally:
         context.destroy(linger=0)
+
+
+def test_keys_refuses_a_file_for_its_folder_and_a_hub_key_it_would_keep_but_cannot_use(tmp_path: Path) -> None:
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(ConfigError, match="not a folder"):
+        create_keys(tmp_path / "a-file", ["k1"])
+    keys = tmp_path / "keys"
+    files = create_keys(keys, ["k1"])
+    files.hub_secret.write_text("curve\n    public-key = \"garbage\"\n")  # spoilt: serve would refuse the folder
+    with pytest.raises(ConfigError, match=r"hub\.key_secret"):
+        create_keys(keys, ["k2"])  # (it once said all was well, and kept the spoilt key)
