@@ -586,15 +586,18 @@ class _ReplayInput:
     infos: dict[str, SensorInfo]
     frames: list[SensorFrame]
     known_world_from_sensor: dict[str, FloatArray]
+    #: corrupt JSON Lines lines skipped, all files together (each logged with its file and line)
+    bad_lines: int = 0
 
 
 def _load_replay(paths: Sequence[str | Path]) -> _ReplayInput:
-    from mocap_node.sources.importformat import frame_records, list_sensors, sensor_frame
+    from mocap_node.sources.importformat import BadLines, frame_records, list_sensors, sensor_frame
     from mocap_node.sources.replay import NtuReplaySource, ntu_bodies
 
     infos: dict[str, SensorInfo] = {}
     frames: list[SensorFrame] = []
     known: dict[str, FloatArray] = {}
+    bad_lines = 0
     for raw in paths:
         path = Path(raw)
         if not path.is_file():
@@ -612,9 +615,13 @@ def _load_replay(paths: Sequence[str | Path]) -> _ReplayInput:
             if truth is not None:
                 # the recorded frame is the unmoved sensor's: world_from_sensor = inv(sensor_from_recorded)
                 known[description.info.sensor_id] = np.linalg.inv(np.asarray(truth, dtype=np.float64))
-        frames.extend(sensor_frame(record) for record in frame_records(path, on_error=lambda error: None))
+        # list_sensors passes over the bad lines; this read reports them (docs/import-format.md promises it)
+        report = BadLines("eval")
+        frames.extend(sensor_frame(record) for record in frame_records(path, on_error=report))
+        report.log_total(str(path))
+        bad_lines += report.count
     frames.sort(key=lambda f: (f.t_capture_ns, f.sensor_id))
-    return _ReplayInput(infos, frames, known)
+    return _ReplayInput(infos, frames, known, bad_lines)
 
 
 def _hello(info: SensorInfo) -> protocol.Hello:

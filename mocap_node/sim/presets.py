@@ -14,6 +14,16 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+#: upper limits of the fields that become integer nanoseconds or a clock's rate: a value such as 1e15 is a typo, to
+#: be refused here naming the field rather than met as an OverflowError (or wrapped int64 times) in the simulation
+_UPPER_LIMITS = {
+    "clock_offset_max_s": 86_400.0,  # a day, as a rig's own clock_offset_s (mocap_node.sim.rig.SensorSpec)
+    "clock_drift_max_ppm": 1000.0,  # as a rig's clock_drift_ppm
+    "latency_ms": 60_000.0,  # a minute
+    "latency_jitter_ms": 60_000.0,
+    "timestamp_jitter_ms": 60_000.0,
+}
+
 
 @dataclass(frozen=True)
 class ErrorModel:
@@ -74,6 +84,8 @@ class ErrorModel:
                 continue
             if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"error model: {f.name} must be a finite number >= 0, got {value!r}")
+            if value > _UPPER_LIMITS.get(f.name, math.inf):
+                raise ValueError(f"error model: {f.name} must be at most {_UPPER_LIMITS[f.name]:g}, got {value!r}")
         if self.noise_rho >= 1.0:
             raise ValueError(f"error model: noise_rho must be < 1, got {self.noise_rho}")
         if self.drop_fraction > 1.0 or self.inferred_pull > 1.0 or self.mirror_reflect > 1.0:

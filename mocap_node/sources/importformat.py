@@ -7,16 +7,27 @@ replay of files and for the bridge's datagrams, so both read the format the same
 
 from __future__ import annotations
 
-import gzip
 import json
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from mocap_node.sources.base import BodyObservation, SensorFrame, SensorInfo
 from shared.errors import CorruptLineError
-from shared.readers.jsonl import FrameRecord, JsonlParser, SensorRecord, read_jsonl, record_to_json
+from shared.readers.jsonl import (
+    FrameRecord,
+    JsonlParser,
+    SensorRecord,
+    read_jsonl,
+    read_lines,
+    record_to_json,
+)
+
+log = logging.getLogger(__name__)
+
+_WARN_FIRST = 10  # warn of the first few bad lines of a read, then of every 100th
 
 #: keys of a sensor line that shared.readers.jsonl reads; any others are kept as SensorDescription.extra
 _SENSOR_KEYS = frozenset(
@@ -55,11 +66,24 @@ def sensor_frame(record: FrameRecord) -> SensorFrame:
     )
 
 
-def open_text(path: Path) -> IO[str]:
-    """A `.jsonl` or gzipped `.jsonl.gz` file as text."""
-    if path.suffix == ".gz":
-        return gzip.open(path, "rt", encoding="utf-8")
-    return path.open(encoding="utf-8")
+class BadLines:
+    """An on_error for shared.readers.jsonl: counts the corrupt lines of a read and logs them with file and line,
+    the first 10 and then every 100th, so that a file of nothing but bad lines cannot flood the log and still
+    none goes unnoticed. `who` starts each message ("eval")."""
+
+    def __init__(self, who: str) -> None:
+        self.who = who
+        self.count = 0
+
+    def __call__(self, error: CorruptLineError) -> None:
+        self.count += 1
+        if self.count <= _WARN_FIRST or self.count % 100 == 0:
+            log.warning("%s: skipped a corrupt line (%d so far): %s", self.who, self.count, error)
+
+    def log_total(self, where: str) -> None:
+        """One warning with the total, when the rate limit left some lines unlogged."""
+        if self.count > _WARN_FIRST:
+            log.warning("%s: skipped %d corrupt lines in all in %s", self.who, self.count, where)
 
 
 def _looks_like_frame(text: str) -> bool:
@@ -68,27 +92,24 @@ def _looks_like_frame(text: str) -> bool:
 
 
 def list_sensors(path: str | Path) -> list[SensorDescription]:
-    """The sensors a JSON Lines import file declares, in file order, with their extra keys. Bad lines are skipped
-    (replaying the file reports them); ValueError, with the first refused line, if it declares none."""
+    """The sensors a JSON Lines import file declares, in file order, with their extra keys. Bad lines and damage
+    part way are skipped (replaying the file reports them); ValueError (ReaderError) naming the file if it cannot be
+    read at all, or with the first refused line if it declares no sensor."""
     path = Path(path)
     parser = JsonlParser(str(path))
     found: dict[str, SensorDescription] = {}
     refused: list[CorruptLineError] = []
-    with open_text(path) as lines:
+    for number, text in read_lines(path, refused.append):
+        if _looks_like_frame(text):
+            continue
         try:
-            for number, text in enumerate(lines, start=1):
-                if _looks_like_frame(text):
-                    continue
-                try:
-                    record = parser.parse(text, number)
-                except CorruptLineError as error:
-                    refused.append(error)
-                    continue
-                if isinstance(record, SensorRecord) and record.sensor not in found:
-                    extra = {k: v for k, v in json.loads(text).items() if k not in _SENSOR_KEYS}
-                    found[record.sensor] = SensorDescription(sensor_info(record), extra)
-        except EOFError:  # a gzipped file cut short: the sensors declared before the cut (replaying it says more)
-            pass
+            record = parser.parse(text, number)
+        except CorruptLineError as error:
+            refused.append(error)
+            continue
+        if isinstance(record, SensorRecord) and record.sensor not in found:
+            extra = {k: v for k, v in json.loads(text).items() if k not in _SENSOR_KEYS}
+            found[record.sensor] = SensorDescription(sensor_info(record), extra)
     if not found:
         reason = f"; the first refused line: {refused[0]}" if refused else ""
         raise ValueError(f"{path}: no valid sensor line (a sensor line declares each sensor first){reason}")
@@ -137,7 +158,7 @@ class BridgeDecoder:
     def _declare_unknown(self, parser: JsonlParser, line: str) -> None:
         try:
             obj = json.loads(line)
-        except ValueError:
+        except (ValueError, RecursionError):  # (RecursionError: nested thousands deep)
             return  # the parser reports it
         sensor = obj.get("sensor") if isinstance(obj, dict) and obj.get("type") == "frame" else None
         if isinstance(sensor, str) and sensor and sensor not in parser.sensors:

@@ -11,8 +11,10 @@ clock, integer nanoseconds, strictly increasing per sensor. One file may hold se
 does not know are ignored, so later versions can add fields.
 
 A corrupt line never stops the reading: it is reported as a CorruptLineError naming the file and the line (to an
-`on_error` callback, or logged) and the next line is read. The same parser reads single lines from a live bridge
-(`JsonlParser.parse`). Files ending in `.gz` are read and written gzip-compressed.
+`on_error` callback, or logged) and the next line is read. A line that is not UTF-8 is such a line too, and so is
+damage that stops a gzipped file early (the lines before it are kept). The same parser reads single lines from a
+live bridge (`JsonlParser.parse`). Files ending in `.gz` are read and written gzip-compressed. A UTF-8 byte-order
+mark, as Windows tools write, is ignored at the start of any line (cat keeps those of concatenated files).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import gzip
 import json
 import logging
 import math
+import re
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.errors import CorruptLineError, ReaderError
+from shared.protocol import MAX_ID_BYTES
 from shared.topology import TOPOLOGIES, JointStatus
 
 logger = logging.getLogger(__name__)
@@ -88,7 +93,18 @@ def _is_int(value: object) -> TypeGuard[int]:
 
 
 def _is_number(value: object) -> TypeGuard[int | float]:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer of hundreds of digits, which JSON allows and no float holds
+        return False
+
+
+def _is_id_text(value: object) -> TypeGuard[str]:
+    """Text the wire protocol takes as an id (shared.protocol._check_text): printable, hence valid UTF-8 (a lone
+    surrogate such as "\\ud800" is valid JSON but neither), and at most MAX_ID_BYTES bytes."""
+    return isinstance(value, str) and value.isprintable() and 0 < len(value.encode("utf-8")) <= MAX_ID_BYTES
 
 
 class JsonlParser:
@@ -111,6 +127,8 @@ class JsonlParser:
             obj = json.loads(text, parse_constant=_reject_constant)
         except ValueError as exc:  # json.JSONDecodeError is a ValueError
             raise self._error(line, f"not valid JSON: {exc}") from None
+        except RecursionError:  # json recurses once per level of nesting: [[[[...]]]] thousands deep
+            raise self._error(line, "not valid JSON: nested too deeply") from None
         if not isinstance(obj, dict):
             raise self._error(line, f"expected a JSON object, got {type(obj).__name__}")
         kind = obj.get("type")
@@ -133,11 +151,18 @@ class JsonlParser:
 
     def _sensor(self, obj: dict[str, Any], line: int) -> SensorRecord:
         sensor, model, topology = obj.get("sensor"), obj.get("model"), obj.get("topology")
-        if not isinstance(sensor, str) or not sensor:
-            raise self._error(line, f"sensor must be a non-empty string, got {sensor!r}")
-        if not isinstance(model, str) or not model:
-            raise self._error(line, f"model must be a non-empty string, got {model!r}")
-        if topology not in TOPOLOGIES:
+        # the ids go on the wire (HELLO) and into eval's JSON output, which both need printable UTF-8
+        if not _is_id_text(sensor):
+            raise self._error(
+                line, f"sensor must be a non-empty string of printable text, at most {MAX_ID_BYTES} UTF-8 bytes, "
+                f"got {sensor!r}"
+            )
+        if not _is_id_text(model):
+            raise self._error(
+                line, f"model must be a non-empty string of printable text, at most {MAX_ID_BYTES} UTF-8 bytes, "
+                f"got {model!r}"
+            )
+        if not isinstance(topology, str) or topology not in TOPOLOGIES:  # (a list or dict is not hashable)
             raise self._error(line, f"unknown topology {topology!r}; known: {', '.join(TOPOLOGIES)}")
         rate_hz = obj.get("rate_hz", 30.0)
         if not _is_number(rate_hz) or not 0 < rate_hz <= 1000:
@@ -184,8 +209,8 @@ class JsonlParser:
         if not isinstance(obj, dict):
             raise self._error(line, f"{where} must be an object")
         body_id = obj.get("id")
-        if not _is_int(body_id) or body_id < 0:
-            raise self._error(line, f"{where}: id must be a non-negative integer, got {body_id!r}")
+        if not _is_int(body_id) or not 0 <= body_id < 2**64:  # the wire protocol's body ids are uint64
+            raise self._error(line, f"{where}: id must be a non-negative integer below 2**64, got {body_id!r}")
         joints, states = obj.get("joints_m"), obj.get("states")
         n = info.n_joints
         if not isinstance(joints, list) or len(joints) != n:
@@ -222,13 +247,48 @@ class JsonlParser:
 
 def _open_text(path: Path, mode: str) -> IO[str]:
     newline = None if mode == "r" else "\n"  # read any line ending, write \n
+    # Reading, a byte that is not UTF-8 becomes a lone surrogate (U+DC80..U+DCFF), so read_lines can refuse
+    # just its line rather than the whole file; writing stays strict.
+    errors = "surrogateescape" if mode == "r" else "strict"
     if path.suffix == ".gz":
-        return cast(IO[str], gzip.open(path, mode + "t", encoding="utf-8", newline=newline))
-    return open(path, mode, encoding="utf-8", newline=newline)
+        return cast(IO[str], gzip.open(path, mode + "t", encoding="utf-8", errors=errors, newline=newline))
+    return open(path, mode, encoding="utf-8", errors=errors, newline=newline)
+
+
+#: what surrogateescape made of bytes that are not UTF-8; UTF-8 itself never decodes to a surrogate
+_NOT_UTF8 = re.compile("[\udc80-\udcff]")
 
 
 def _log_error(error: CorruptLineError) -> None:
     logger.warning("skipping a corrupt line: %s", error)
+
+
+def read_lines(path: str | Path, on_error: Callable[[CorruptLineError], None]) -> Iterator[tuple[int, str]]:
+    """The text lines of a JSON Lines file (`.gz`: gzipped) with their 1-based numbers, any byte-order mark removed.
+
+    A line that is not UTF-8 is passed to on_error and skipped. Damage that stops the reading part way (a gzipped
+    file cut short, a bad CRC, bytes after the end) ends the lines, those before it standing: it is logged (once
+    per file, and callers rate-limit what on_error gets) and passed to on_error too, as an error on the first line
+    not read, so that it is counted. A file that cannot be opened, or gives not even one line (not gzip at all,
+    say), raises ReaderError naming it.
+    """
+    number = 0
+    try:
+        with _open_text(Path(path), "r") as stream:
+            for number, text in enumerate(stream, start=1):
+                bad = _NOT_UTF8.search(text)
+                if bad is not None:
+                    message = f"not UTF-8 text: byte 0x{ord(bad.group()) - 0xDC00:02x} at character {bad.start() + 1}"
+                    on_error(CorruptLineError(str(path), number, message))
+                    continue
+                yield number, text.removeprefix("\ufeff")
+    except (OSError, EOFError, zlib.error) as exc:  # gzip.BadGzipFile is an OSError
+        if number == 0:
+            raise ReaderError(f"{path}: cannot read: {exc}") from exc
+        why = "ends early" if isinstance(exc, EOFError) else "is damaged here"
+        message = f"the file {why} ({exc}); read up to its last whole line, {number}"
+        logger.warning("%s:%d: %s", path, number + 1, message)
+        on_error(CorruptLineError(str(path), number + 1, message))
 
 
 def read_jsonl(
@@ -237,26 +297,19 @@ def read_jsonl(
     """The records of a JSON Lines import file, in file order, as SensorRecord and FrameRecord.
 
     A corrupt line is passed to on_error (logged as a warning when on_error is None) and skipped; reading goes on.
-    A gzipped file cut short (a copy or a recording that did not finish) ends with its last whole line, logged.
-    A file that cannot be opened or decoded raises ReaderError.
+    A gzipped file cut short or damaged (a copy or a recording that did not finish) ends with its last whole line,
+    the damage passed to on_error as well (read_lines). A file that cannot be read at all raises ReaderError.
     """
-    file = Path(path)
     report = on_error or _log_error
     parser = JsonlParser(str(path))
-    try:
-        with _open_text(file, "r") as stream:
-            for number, text in enumerate(stream, start=1):
-                try:
-                    record = parser.parse(text, number)
-                except CorruptLineError as error:
-                    report(error)
-                    continue
-                if record is not None:
-                    yield record
-    except EOFError as exc:  # gzip's "ended before the end-of-stream marker": what came before stands
-        logger.warning("%s ends early (%s); read up to its last whole line", path, exc)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ReaderError(f"{path}: cannot read: {exc}") from exc
+    for number, text in read_lines(path, report):
+        try:
+            record = parser.parse(text, number)
+        except CorruptLineError as error:
+            report(error)
+            continue
+        if record is not None:
+            yield record
 
 
 @dataclass(frozen=True, eq=False)

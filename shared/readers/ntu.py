@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.errors import ReaderError
+from shared.readers.jsonl import MAX_COORDINATE_M
 from shared.topology import KINECT_V2
 
 #: NTU RGB+D was recorded at the Kinect v2's 30 Hz; frame i is at i / 30 s.
@@ -101,8 +102,9 @@ class _Lines:
 
     def count(self, what: str) -> tuple[int, int]:
         number, tokens = self.next(what)
-        if len(tokens) != 1 or not tokens[0].isdigit():
-            raise self.error(number, f"expected {what}, got {' '.join(tokens)!r}")
+        # (int() refuses strings of over 4300 digits with a ValueError that names no file; no count is that long)
+        if len(tokens) != 1 or not tokens[0].isdigit() or len(tokens[0]) > 18:
+            raise self.error(number, f"expected {what}, got {' '.join(tokens)[:40]!r}")
         return number, int(tokens[0])
 
     def block(self, rows: int, columns: int, what: str) -> tuple[int, npt.NDArray[np.float64]]:
@@ -152,6 +154,14 @@ def _read_body(lines: _Lines) -> NtuBody:
     if bad.any():
         raise lines.error(
             first + int(np.argmax(bad)), f"joint trackingState must be 0, 1 or 2, got {states[bad][0]}"
+        )
+    # the JSON Lines reader's limit: a joint farther than that is millimetres (or garbage), not metres
+    too_far = (np.abs(values[:, 0:3]) > MAX_COORDINATE_M).any(axis=1)
+    if too_far.any():
+        row = int(np.argmax(too_far))
+        raise lines.error(
+            first + row,
+            f"joint x, y, z must be within {MAX_COORDINATE_M:g} m (camera space, metres), got {values[row, 0:3].tolist()}",
         )
     return NtuBody(
         body_id=body_id,

@@ -169,6 +169,12 @@ preset = "ideal"
         ("[[sensors]]\nposition_m = [0, 1, 2]\nrate_hz = 1e9\n", "rate_hz"),
         ("[[sensors]]\nposition_m = [0, 1, 2]\nclock_offset_s = 1e30\n", "clock_offset_s"),
         ("[[sensors]]\nposition_m = [0, 1, 2]\nclock_drift_ppm = 1e9\n", "clock_drift_ppm"),
+        # error-model numbers that become integer nanoseconds: once an OverflowError in eval and in the node
+        ("[[sensors]]\nposition_m = [0, 1, 2]\n[sensors.errors]\nclock_offset_max_s = 1e15\n",
+         "clock_offset_max_s must be at most 86400"),
+        ("[errors]\nclock_drift_max_ppm = 1e9\n[[sensors]]\nposition_m = [0, 1, 2]\n", "clock_drift_max_ppm"),
+        ("[errors]\nlatency_ms = 1e12\n[[sensors]]\nposition_m = [0, 1, 2]\n", "latency_ms must be at most"),
+        ("[errors]\ntimestamp_jitter_ms = 1e300\n[[sensors]]\nposition_m = [0, 1, 2]\n", "timestamp_jitter_ms"),
     ],
 )
 def test_a_bad_rig_file_is_refused_naming_the_problem(tmp_path: Path, text: str, message: str) -> None:

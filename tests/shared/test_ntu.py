@@ -136,6 +136,11 @@ def test_truncated_file_names_file_and_line(tmp_path: Path) -> None:
         (12, "0.1 0.2 x 277 191 1036 519 0 0 0 1 2", r":13: joint line: not a number"),
         (13, "0.1 nan 3.1 277 191 1036 519 0 0 0 1 2", r":14: joint line: a value is not finite"),
         (14, "0.1 0.2 3.1 277 191 1036 519 0 0 0 1 3", r":15: joint trackingState must be 0, 1 or 2, got 3"),
+        # millimetres, or garbage: the JSON Lines reader's 100 m limit (both were once accepted silently)
+        (15, "2500 0.2 3.1 277 191 1036 519 0 0 0 1 2", r":16: joint x, y, z must be within 100 m"),
+        (16, "0.1 1e300 3.1 277 191 1036 519 0 0 0 1 2", r":17: joint x, y, z must be within 100 m"),
+        # a count too long for int() (a ValueError naming neither file nor line)
+        (0, "9" * 5000, r":1: expected the frame count, got '9999"),
         (2, "one", r":3: expected a body count, got 'one'"),
     ],
 )
