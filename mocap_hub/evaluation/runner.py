@@ -761,7 +761,7 @@ def run_replay(
         close()
     sensor_ids = list(data.infos)
     evaluation = _replay_summary(engine, ticks, sensor_ids, [str(p) for p in paths], data.known_world_from_sensor,
-                                 pushed)  # fmt: skip
+                                 pushed, bad_lines=data.bad_lines)  # fmt: skip
     anchor = engine.world_anchor
     known = evaluation.summary["known_transform"]
     views = _per_sensor_views(ticks, sensor_ids)
@@ -827,7 +827,7 @@ def _run_recording(path: str | Path, config: EngineConfig, progress: bool,
 
 def _replay_summary(
     engine: FusionEngine, ticks: list[FusedTick], sensor_ids: list[str], paths: list[str],
-    known: dict[str, FloatArray], frames: int,
+    known: dict[str, FloatArray], frames: int, bad_lines: int = 0,
 ) -> Evaluation:  # fmt: skip
     config = engine.config
     views = _per_sensor_views(ticks, sensor_ids)
@@ -838,6 +838,7 @@ def _replay_summary(
         "input": {"replay": paths, "engine": _config_section(config)},
         "ticks": len(ticks),
         "frames": frames,
+        "bad_lines": bad_lines,  # corrupt JSON Lines lines skipped (each logged with its file and line)
         "reference_sensor": anchor,
         "known_transform": _known_transform_errors(known, anchor, sensor_ids, views),
         "without_truth": _without_truth(ticks, sensor_ids, config.output_rate_hz, views),

@@ -109,9 +109,9 @@ def test_bad_lines_are_counted_and_logged_rate_limited(caplog: pytest.LogCapture
 
 
 def test_eval_replay_counts_and_reports_bad_lines(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    # mocap_hub.evaluation.runner._load_replay (here, beside the reader, by file ownership): it passed corrupt
-    # lines to `lambda error: None`, so `eval --replay` dropped them without a word
-    from mocap_hub.evaluation.runner import _load_replay
+    # mocap_hub.evaluation.runner: it passed corrupt lines to `lambda error: None`, so `eval --replay` dropped them
+    # without a word; now each is logged and the count is in the evaluation's JSON
+    from mocap_hub.evaluation.runner import _load_replay, run_replay
 
     lines = _text(6).split(b"\n")
     lines[3] = b'{"type": "frame", "sensor": "k1", "t_ns": 3, "bodies": [{"id": 0, "joints_m": [[NaN, 0, 0]]}]}'
@@ -121,3 +121,4 @@ def test_eval_replay_counts_and_reports_bad_lines(tmp_path: Path, caplog: pytest
         data = _load_replay([path])
     assert data.bad_lines == 1 and len(data.frames) == 5
     assert f"{path}:4:" in caplog.text
+    assert run_replay([path]).summary["bad_lines"] == 1
