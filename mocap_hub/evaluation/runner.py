@@ -590,6 +590,18 @@ class _ReplayInput:
     bad_lines: int = 0
 
 
+def _known_transform(path: Path, sensor_id: str, truth: Any) -> FloatArray:
+    """world_from_sensor from a sensor line's truth_sensor_from_recorded (a rigid 4x4); ValueError naming the file
+    and sensor otherwise (a bare "Singular matrix" said neither)."""
+    try:
+        matrix = np.asarray(truth, dtype=np.float64)
+        if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
+            raise ValueError(f"a finite 4x4 matrix is wanted, got shape {matrix.shape}")
+        return np.asarray(np.linalg.inv(matrix), dtype=np.float64)
+    except (ValueError, TypeError, np.linalg.LinAlgError) as error:
+        raise ValueError(f"{path}: sensor {sensor_id!r}: truth_sensor_from_recorded: {error}") from None
+
+
 def _load_replay(paths: Sequence[str | Path]) -> _ReplayInput:
     from mocap_node.sources.importformat import BadLines, frame_records, list_sensors, sensor_frame
     from mocap_node.sources.replay import NtuReplaySource, ntu_bodies
@@ -614,7 +626,7 @@ def _load_replay(paths: Sequence[str | Path]) -> _ReplayInput:
             truth = description.extra.get("truth_sensor_from_recorded")
             if truth is not None:
                 # the recorded frame is the unmoved sensor's: world_from_sensor = inv(sensor_from_recorded)
-                known[description.info.sensor_id] = np.linalg.inv(np.asarray(truth, dtype=np.float64))
+                known[description.info.sensor_id] = _known_transform(path, description.info.sensor_id, truth)
         # list_sensors passes over the bad lines; this read reports them (docs/import-format.md promises it)
         report = BadLines("eval")
         frames.extend(sensor_frame(record) for record in frame_records(path, on_error=report))

@@ -122,3 +122,15 @@ def test_eval_replay_counts_and_reports_bad_lines(tmp_path: Path, caplog: pytest
     assert data.bad_lines == 1 and len(data.frames) == 5
     assert f"{path}:4:" in caplog.text
     assert run_replay([path]).summary["bad_lines"] == 1
+
+
+@pytest.mark.parametrize("truth", [[[1.0] * 4] * 5, [[0.0] * 4] * 4, "abc"])
+def test_eval_replay_names_the_file_and_sensor_of_a_bad_known_transform(tmp_path: Path, truth: object) -> None:
+    from mocap_hub.evaluation.runner import _load_replay
+
+    path = tmp_path / "truth.jsonl"
+    line = json.dumps({"type": "sensor", "sensor": "k1", "model": "kinect_v2", "topology": "uniform",
+                       "truth_sensor_from_recorded": truth})  # fmt: skip
+    path.write_text(line + "\n")
+    with pytest.raises(ValueError, match=r"truth\.jsonl: sensor 'k1': truth_sensor_from_recorded"):
+        _load_replay([path])
