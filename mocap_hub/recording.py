@@ -10,7 +10,8 @@ Layout (docs/api.md, "Recordings"):
 Messages are written in the order they happened, so file order is replay order.
 
 Writing happens on a dedicated thread; chunks are closed and flushed at least every second, so a crash loses at
-most about the last second. The reader reads chunk by chunk and stops cleanly at a truncated tail.
+most about the last second. The reader reads chunk by chunk, checking each chunk's CRC; it skips a damaged record or
+chunk and reads on, stops cleanly at a truncated tail, and reports what it lost (RecordingReader.truncated).
 """
 
 from __future__ import annotations
@@ -18,24 +19,48 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as dt
+import io
 import json
 import logging
+import mmap
+import os
 import queue
 import re
+import struct
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from mcap.records import Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
 from mocap_hub import __version__
-from shared.errors import ConfigError, ReaderError
+from shared.errors import CalibrationError, ConfigError, ReaderError
 
 log = logging.getLogger(__name__)
 
@@ -199,7 +224,8 @@ class Recorder:
 
 
 class RecordingReader:
-    """Reads a recording in file order; a truncated or damaged tail ends the messages instead of raising.
+    """Reads a recording in file order. Damage does not raise: a damaged record or chunk is skipped and reading
+    goes on at the next record that reads intact; a truncated or damaged tail ends the messages.
 
     A file that is not MCAP at all (another format) raises shared.errors.ReaderError on the first read; an empty
     one reads as a recording with no messages, `truncated` saying so."""
@@ -207,12 +233,19 @@ class RecordingReader:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.metadata: dict[str, dict[str, str]] = {}
-        #: set once reading stopped at a damaged or truncated tail (the reason, for the log)
+        #: set once a read found the file not whole (for the log): what damage was skipped, how many messages
+        #: that lost, and whether reading stopped at a damaged or truncated tail
         self.truncated: str | None = None
+        #: damaged stretches skipped in the middle of the file (a record or chunk, or bytes no record starts in)
+        self.skipped_records = 0
+        #: messages known to be lost to them (a skipped chunk's message index, the summary's count), plus messages
+        #: on channels the file never declares; a lower bound when the file has no intact summary
+        self.skipped_messages = 0
+        self._warned = False
 
     def messages(self) -> Iterator[RecordedMessage]:
-        channels: dict[int, tuple[str, str, bytes]] = {}
-        read = 0
+        self.truncated = None
+        self.skipped_records = self.skipped_messages = 0
         with open(self.path, "rb") as file:
             head = file.read(len(MCAP_MAGIC))
             if head != MCAP_MAGIC:
@@ -221,34 +254,255 @@ class RecordingReader:
                     log.info("recording ends early: %s", self.truncated)
                     return
                 raise ReaderError(f"{self.path}: not an MCAP recording (it does not begin with MCAP's magic bytes)")
-            file.seek(0)
-            records = StreamReader(file, record_size_limit=1 << 30).records
-            while True:
-                try:
-                    record = next(records)
-                except StopIteration:
-                    return
-                except Exception as exc:  # a damaged tail may fail in any decoder
-                    # A partial chunk never yields its messages; everything before it has been read.
-                    self.truncated = (f"{self.path}: damaged or truncated at about byte {file.tell()}, after "
-                                      f"{read} messages ({type(exc).__name__}: {exc})")
-                    log.info("recording ends early: %s", self.truncated)
-                    return
+            with mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                yield from self._messages(data)
+
+    def _messages(self, data: mmap.mmap) -> Iterator[RecordedMessage]:
+        end = len(data)
+        # Channels are declared in the chunk that first uses them; a finished file lists them all again in its
+        # summary, so the messages of a channel whose chunk was damaged can still be placed.
+        declared, message_count = _summary(data, end)
+        channels: dict[int, tuple[str, str, bytes]] = {}
+        read = undeclared = in_skipped_chunk = 0
+        counting_index = False  # message index records that follow a skipped chunk count its messages
+        damage: list[str] = []
+        tail = None
+        position = len(MCAP_MAGIC)
+        while True:
+            if position >= end:
+                tail = f"the file ends at byte {end} without MCAP's footer"
+                break
+            try:
+                records, after = _parse_record(data, position, end)
+            except _Damaged as exc:
+                resume = _resume_after(data, position, end, exc)
+                if resume is None:
+                    tail = str(exc)
+                    break
+                damage.append(f"bytes {position}-{resume}: {exc}")
+                if len(damage) <= _DAMAGE_WARNINGS and not self._warned:  # (once per reader: exports read twice)
+                    log.warning("%s: skipping damaged bytes %d-%d (%s)%s", self.path, position, resume, exc,
+                                "; further damage is not logged" if len(damage) == _DAMAGE_WARNINGS else "")
+                counting_index = exc.opcode == Opcode.CHUNK and resume == exc.after
+                position = resume
+                continue
+            if not (counting_index and records and isinstance(records[0], MessageIndex)):
+                counting_index = False
+            position = after
+            if records and isinstance(records[0], Footer):
+                break  # (what follows is the closing magic)
+            for record in records:
                 if isinstance(record, Channel):
-                    if record.topic.startswith(RAW_PREFIX):
-                        sensor_id, _, kind = record.topic[len(RAW_PREFIX):].rpartition("/")
-                        channels[record.id] = ("packet", sensor_id, kind.encode())
-                    elif record.topic == FUSED_TOPIC:
-                        channels[record.id] = ("fused", "", b"")
-                    else:
-                        channels[record.id] = ("event", "", b"")
+                    channels.setdefault(record.id, _channel_kind(record))
                 elif isinstance(record, Message):
-                    kind_, sensor_id, type_ = channels.get(record.channel_id, ("event", "", b""))
-                    yield RecordedMessage(kind_, record.log_time, record.publish_time, record.sequence,
-                                          record.data, sensor_id, type_)
+                    channel = channels.get(record.channel_id)
+                    if channel is None and record.channel_id in declared:
+                        channel = channels[record.channel_id] = _channel_kind(declared[record.channel_id])
+                    if channel is None:
+                        undeclared += 1
+                        continue
+                    kind, sensor_id, type_ = channel
+                    if kind:  # (a channel of a topic this reader does not know is left out, not damage)
+                        yield RecordedMessage(kind, record.log_time, record.publish_time, record.sequence,
+                                              record.data, sensor_id, type_)
                     read += 1
                 elif isinstance(record, Metadata):
                     self.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, MessageIndex) and counting_index:
+                    in_skipped_chunk += len(record.records)
+        self.skipped_records = len(damage)
+        lost = in_skipped_chunk + undeclared
+        if message_count is not None and tail is None:  # the whole file read: its own count says what is missing
+            lost = max(lost, message_count - read)
+        self.skipped_messages = lost
+        self._warned = self._warned or bool(damage)
+        parts = []
+        if damage:
+            more = f"; and {len(damage) - 3} more" if len(damage) > 3 else ""
+            parts.append(f"{len(damage)} damaged stretch{'es' if len(damage) > 1 else ''} skipped "
+                         f"({'; '.join(damage[:3])}{more})")
+        if lost:
+            parts.append(f"{'at least ' if message_count is None or tail else ''}{lost} messages lost"
+                         + (f" ({undeclared} of them on channels the file never declares)" if undeclared else ""))
+        if tail is not None:
+            parts.append(f"damaged or truncated at about byte {position}, after {read} messages ({tail})")
+        if parts:
+            self.truncated = f"{self.path}: " + ", ".join(parts)
+            log.info("recording is not whole: %s", self.truncated)
+
+
+#: the largest record the reader takes (a larger length is damage, not a record to allocate)
+RECORD_SIZE_LIMIT = 1 << 30
+#: how many damaged stretches of one file are logged one by one
+_DAMAGE_WARNINGS = 10
+_RECORD_CLASSES: dict[int, Any] = {
+    Opcode.HEADER: Header, Opcode.FOOTER: Footer, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
+    Opcode.MESSAGE: Message, Opcode.CHUNK: Chunk, Opcode.MESSAGE_INDEX: MessageIndex,
+    Opcode.CHUNK_INDEX: ChunkIndex, Opcode.ATTACHMENT: Attachment, Opcode.ATTACHMENT_INDEX: AttachmentIndex,
+    Opcode.STATISTICS: Statistics, Opcode.METADATA: Metadata, Opcode.METADATA_INDEX: MetadataIndex,
+    Opcode.SUMMARY_OFFSET: SummaryOffset, Opcode.DATA_END: DataEnd,
+}
+_RECORD_NAMES = {int(op): op.name.lower().replace("_", " ") + " record" for op in Opcode}
+_IN_CHUNK = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE})
+#: where a record may start: a known opcode, then a length below 4 GiB (little-endian: its top 4 bytes zero)
+_RECORD_START = re.compile(rb"[\x01-\x0f].{4}\x00{4}", re.DOTALL)
+_FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
+
+
+def _channel_kind(channel: Channel) -> tuple[str, str, bytes]:
+    """(kind, sensor id, message type) of a channel's messages; kind "" for a topic the reader does not know."""
+    if channel.topic.startswith(RAW_PREFIX):
+        sensor_id, _, kind = channel.topic[len(RAW_PREFIX):].rpartition("/")
+        return "packet", sensor_id, kind.encode()
+    if channel.topic == FUSED_TOPIC:
+        return "fused", "", b""
+    if channel.topic == EVENTS_TOPIC:
+        return "event", "", b""
+    return "", "", b""
+
+
+class _Damaged(Exception):
+    """A record that cannot be read. opcode: its opcode if that is one; after: where it ends by its own length
+    when that length fits the file (only its contents are bad)."""
+
+    def __init__(self, reason: str, opcode: int = -1, after: int | None = None) -> None:
+        super().__init__(reason)
+        self.opcode = opcode
+        self.after = after
+
+
+class _ExactStream(ReadDataStream):
+    """mcap's record parsers over one record's bytes; a read past them raises (mcap's own returns short data)."""
+
+    def read(self, length: int) -> bytes:
+        data = super().read(length) if length > 0 else b""
+        if len(data) != length:
+            raise _Damaged(f"a field runs past the end of its record ({length} bytes wanted, {len(data)} left)")
+        return data
+
+
+def _parse_record(data: bytes | mmap.mmap, position: int, end: int, in_chunk: bool = False
+                  ) -> tuple[list[McapRecord], int]:
+    """The record at `position` (a chunk's records for a chunk; none for a type the reader does not use) and
+    where the next record starts; _Damaged if it does not read whole. MCAP records are an opcode byte, a uint64
+    length, then that many bytes (the specification, "Records")."""
+    if position + 9 > end:
+        raise _Damaged(f"{end - position} bytes, too few for a record")
+    opcode, length = struct.unpack_from("<BQ", data, position)
+    if opcode not in _RECORD_NAMES or (in_chunk and opcode not in _IN_CHUNK):
+        raise _Damaged(f"no record has the opcode {opcode:#04x}{' in a chunk' if in_chunk else ''}")
+    name = _RECORD_NAMES[opcode]
+    after = position + 9 + length
+    if length > RECORD_SIZE_LIMIT or after > end:
+        raise _Damaged(f"a {name} of {length} bytes runs past the end of the {'chunk' if in_chunk else 'file'}",
+                       opcode)
+    stream = _ExactStream(io.BytesIO(data[position + 9: after]))
+    try:
+        record = _RECORD_CLASSES[opcode].read(stream, length) if opcode == Opcode.MESSAGE else (
+            _RECORD_CLASSES[opcode].read(stream))
+        records = _chunk_records(record) if isinstance(record, Chunk) else [record]
+    except _Damaged as exc:
+        raise _Damaged(f"a {name}: {exc}", opcode, after) from None
+    except Exception as exc:  # mcap's parsers raise whatever bad bytes make them (UnicodeDecodeError, struct.error)
+        raise _Damaged(f"a {name}: {type(exc).__name__}: {exc}", opcode, after) from None
+    if stream.count < length and after != end and not _frames_a_record(data, after, end):
+        # Bytes its fields do not use are allowed (later versions may add fields), but a length that leads to no
+        # record is a damaged length: trusted, a header's once swallowed the two chunks after it.
+        raise _Damaged(f"a {name} of {length} bytes whose fields use {stream.count}, and no record follows it",
+                       opcode)
+    return records, after
+
+
+def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+    """The records inside a chunk, its CRC checked (unchecked, one flipped bit once changed a frame's time)."""
+    if chunk.compression not in ("", "zstd", "lz4"):
+        raise _Damaged(f"unknown compression {chunk.compression!r}")
+    if chunk.uncompressed_size > RECORD_SIZE_LIMIT:
+        raise _Damaged(f"an uncompressed size of {chunk.uncompressed_size} bytes")
+    try:
+        stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    except CRCValidationError:
+        raise _Damaged("its contents do not match their CRC") from None
+    body = stream.read(size)
+    if len(body) != chunk.uncompressed_size:
+        raise _Damaged(f"{len(body)} bytes uncompressed, where it says {chunk.uncompressed_size}")
+    records: list[McapRecord] = []
+    position = 0
+    while position < len(body):
+        inner, position = _parse_record(body, position, len(body), in_chunk=True)
+        records.extend(inner)
+    return records
+
+
+def _frames_a_record(data: bytes | mmap.mmap, position: int, end: int) -> bool:
+    """Whether a record's opcode and length could start at `position` (a known opcode, a length that fits)."""
+    if position + 9 > end:
+        return False
+    opcode, length = struct.unpack_from("<BQ", data, position)
+    return opcode in _RECORD_NAMES and position + 9 + length <= end
+
+
+def _starts_record(data: mmap.mmap, position: int, end: int) -> bool:
+    """Whether an intact record starts at `position`. Most records have no CRC, so one is believed only when it
+    parses whole and is followed by the end, the next record's framing or (a footer) the closing magic."""
+    if position == end:
+        return True
+    if data[position] == Opcode.CHUNK and position + 37 <= end and struct.unpack_from("<I", data, position + 33)[0]:
+        try:  # a chunk with a CRC vouches for itself (the file may be cut right after it)
+            _parse_record(data, position, end)
+        except _Damaged:
+            return False
+        return True
+    try:
+        records, after = _parse_record(data, position, end)
+    except _Damaged:
+        return False
+    if records and isinstance(records[0], Footer):
+        return data[after: after + len(MCAP_MAGIC)] == MCAP_MAGIC
+    return after == end or _frames_a_record(data, after, end)
+
+
+def _resume_after(data: mmap.mmap, position: int, end: int, damage: _Damaged) -> int | None:
+    """Where reading goes on after the damaged record at `position`: past it by its own length when an intact
+    record follows there (only its contents were bad), else at the next place an intact record starts; None
+    if there is none (a truncated tail, or damage to the end)."""
+    if damage.after is not None and _starts_record(data, damage.after, end):
+        return damage.after
+    candidate = position
+    while (match := _RECORD_START.search(data, candidate + 1)) is not None:
+        candidate = match.start()
+        # Not at a message, channel or schema: those are what chunks hold, and zstd stores incompressible data
+        # as is, so a chunk cut short shows them whole inside it (a recording's own are all in chunks).
+        if data[candidate] not in _IN_CHUNK and _starts_record(data, candidate, end):
+            return candidate
+    return None
+
+
+def _summary(data: mmap.mmap, end: int) -> tuple[dict[int, Channel], int | None]:
+    """The channels and the message count of a finished file's summary section (nothing unless the footer is
+    intact and the summary matches its CRC: a summary is only a help)."""
+    footer_at = end - len(MCAP_MAGIC) - _FOOTER_SIZE
+    if footer_at < len(MCAP_MAGIC) or data[end - len(MCAP_MAGIC):] != MCAP_MAGIC:
+        return {}, None
+    opcode, length, summary_start, _, crc = struct.unpack_from("<BQQQI", data, footer_at)
+    if opcode != Opcode.FOOTER or length != _FOOTER_SIZE - 9 or not len(MCAP_MAGIC) <= summary_start < footer_at:
+        return {}, None
+    if crc != 0 and zlib.crc32(data[summary_start: footer_at + _FOOTER_SIZE - 4]) != crc:
+        return {}, None
+    channels: dict[int, Channel] = {}
+    message_count = None
+    position = summary_start
+    try:
+        while position < footer_at:
+            records, position = _parse_record(data, position, footer_at)
+            for record in records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Statistics):
+                    message_count = record.message_count
+    except _Damaged:
+        return {}, None
+    return channels, message_count
 
 
 # --- the set of recordings a hub keeps ------------------------------------------------------------------------------
@@ -338,12 +592,18 @@ EngineFactory = Callable[[dict[str, Any], Callable[[], int]], Any]
 
 
 def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, Any]:
-    """The engine settings the hub had when it made the recording (defaults if the file does not say)."""
-    from mocap_hub.config import FIELDS, HubConfig
+    """The engine settings the hub had when it made the recording (defaults if the file does not say). A setting
+    that today's checks refuse (an older hub's range, or a damaged file) is left out, with a warning."""
+    from mocap_hub.config import FIELDS
 
     try:
         recorded = json.loads(metadata.get("mocap-hub", {}).get("config", "{}"))
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError):
+        log.warning("replay: the recorded settings are not JSON; using the defaults")
+        recorded = {}
+    if not isinstance(recorded, dict):
+        log.warning("replay: the recorded settings are a JSON %s, not an object; using the defaults",
+                    type(recorded).__name__)
         recorded = {}
     known: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in recorded.items() if k in FIELDS}
     if "ray_bias_mm" not in known:
@@ -351,23 +611,52 @@ def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, A
         # calibration snapshot was fitted to uncorrected views. (`fuse --ray-bias MM` replays with one.)
         known["ray_bias_mm"] = 0.0
     try:
-        config = HubConfig(**known)
-    except (TypeError, ValueError):  # a setting today's checks refuse (an older hub's range): drop it, keep the rest
+        options = _engine_options_of(known)
+    except (TypeError, ValueError):  # drop what is refused, keep the rest
         kept = {}
         for key, value in known.items():
             try:
-                HubConfig(**{key: value})
+                _engine_options_of({key: value})
             except (TypeError, ValueError) as exc:
                 log.warning("replay: the recorded setting %s=%r is not used: %s", key, value, exc)
                 continue
             kept[key] = value
         try:
-            config = HubConfig(**kept)
+            options = _engine_options_of(kept)
         except (TypeError, ValueError):  # (only settings that are bad together are left)
-            config = HubConfig()
+            options = _engine_options_of({})
     # Not the live hub's calibration file: a replay would load it and save its own results over it (a replay
     # starts from the recording's calibration snapshot; --calibration-path gives it a file of its own).
-    return {**config.engine_options(), "calibration_path": None}
+    return {**options, "calibration_path": None}
+
+
+def _engine_options_of(settings: dict[str, Any]) -> dict[str, Any]:
+    """The engine options of these hub settings, checked by both HubConfig and EngineConfig (HubConfig lets some
+    wrong types through, e.g. an integer for potential_references); TypeError or ValueError if refused."""
+    from mocap_hub.config import HubConfig
+    from mocap_hub.engine import EngineConfig
+
+    options = HubConfig(**settings).engine_options()
+    engine_fields = {f.name for f in dataclasses.fields(EngineConfig)}
+    EngineConfig(**{k: v for k, v in options.items() if k in engine_fields})
+    return options
+
+
+class _Skipped:
+    """A replay's recorded entries that cannot be used (events, parts of them): counted, the first few logged,
+    as a damaged or foreign file may hold thousands."""
+
+    LOGGED = 10
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = path
+        self.count = 0
+
+    def __call__(self, what: str) -> None:
+        self.count += 1
+        if self.count <= self.LOGGED:
+            log.warning("replay of %s: skipped %s%s", self.path, what,
+                        "; further ones are counted, not logged" if self.count == self.LOGGED else "")
 
 
 def replay(
@@ -390,6 +679,7 @@ def replay(
         raise ValueError(f"replay: settings {unknown} are not engine settings; known: {list(REPLAY_SETTINGS)}")
     factory = engine_factory or engine_from_options
     reader = RecordingReader(path)
+    skipped = _Skipped(path)
     clock_ns = [0]
 
     def now_ns() -> int:
@@ -428,59 +718,144 @@ def replay(
         if message.kind == "packet":
             ingest.handle(message.sensor_id.encode(), message.type, message.data, message.log_time_ns)
         elif message.kind == "event":
-            _apply_event(engine, ingest, message.json(), set(options))
+            try:
+                _apply_event(engine, ingest, _event_of(message), set(options), skipped)
+            except (TypeError, ValueError, CalibrationError) as exc:  # the engine's refusal, or the event's shape
+                skipped(f"a recorded event at {message.log_time_ns} ns: {exc}")
         elif message.kind == "fused" and regrid_period_ns is None:
             yield message, (message.sequence, message.publish_time_ns, engine.tick(message.publish_time_ns))
             continue
         yield message, None
     if reader.truncated:
-        log.warning("replay of %s stopped at a damaged tail: %s", path, reader.truncated)
+        log.warning("replay of %s: the recording is not whole: %s", path, reader.truncated)
+    if skipped.count:
+        log.warning("replay of %s: %d recorded events (or parts of them) could not be used and were skipped",
+                    path, skipped.count)
 
 
-def _apply_event(engine: Any, ingest: Any, event: dict[str, Any], overridden: set[str]) -> None:
-    """Re-apply a recorded lifecycle or control event, unless the replay's own options override it."""
+def _event_of(message: RecordedMessage) -> dict[str, Any]:
+    """A recorded event's JSON object; ValueError saying what it is instead."""
+    try:
+        event = json.loads(message.data)
+    except (ValueError, RecursionError) as exc:  # (bad UTF-8 and bad JSON are both ValueErrors)
+        raise ValueError(f"not JSON ({exc})") from None
+    if not isinstance(event, dict):
+        raise ValueError(f"not a JSON object: {message.data[:40]!r}")
+    return event
+
+
+def _string(event: dict[str, Any], key: str, what: str) -> str:
+    value = event.get(key)
+    if not isinstance(value, str):
+        raise ValueError(f"{what}: {key} must be a string, got {value!r}")
+    return value
+
+
+def _strings(value: Any, what: str) -> tuple[str, ...]:
+    if not (isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)):
+        raise ValueError(f"{what} must be a list of sensor ids, got {value!r}")
+    return tuple(value)
+
+
+def _pose(value: Any, what: str) -> np.ndarray:
+    """(4, 4) float64 from a recorded matrix; ValueError if it is not numbers (the engine checks the rest)."""
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what}: world_from_sensor is not a matrix of numbers ({exc})") from None
+
+
+def _apply_event(engine: Any, ingest: Any, event: dict[str, Any], overridden: set[str],
+                 skipped: Callable[[str], None]) -> None:
+    """Re-apply a recorded lifecycle or control event, unless the replay's own options override it.
+
+    A malformed event raises ValueError (or the engine's TypeError, ValueError, CalibrationError) before it has
+    changed anything; the parts of a snapshot are applied one by one and a bad part is passed to `skipped`."""
     kind = event.get("event")
-    sensor_id = event.get("sensor_id")
-    if kind == "lost" and sensor_id in ingest.sensors:
-        ingest.sensors[sensor_id].state = "lost"
-        engine.mark_lost(sensor_id)
+    if kind == "lost":
+        sensor_id = _string(event, "sensor_id", "a lost event")
+        if sensor_id in ingest.sensors:
+            ingest.sensors[sensor_id].state = "lost"
+            engine.mark_lost(sensor_id)
     elif kind == "configure":
-        changes = {k: v for k, v in event.get("changes", {}).items() if k not in overridden}
+        changes = event.get("changes", {})
+        if not isinstance(changes, dict):
+            raise ValueError(f"a configure event: changes must be an object, got {changes!r}")
+        changes = {k: v for k, v in changes.items() if k not in overridden}
         if changes:
             try:
                 engine.configure(**changes)
             except (TypeError, ValueError) as exc:  # (an older hub took values today's engine refuses)
                 log.warning("replay: a recorded settings change %s is not applied: %s", changes, exc)
     elif kind == "set_potential_references" and "potential_references" not in overridden:
-        engine.set_potential_references(tuple(event.get("sensor_ids", ())))
+        engine.set_potential_references(_strings(event.get("sensor_ids", ()), "set_potential_references"))
     elif kind == "reset_calibration":
-        engine.reset_calibration(sensor_id)
+        which = event.get("sensor_id")  # None: every sensor
+        if which is not None and not isinstance(which, str):
+            raise ValueError(f"a reset_calibration event: sensor_id must be a string or null, got {which!r}")
+        engine.reset_calibration(which)
     elif kind == "set_calibration":
-        engine.set_calibration(sensor_id, np.asarray(event["world_from_sensor"], dtype=np.float64))
+        sensor_id = _string(event, "sensor_id", "a set_calibration event")
+        if "world_from_sensor" not in event:
+            raise ValueError(f"a set_calibration event for {sensor_id!r} has no world_from_sensor")
+        engine.set_calibration(sensor_id, _pose(event["world_from_sensor"], f"set_calibration {sensor_id!r}"))
     elif kind == "snapshot":
-        settings = event.get("settings", {})
-        live = ("merge_mode", "calibration_method", "smoothing", "flip_repair", "output_rate_hz")
-        changes = {k: settings[k] for k in live
-                   if k in settings and k not in overridden and getattr(engine.config, k, None) != settings[k]}
-        if changes:
-            engine.configure(**changes)
-        references = tuple(settings.get("potential_references", ()))
-        if "potential_references" not in overridden and references != tuple(engine.config.potential_references):
-            engine.set_potential_references(references)
-        document = event.get("calibration_document")
-        if document is not None and hasattr(engine, "restore_calibration"):
-            # The calibration as the live hub held it: loaded poses re-estimated from the data, the anchor held,
-            # sensors not yet joined included (a recording started with the hub); poses set by hand stay set.
+        _apply_snapshot(engine, ingest, event, overridden, skipped)
+
+
+def _apply_snapshot(engine: Any, ingest: Any, event: dict[str, Any], overridden: set[str],
+                    skipped: Callable[[str], None]) -> None:
+    """The state at the start of a recording: settings, potential references, calibration, each on its own."""
+    settings = event.get("settings", {})
+    if not isinstance(settings, dict):
+        skipped(f"the snapshot's settings: an object was expected, got {settings!r}")
+        settings = {}
+    live = ("merge_mode", "calibration_method", "smoothing", "flip_repair", "output_rate_hz")
+    changes = {k: settings[k] for k in live
+               if k in settings and k not in overridden and getattr(engine.config, k, None) != settings[k]}
+    for key, value in changes.items():  # one by one: a refused value leaves the others applied
+        try:
+            engine.configure(**{key: value})
+        except (TypeError, ValueError) as exc:
+            skipped(f"the snapshot's setting {key}={value!r}: {exc}")
+    if "potential_references" in settings and "potential_references" not in overridden:
+        try:
+            references = _strings(settings.get("potential_references", ()), "the snapshot's potential_references")
+            if references != tuple(engine.config.potential_references):
+                engine.set_potential_references(references)
+        except (TypeError, ValueError) as exc:
+            skipped(str(exc))
+    document = event.get("calibration_document")
+    calibrations = event.get("calibration", [])
+    if not (isinstance(calibrations, list) and all(isinstance(c, dict) for c in calibrations)):
+        skipped(f"the snapshot's calibration list: a list of objects was expected, got {calibrations!r}")
+        calibrations = []
+    if document is not None and hasattr(engine, "restore_calibration"):
+        # The calibration as the live hub held it: loaded poses re-estimated from the data, the anchor held,
+        # sensors not yet joined included (a recording started with the hub); poses set by hand stay set.
+        try:
             engine.restore_calibration(document)
-            for calibration in event.get("calibration", ()):
-                if calibration.get("method") == "manual" and calibration.get("world_from_sensor") is not None:
-                    engine.set_calibration(calibration["sensor_id"],
-                                           np.asarray(calibration["world_from_sensor"], dtype=np.float64))
+        except CalibrationError as exc:
+            skipped(f"the snapshot's calibration: {exc}")
             return
-        for calibration in event.get("calibration", ()):  # (recordings made before calibration_document)
-            if calibration.get("state") == "locked" and calibration["sensor_id"] in ingest.sensors:
-                matrix = np.asarray(calibration["world_from_sensor"], dtype=np.float64)
-                engine.set_calibration(calibration["sensor_id"], matrix)
+        for calibration in calibrations:
+            if calibration.get("method") == "manual" and calibration.get("world_from_sensor") is not None:
+                _set_recorded_pose(engine, calibration, skipped)
+        return
+    for calibration in calibrations:  # (recordings made before calibration_document)
+        sensor_id = calibration.get("sensor_id")
+        if calibration.get("state") == "locked" and isinstance(sensor_id, str) and sensor_id in ingest.sensors:
+            _set_recorded_pose(engine, calibration, skipped)
+
+
+def _set_recorded_pose(engine: Any, calibration: dict[str, Any], skipped: Callable[[str], None]) -> None:
+    sensor_id = calibration.get("sensor_id")
+    try:
+        if not isinstance(sensor_id, str):
+            raise ValueError(f"sensor_id must be a string, got {sensor_id!r}")
+        engine.set_calibration(sensor_id, _pose(calibration.get("world_from_sensor"), sensor_id))
+    except (TypeError, ValueError) as exc:
+        skipped(f"the snapshot's pose of sensor {sensor_id!r}: {exc}")
 
 
 def fuse_recording(
@@ -522,24 +897,39 @@ def fuse_recording(
 
 
 # --- export -----------------------------------------------------------------------------------------------------
+def refuse_overwriting(recording: str | Path, out: str | Path, flag: str) -> None:
+    """ConfigError (a ValueError the CLI reports) when an export's output is the recording itself: opened for
+    writing it would be emptied before it is read (it once was, "wrote 0 frames")."""
+    recording, out = Path(recording), Path(out)
+    try:
+        same = out.exists() and os.path.samefile(recording, out)  # (also a hard or symbolic link to it)
+    except OSError:
+        same = False
+    if same or out.resolve() == recording.resolve():
+        raise ConfigError(f"export: {flag} {out} is the recording {recording} itself; writing it would destroy "
+                          f"the recording (choose another output file)")
+
+
 def export_jsonl(path: str | Path, out: str | Path) -> int:
     """Write the recorded sensor frames in the JSON Lines import format; returns the number of frames written.
 
     Each FRAME is rebuilt on the uniform skeleton (shared.packets.rebuild_body) in its sensor's own frame, with
     the bone lengths it carried (the last measured ones, or defaults, where it carried none); t_ns is the node's
-    capture time. Rejected or undecodable packets are skipped.
+    capture time. The lines go through shared.readers.jsonl.JsonlWriter, which checks each with the format's own
+    reader, so what is written reads back; `out` ending in .gz is gzip-compressed. The format's t_ns is not
+    negative while a node's clock may be (a simulated one is): if any is, every t_ns is shifted by one constant
+    so that the earliest is 0 (logged; docs/outputs.md). Undecodable packets and frames the format refuses (a
+    repeated capture time) are skipped, counted in a warning.
     """
-    from mocap_hub.ws import nan_to_none
     from shared import protocol
-    from shared.errors import ProtocolError
+    from shared.errors import CorruptLineError, ProtocolError
     from shared.kinematics import default_bone_lengths
     from shared.packets import rebuild_body
+    from shared.readers.jsonl import BodyRecord, FrameRecord, JsonlWriter, SensorRecord
 
-    reader = RecordingReader(path)
-    bone_lengths: dict[tuple[str, int], np.ndarray] = {}
-    announced: set[str] = set()
-    frames = 0
-    with open(out, "w", encoding="utf-8") as file:
+    refuse_overwriting(path, out, "--jsonl")
+
+    def decoded_packets() -> Iterator[protocol.Hello | protocol.Frame]:
         for message in reader.messages():
             if message.kind != "packet" or message.type not in (b"HELLO", b"FRAME"):
                 continue
@@ -547,39 +937,56 @@ def export_jsonl(path: str | Path, out: str | Path) -> int:
                 decoded = protocol.decode([message.type, message.data])
             except ProtocolError:
                 continue
-            if isinstance(decoded, protocol.Hello):
+            if isinstance(decoded, protocol.Hello | protocol.Frame):
+                yield decoded
+
+    reader = RecordingReader(path)
+    # A first pass for the earliest capture time (it opens and checks the recording before `out` is touched).
+    earliest_ns = min((p.t_capture_ns for p in decoded_packets() if isinstance(p, protocol.Frame)), default=0)
+    shift_ns = -earliest_ns if earliest_ns < 0 else 0
+    if shift_ns:
+        log.info("export: a node clock reads below 0 (as a simulated one can); every t_ns is shifted by +%d ns",
+                 shift_ns)
+    bone_lengths: dict[tuple[str, int], np.ndarray] = {}
+    announced: set[str] = set()
+    frames = refused = 0
+    with JsonlWriter(out, decimals=5) as writer:
+        for decoded in decoded_packets():
+            try:
+                if isinstance(decoded, protocol.Hello):
+                    if decoded.sensor_id not in announced:
+                        announced.add(decoded.sensor_id)
+                        # (the tilt, field of view and depth range are what the viewer and levelling use)
+                        writer.write(SensorRecord(decoded.sensor_id, decoded.sensor_model, "uniform",
+                                                  float(decoded.rate_hz), _pair(decoded.tilt_deg),
+                                                  _pair(decoded.fov_deg), _pair(decoded.depth_range_m)))
+                    continue
                 if decoded.sensor_id not in announced:
-                    announced.add(decoded.sensor_id)
-                    line: dict[str, Any] = {"type": "sensor", "sensor": decoded.sensor_id,
-                                            "model": decoded.sensor_model, "topology": "uniform",
-                                            "rate_hz": decoded.rate_hz}
-                    for name in ("tilt_deg", "fov_deg", "depth_range_m"):  # what the viewer and levelling use
-                        value = getattr(decoded, name, None)
-                        if value is not None:
-                            line[name] = [float(v) for v in value]
-                    file.write(json.dumps(line) + "\n")
-                continue
-            if not isinstance(decoded, protocol.Frame) or decoded.sensor_id not in announced:
-                continue
-            bodies = []
-            for body in decoded.bodies:
-                key = (decoded.sensor_id, body.body_id)
-                lengths = bone_lengths.get(key, default_bone_lengths())
-                measured = np.isfinite(body.bone_length_m)
-                lengths = np.where(measured, body.bone_length_m, lengths)
-                bone_lengths[key] = lengths
-                joints_m, status = rebuild_body(body, lengths)
-                # The format's unknown joint is null, not [null, null, null] (which its reader refuses).
-                rows = nan_to_none(joints_m, 5)
-                finite = np.isfinite(joints_m)
-                known = (finite[:, 0] & finite[:, 1] & finite[:, 2]).tolist()
-                bodies.append({"id": int(body.body_id),
-                               "joints_m": [row if ok else None for row, ok in zip(rows, known, strict=True)],
-                               "states": np.asarray(status, dtype=np.int64).tolist()})
-            frame: dict[str, Any] = {"type": "frame", "sensor": decoded.sensor_id, "t_ns": decoded.t_capture_ns,
-                                     "bodies": bodies}
-            if decoded.tilt_deg is not None:
-                frame["tilt_deg"] = [float(v) for v in decoded.tilt_deg]
-            file.write(json.dumps(frame) + "\n")
-            frames += 1
+                    continue
+                bodies = []
+                for body in decoded.bodies:
+                    key = (decoded.sensor_id, body.body_id)
+                    lengths = bone_lengths.get(key, default_bone_lengths())
+                    lengths = np.where(np.isfinite(body.bone_length_m), body.bone_length_m, lengths)
+                    bone_lengths[key] = lengths
+                    joints_m, status = rebuild_body(body, lengths)
+                    # A joint without a position is unknown (the format's null), whatever its status said.
+                    status = np.where(np.isfinite(joints_m).all(axis=1), status, 0).astype(np.int8)
+                    bodies.append(BodyRecord(int(body.body_id), joints_m, status))
+                writer.write(FrameRecord(decoded.sensor_id, int(decoded.t_capture_ns) + shift_ns, tuple(bodies),
+                                         _pair(decoded.tilt_deg)))
+                frames += 1
+            except CorruptLineError as exc:  # the format's reader would refuse it: not written
+                refused += 1
+                if refused <= 5:
+                    log.warning("export: a %s of sensor %r is not written: %s", type(decoded).__name__.upper(),
+                                decoded.sensor_id, exc)
+    if refused:
+        log.warning("export: %d records the JSON Lines format refuses were not written", refused)
+    if reader.truncated:
+        log.warning("export of %s: the recording is not whole: %s", path, reader.truncated)
     return frames
+
+
+def _pair(value: Any) -> tuple[float, float] | None:
+    return None if value is None else (float(value[0]), float(value[1]))

@@ -32,6 +32,7 @@ joints_m, bone_length_m, frame_time_s)` any sequence of uniform skeletons.
 from __future__ import annotations
 
 import json
+import logging
 import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -55,6 +56,7 @@ from shared.errors import ReaderError
 from shared.topology import N_BONES, N_UNIFORM_JOINTS
 
 FloatArray = npt.NDArray[np.float64]
+log = logging.getLogger(__name__)
 
 UNIT_CM = 0.01
 _LEFT = (1.0, 0.0, 0.0)  # right-handed, +Y up, facing +Z: the actor's left is +X
@@ -294,6 +296,10 @@ def export_ticks(path: str | Path, messages: Sequence[dict[str, Any]], person_id
     """
     times, joints, lengths = person_track(messages, person_id)
     if len(times) == 0:
+        present = sorted({int(p["id"]) for m in messages if m.get("type") == "skeleton" for p in m.get("persons", ())})
+        if person_id is not None and present:
+            raise ReaderError(f"bvh: person {person_id} is not in the input; its fused persons are "
+                              f"{', '.join(map(str, present))}")
         raise ReaderError("bvh: no fused person in the input (a recording without fused output, or empty)")
     ticks = np.array(sorted({int(m["t_tick_ns"]) for m in messages if m.get("type") == "skeleton"}),
                      dtype=np.float64)
@@ -305,12 +311,61 @@ def export_ticks(path: str | Path, messages: Sequence[dict[str, Any]], person_id
 
 def export_bvh(recording: str | Path, bvh_path: str | Path, person_id: int | None = None,
                unit_m: float = UNIT_CM, stretch: bool = False) -> int:
-    """`mocap-hub export REC --bvh FILE`: the first person (or person_id) of a recording's fused stream."""
-    from mocap_hub.recording import RecordingReader
+    """`mocap-hub export REC --bvh FILE`: the first person (or person_id) of a recording's fused stream.
 
+    A fused message that is not a well-formed skeleton message (a damaged or foreign file) is skipped, counted
+    in a warning; the file is written only once the recording has been read."""
+    from mocap_hub.recording import RecordingReader, refuse_overwriting
+
+    refuse_overwriting(recording, bvh_path, "--bvh")
     reader = RecordingReader(recording)
-    messages = [json.loads(m.data) for m in reader.messages() if m.kind == "fused" and m.data]
+    messages, refused = [], 0
+    for recorded in reader.messages():
+        if recorded.kind != "fused" or not recorded.data:
+            continue
+        try:
+            messages.append(_skeleton_message(recorded.data))
+        except ValueError as exc:
+            refused += 1
+            if refused <= 5:
+                log.warning("bvh: skipping the fused message at %d ns: %s", recorded.log_time_ns, exc)
+    if refused:
+        log.warning("bvh: %d fused messages of %s are not skeleton messages and were skipped", refused, recording)
+    if reader.truncated:
+        log.warning("bvh: the recording is not whole: %s", reader.truncated)
     return export_ticks(bvh_path, messages, person_id, unit_m, stretch)
+
+
+def _skeleton_message(data: bytes) -> dict[str, Any]:
+    """A recorded /fused message, checked as far as person_track and export_ticks read it; ValueError naming the
+    first thing wrong. (Other message types pass: they are left out later.)"""
+    try:
+        message = json.loads(data)
+    except (ValueError, RecursionError) as exc:  # (bad UTF-8 and bad JSON are both ValueErrors)
+        raise ValueError(f"not JSON ({exc})") from None
+    if not isinstance(message, dict):
+        raise ValueError(f"not a JSON object: {data[:40]!r}")
+    if message.get("type") != "skeleton":
+        return message
+    t_tick_ns = message.get("t_tick_ns")
+    if not isinstance(t_tick_ns, int) or isinstance(t_tick_ns, bool):
+        raise ValueError(f"t_tick_ns must be an integer, got {t_tick_ns!r}")
+    persons = message.get("persons", [])
+    if not isinstance(persons, list):
+        raise ValueError(f"persons must be a list, got {persons!r}")
+    for person in persons:
+        if not isinstance(person, dict) or not isinstance(person.get("id"), int) or isinstance(person["id"], bool):
+            raise ValueError(f"a person must be an object with an integer id, got {str(person)[:60]}")
+        try:
+            joints = np.array(person.get("joints_m"), dtype=np.float64)  # None -> NaN
+            lengths = person.get("bone_length_m")
+            lengths = None if lengths is None else np.array(lengths, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"person {person['id']}: joints_m or bone_length_m are not numbers ({exc})") from None
+        if joints.shape != (N_UNIFORM_JOINTS, 3) or (lengths is not None and lengths.shape != (N_BONES,)):
+            raise ValueError(f"person {person['id']}: joints_m must be ({N_UNIFORM_JOINTS}, 3) and bone_length_m "
+                             f"({N_BONES},), got {joints.shape} and {None if lengths is None else lengths.shape}")
+    return message
 
 
 def tick_messages(ticks: Iterable[Any]) -> list[dict[str, Any]]:

@@ -378,7 +378,7 @@ async def test_a_node_clock_jump_is_detected_and_resynced_without_garbage_frames
 
 
 # --- damaged files ---------------------------------------------------------------------------------------------
-def test_a_recording_damaged_in_the_middle_reads_up_to_the_damage(tmp_path: Path) -> None:
+def test_a_recording_damaged_in_the_middle_skips_the_damage_and_reads_on(tmp_path: Path) -> None:
     from mocap_hub.recording import Recorder
 
     path = tmp_path / "take.mcap"
@@ -398,7 +398,9 @@ def test_a_recording_damaged_in_the_middle_reads_up_to_the_damage(tmp_path: Path
     damaged.write_bytes(bytes(data))
     reader = RecordingReader(damaged)
     read = [m.json()["k"] for m in reader.messages()]
-    assert 0 < len(read) < 400 and read == list(range(len(read)))  # a clean prefix
+    # the damaged chunk's messages lost, counted; those after it read (reading once stopped at the damage)
+    assert read[-1] == 399 and 0 < len(read) < 400 and read == sorted(read)
+    assert reader.skipped_records == 1 and reader.skipped_messages == 400 - len(read)
     assert reader.truncated is not None and str(damaged) in reader.truncated and "byte" in reader.truncated
 
 

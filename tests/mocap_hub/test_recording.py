@@ -200,10 +200,10 @@ def test_export_to_json_lines(session: tuple[Path, HubService], tmp_path: Path) 
 
     refused: list[object] = []
     records = list(read_jsonl(out, on_error=refused.append))
-    # (this offline session's node clocks start half a second either side of zero: the format refuses t_ns < 0)
-    assert all("t_ns must be a non-negative" in str(e) for e in refused), refused[:3]
-    read_back = sum(r.__class__.__name__ == "FrameRecord" for r in records)
-    assert read_back == sum(f["t_ns"] >= 0 for f in frames) and read_back > len(frames) * 0.9
+    # (this offline session's node clocks start half a second either side of zero, and the format refuses
+    # t_ns < 0: the export shifts every time by one constant; test_recording_damage.py checks the shift)
+    assert refused == []
+    assert sum(r.__class__.__name__ == "FrameRecord" for r in records) == len(frames)
     hellos = {m.sensor_id: protocol.decode([m.type, m.data]) for m in RecordingReader(path).messages()
               if m.kind == "packet" and m.type == b"HELLO"}
     for line in sensors:
