@@ -242,6 +242,15 @@ def _fuse(args: argparse.Namespace) -> int:
     load_config(options, None, {})  # the settings' ranges, as serve checks them (ConfigError: the reason)
     if args.out is not None and Path(args.out).exists():
         raise ConfigError(f"--out {args.out}: exists; fuse writes a new recording and never replaces a file")
+    references = options.get("potential_references")
+    if isinstance(references, tuple) and references:  # (an id not in the recording left every sensor uncalibrated, and no person, without a word)
+        from mocap_hub.recording import RecordingReader
+
+        sensors = {m.sensor_id for m in RecordingReader(args.recording).messages() if m.kind == "packet"}
+        unknown = sorted(set(references) - sensors)
+        if unknown:
+            raise ConfigError(f"--potential-references: {unknown} not in {args.recording}; its sensors: "
+                              f"{sorted(sensors)}")
     ticks = fuse_recording(args.recording, options, out=args.out, json_lines=sys.stdout if args.json else None)
     log.info("fused %d ticks from %s", ticks, args.recording)
     return 0

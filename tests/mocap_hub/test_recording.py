@@ -180,6 +180,15 @@ def test_fuse_replays_with_another_ray_bias(session: tuple[Path, HubService],
     assert len(moved) > len(live) // 2 and 0.01 < float(np.median(moved)) < 0.04
 
 
+def test_fuse_refuses_potential_references_the_recording_does_not_have(
+    session: tuple[Path, HubService], capsys: pytest.CaptureFixture[str]
+) -> None:
+    # (it once fused every tick with every sensor uncalibrated and no person, exit 0)
+    path, _ = session
+    assert hub_main(["fuse", str(path), "--json", "--potential-references", "k1,zz"]) == 2
+    assert "['zz'] not in" in capsys.readouterr().err
+
+
 def test_export_to_json_lines(session: tuple[Path, HubService], tmp_path: Path) -> None:
     path, _ = session
     out = tmp_path / "frames.jsonl"
