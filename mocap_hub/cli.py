@@ -271,6 +271,8 @@ def _add_export(subcommands: Any) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
+    if args.person is not None and not args.bvh:
+        raise ConfigError("--person chooses the fused person of a --bvh export; --jsonl exports every sensor frame")
     if args.bvh:
         # BVH export belongs to mocap_hub.outputs.bvh: `export_bvh(recording_path, bvh_path) -> int` (frames).
         try:
