@@ -91,7 +91,7 @@ async def test_the_node_replays_a_file_with_lines_that_once_stopped_it(tmp_path:
 def test_the_bridge_reports_a_deeply_nested_datagram() -> None:
     # (its own json.loads, before the parser's, let the RecursionError out of the source)
     decoder = BridgeDecoder(SensorRecord("k1", "kinect_v1", "uniform"))
-    frames, errors = decoder.decode(b"[" * 100_000 + b"]" * 100_000, "udp://127.0.0.1:9000")
+    frames, errors = decoder.decode(b"[" * 100_000 + b"]" * 100_000, "a bridge datagram")
     assert frames == [] and len(errors) == 1 and "nested too deeply" in str(errors[0])
 
 

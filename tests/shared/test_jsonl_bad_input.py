@@ -115,7 +115,7 @@ def test_values_that_crashed_the_parser_are_one_bad_line(tmp_path: Path, line: s
 
 
 def test_the_parser_refuses_a_surrogate_id_on_a_single_line_too() -> None:
-    parser = JsonlParser("udp://127.0.0.1:9000")
+    parser = JsonlParser("bridge datagram")
     with pytest.raises(CorruptLineError, match="printable"):
         parser.parse(json.dumps({**SENSOR, "sensor": "\udcff"}), 1)
     assert parser.parse(json.dumps({**SENSOR, "sensor": "kinect-links-ü"}), 2) is not None  # any printable text
