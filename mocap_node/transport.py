@@ -70,6 +70,10 @@ _POLLIN = int(zmq.POLLIN)
 _POLLOUT = int(zmq.POLLOUT)
 _NOBLOCK = int(zmq.NOBLOCK)
 _SNDMORE_NOBLOCK = int(zmq.SNDMORE) | _NOBLOCK
+#: the largest message the node takes from the hub (libzmq drops a connection that sends a larger one)
+MAX_HUB_MESSAGE_BYTES = 1 << 16
+#: what a hub sends a node; anything else is refused and does not count as the hub answering
+_HUB_TO_NODE = (protocol.ClockPing, protocol.Config, protocol.Command)
 #: Hub messages handled per reader call: a hub flooding the node must not starve the sensor's frame timers.
 _DRAIN_BATCH = 64
 # Rate limit of the warnings about rejected hub messages and failed handshakes.
@@ -151,6 +155,8 @@ class HubLink:
         self._last_reject_warn_ns: int | None = None
         self._closed = False
         self._hello_due = True
+        self._resent_hello_ns: int | None = None  # the last HELLO sent on the hub's resend_hello (rate-limited)
+        self._resend_requests = 0  # resend_hello requests since, answered by that HELLO or not
         self._transport_up = False  # a ZMTP connection is up (monitor events), whether or not the hub answers
         self._unanswered_since_ns: int | None = None  # when HELLO went out unanswered on it first
         self._redial_wait_ns = self._first_redial_wait_ns()
@@ -184,6 +190,11 @@ class HubLink:
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.SNDHWM, self.config.sndhwm)
         sock.setsockopt(zmq.RCVHWM, 100)
+        # A hub-to-node message is a few hundred bytes: a larger one drops the connection in libzmq, before it
+        # is buffered (a 200 MB CONFIG took the node from 70 to 242 MB before decode refused it).
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_HUB_MESSAGE_BYTES)
+        if self.config.hub.startswith("tcp://["):  # an IPv6 address: libzmq takes one only with IPV6 on
+            sock.setsockopt(zmq.IPV6, 1)
         sock.setsockopt(zmq.RECONNECT_IVL, RECONNECT_IVL_MS)
         sock.setsockopt(zmq.RECONNECT_IVL_MAX, RECONNECT_IVL_MAX_MS)
         sock.setsockopt(zmq.HEARTBEAT_IVL, ZMTP_HEARTBEAT_IVL_MS)
@@ -454,6 +465,9 @@ class HubLink:
             except ProtocolError as exc:
                 self._reject(exc)
                 continue
+            if not isinstance(message, _HUB_TO_NODE):  # (refused: no answer from a hub, so the link stays as it is)
+                self._reject(ProtocolError(f"{type(message).__name__} is not a hub-to-node message", "direction"))
+                continue
             self._last_heard_ns = self._now_ns()
             self._set_connected(True, f"hub answered with {type(message).__name__}")
             self._dispatch(message, t_node_recv_ns)
@@ -476,12 +490,21 @@ class HubLink:
             if others:
                 self._on_config(others)
             if message.settings.get("resend_hello"):
-                log.info("hub asked for HELLO again (it restarted)")
-                self._send_control(self._hello)
+                self._resend_hello()
         elif isinstance(message, protocol.Command):
             self._on_command(message)
-        else:
-            self._reject(ProtocolError(f"{type(message).__name__} is not a hub-to-node message", "direction"))
+
+    def _resend_hello(self) -> None:
+        """The hub asks for HELLO again (it restarted): at most one HELLO and one log line a hello interval,
+        however often it asks (a flood of requests once sent 15,000 HELLOs in 5 s and filled the send queue)."""
+        self._resend_requests += 1
+        now = self._now_ns()
+        if self._resent_hello_ns is not None and now - self._resent_hello_ns < self.config.hello_interval_s * 1e9:
+            return
+        more = f" ({self._resend_requests} requests since the last)" if self._resend_requests > 1 else ""
+        log.info("hub asked for HELLO again (it restarted)%s", more)
+        self._resent_hello_ns, self._resend_requests = now, 0
+        self._send_control(self._hello)
 
     # --- lifecycle ------------------------------------------------------------------------------------------
     async def run(self) -> None:

@@ -17,7 +17,7 @@ import zmq.auth
 from zmq.utils.monitor import parse_monitor_message
 
 from mocap_node.config import NodeConfig
-from mocap_node.transport import HubLink, LinkCounters
+from mocap_node.transport import MAX_HUB_MESSAGE_BYTES, HubLink, LinkCounters
 from shared import protocol
 from shared.errors import ConfigError
 
@@ -414,3 +414,42 @@ async def test_a_hello_the_protocol_refuses_fails_at_once(context: zmq.asyncio.C
 async def test_an_endpoint_zeromq_cannot_connect_to_is_a_config_error(context: zmq.asyncio.Context) -> None:
     with pytest.raises(ConfigError, match=r"hub endpoint 'tcp://127\.0\.0\.1'"):
         HubLink(fast_config("tcp://127.0.0.1"), HELLO, context=context)
+
+
+async def test_a_flood_of_resend_hello_gets_one_hello_an_interval(context: zmq.asyncio.Context) -> None:
+    # (each request once got its HELLO and its log line: 100k requests sent 15,000 HELLOs in 5 s)
+    hub = Hub(context)
+    # (2 s: every request within one interval; and a first HELLO sent before the TCP connection is up is lost,
+    # the next one comes an interval later)
+    link = HubLink(fast_config(hub.endpoint, hello_interval_s=2.0), HELLO, context=context)
+    async with running(link):
+        identity, _ = await hub.expect(protocol.Hello)
+        await hub.send(identity, protocol.Config(settings={}))
+        await hub.expect(protocol.Heartbeat)  # connected: periodic HELLOs have stopped
+        for _ in range(50):  # (within the node's RCVHWM of 100: a ROUTER drops what a full pipe cannot take)
+            await hub.send(identity, protocol.Config(settings={"resend_hello": True}))
+        await hub.send(identity, protocol.ClockPing(ping_id=7, t_hub_send_ns=1))
+        hellos = 0
+        async with asyncio.timeout(WAIT_S):
+            while True:  # everything the node sent up to its answer to the ping, which it read after the 50
+                _, message = await hub.recv()
+                hellos += isinstance(message, protocol.Hello)
+                if isinstance(message, protocol.ClockPong):
+                    break
+        assert hellos == 1
+    hub.close()
+
+
+async def test_a_message_of_the_wrong_direction_is_no_answer_from_the_hub(context: zmq.asyncio.Context) -> None:
+    hub = Hub(context)
+    link = HubLink(fast_config(hub.endpoint), HELLO, context=context)
+    assert link.socket.getsockopt(zmq.MAXMSGSIZE) == MAX_HUB_MESSAGE_BYTES  # (a 200 MB CONFIG was buffered whole)
+    async with running(link):
+        identity, _ = await hub.expect(protocol.Hello)
+        await hub.send(identity, protocol.Heartbeat("kin-1", 0, 0, 0, 0))  # node-to-hub: refused, no ack
+        async with asyncio.timeout(WAIT_S):
+            while link.counters.messages_rejected == 0:  # the node introduces itself on, every hello interval
+                await hub.expect(protocol.Hello)
+        _, again = await hub.expect(protocol.Hello)  # and goes on after the refusal: not connected
+        assert again == HELLO and not link.connected and link.counters.messages_rejected == 1
+    hub.close()
