@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import functools
 import logging
+import math
 import signal
 import time
 from collections.abc import Callable, Mapping
@@ -31,6 +32,11 @@ from shared.errors import ConfigError
 from shared.topology import topology
 
 log = logging.getLogger(__name__)
+
+#: the CONFIG settings the agent applies (the link takes its own: hello_ack, resend_hello)
+_CONFIG_KEYS = frozenset({"rate_hz", "smoothing"})
+#: a warning about the hub's requests repeats at most this often (a flood once logged 39,000 lines)
+_WARN_PERIOD_S = 5.0
 
 
 def make_hello(config: NodeConfig, source: SkeletonSource, rate_hz: float | None = None) -> protocol.Hello:
@@ -128,17 +134,36 @@ class NodeAgent:
         self.pipeline = SensorPipeline(self.hello.sensor_id, topology(info.topology), smoothing_of(config))
         self.rate = RateLimiter(config.rate_hz, info.rate_hz)
         self._commands: asyncio.Queue[protocol.Command | dict[str, Any]] = asyncio.Queue(maxsize=64)
+        self._dropped_requests = 0
+        self._dropped_warned_at = -math.inf
+        self._warned_at: dict[str, float] = {}
         self.link: HubLink | None = None
 
     # --- hub requests, queued so the link's receive loop never waits on them -------------------------------
     def _enqueue(self, request: protocol.Command | dict[str, Any]) -> None:
-        try:
-            self._commands.put_nowait(request)
-        except asyncio.QueueFull:
-            log.warning("hub requests arrive faster than they can be applied; dropped %r", request)
+        """Queue a hub request; when the queue is full the oldest goes (a later request supersedes it: a flood of
+        10,000 requests once dropped the PAUSE that came last), with one counted warning every few seconds."""
+        if self._commands.full():
+            self._commands.get_nowait()
+            self._dropped_requests += 1
+            now = time.monotonic()
+            if now - self._dropped_warned_at >= _WARN_PERIOD_S:
+                log.warning("hub requests arrive faster than they can be applied; %d dropped so far (the oldest "
+                            "first)", self._dropped_requests)  # fmt: skip
+                self._dropped_warned_at = now
+        self._commands.put_nowait(request)
+
+    def _warn(self, key: str, message: str, *args: object) -> None:
+        """log.warning, at most once every _WARN_PERIOD_S per key (the hub may repeat a bad request endlessly)."""
+        now = time.monotonic()
+        if now - self._warned_at.get(key, -math.inf) >= _WARN_PERIOD_S:
+            self._warned_at[key] = now
+            log.warning(message + " (further such warnings muted for %g s)", *args, _WARN_PERIOD_S)
 
     def _on_config(self, settings: Mapping[str, Any]) -> None:
-        self._enqueue(dict(settings))
+        known = {k: v for k, v in settings.items() if k in _CONFIG_KEYS}  # (others change nothing: not queued)
+        if known:
+            self._enqueue(known)
 
     async def _apply(self, request: protocol.Command | dict[str, Any]) -> None:
         if isinstance(request, dict):
@@ -166,7 +191,7 @@ class NodeAgent:
             log.info("resumed by the hub")
         elif name is protocol.CommandName.SET_RATE:
             if value is None or not (MIN_RATE_HZ <= value <= 120):
-                log.warning("ignored set_rate %r: need %g <= Hz <= 120", value, MIN_RATE_HZ)
+                self._warn("set_rate", "ignored set_rate %r: need %g <= Hz <= 120", value, MIN_RATE_HZ)
                 return
             self.rate.rate_hz = float(value)
             self.hello = replace(self.hello, rate_hz=min(float(value), self.source.info.rate_hz))
@@ -176,7 +201,7 @@ class NodeAgent:
         elif name is protocol.CommandName.SET_TILT:
             set_tilt = getattr(self.source, "set_tilt", None)
             if value is None or set_tilt is None:
-                log.warning("ignored set_tilt %r: source %s has no tilt motor", value, self.source.info.model)
+                self._warn("set_tilt", "ignored set_tilt %r: source %s has no tilt motor", value, self.source.info.model)
                 return
             try:
                 async with asyncio.timeout(5.0):

@@ -446,3 +446,17 @@ async def test_a_source_that_ends_without_a_frame_says_so(context: zmq.asyncio.C
     messages = [r.getMessage() for r in caplog.records if "ended" in r.getMessage()]
     assert "without a single frame" in messages[0] and messages[1].endswith("ended after 3 frames"), messages
     hub.socket.close(linger=0)
+
+
+async def test_a_flood_of_hub_requests_keeps_the_newest_and_warns_once(caplog: pytest.LogCaptureFixture) -> None:
+    # (10,000 requests once dropped the PAUSE that came last, and logged a warning for each one dropped)
+    agent = NodeAgent(NodeConfig(), ScriptedSource(n_frames=0))
+    with caplog.at_level(logging.WARNING):
+        for _ in range(10_000):
+            agent._on_config({"foo": 1})  # a setting the agent does not apply: nothing queued
+            agent._on_config({"rate_hz": 20.0})
+        agent._enqueue(protocol.Command(protocol.CommandName.PAUSE))  # (the link hands commands to _enqueue)
+    queued = [agent._commands.get_nowait() for _ in range(agent._commands.qsize())]
+    assert len(queued) == 64 and queued[-1] == protocol.Command(protocol.CommandName.PAUSE)
+    assert all(q == {"rate_hz": 20.0} for q in queued[:-1])
+    assert len([r for r in caplog.records if "faster than they can be applied" in r.getMessage()]) == 1
