@@ -36,7 +36,9 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import zstandard
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
@@ -347,6 +349,11 @@ _IN_CHUNK = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE})
 #: where a record may start: a known opcode, then a length below 4 GiB (little-endian: its top 4 bytes zero)
 _RECORD_START = re.compile(rb"[\x01-\x0f].{4}\x00{4}", re.DOTALL)
 _FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
+#: the exceptions bad bytes raise in mcap's record parsers and the chunk decompressors (zstandard's ZstdError;
+#: lz4's RuntimeError); anything else (an AttributeError from an mcap release that changed, a bug here) is not
+#: damage and goes up, rather than reading every chunk as damaged
+_BAD_BYTES = (struct.error, ValueError, EOFError, IndexError, OverflowError, McapError, zstandard.ZstdError,
+              RuntimeError)  # fmt: skip
 
 
 def _channel_kind(channel: Channel) -> tuple[str, str, bytes]:
@@ -403,7 +410,7 @@ def _parse_record(data: bytes | mmap.mmap, position: int, end: int, in_chunk: bo
         records = _chunk_records(record) if isinstance(record, Chunk) else [record]
     except _Damaged as exc:
         raise _Damaged(f"a {name}: {exc}", opcode, after) from None
-    except Exception as exc:  # mcap's parsers raise whatever bad bytes make them (UnicodeDecodeError, struct.error)
+    except _BAD_BYTES as exc:  # what mcap's parsers and the decompressors make of bad bytes
         raise _Damaged(f"a {name}: {type(exc).__name__}: {exc}", opcode, after) from None
     if stream.count < length and after != end and not _frames_a_record(data, after, end):
         # Bytes its fields do not use are allowed (later versions may add fields), but a length that leads to no
@@ -444,22 +451,51 @@ def _frames_a_record(data: bytes | mmap.mmap, position: int, end: int) -> bool:
 
 def _starts_record(data: mmap.mmap, position: int, end: int) -> bool:
     """Whether an intact record starts at `position`. Most records have no CRC, so one is believed only when it
-    parses whole and is followed by the end, the next record's framing or (a footer) the closing magic."""
+    parses whole and is followed by the end, the next record's framing or (a footer) the closing magic.
+
+    The cheap tests come first: a damaged file offers a false record start every few kilobytes, and parsing one
+    whole before looking at what follows it copied up to its claimed gigabyte and ran the parser over it (ten
+    false statistics records in 50 MB took 40 s)."""
     if position == end:
         return True
-    if data[position] == Opcode.CHUNK and position + 37 <= end and struct.unpack_from("<I", data, position + 33)[0]:
-        try:  # a chunk with a CRC vouches for itself (the file may be cut right after it)
-            _parse_record(data, position, end)
-        except _Damaged:
+    if position + 9 > end:
+        return False
+    opcode, length = struct.unpack_from("<BQ", data, position)
+    after = position + 9 + length
+    if opcode not in _RECORD_NAMES or length > RECORD_SIZE_LIMIT or after > end:
+        return False
+    if opcode == Opcode.CHUNK:
+        if not _chunk_layout_fits(data, position, length):
             return False
-        return True
+        vouched = struct.unpack_from("<I", data, position + 33)[0] != 0  # a CRC: it may end the file, cut there
+    else:
+        vouched = False
+    if opcode == Opcode.FOOTER:
+        if data[after: after + len(MCAP_MAGIC)] != MCAP_MAGIC:
+            return False
+    elif not vouched and after != end and not _frames_a_record(data, after, end):
+        return False
     try:
-        records, after = _parse_record(data, position, end)
+        _parse_record(data, position, end)
     except _Damaged:
         return False
-    if records and isinstance(records[0], Footer):
-        return data[after: after + len(MCAP_MAGIC)] == MCAP_MAGIC
-    return after == end or _frames_a_record(data, after, end)
+    return True
+
+
+def _chunk_layout_fits(data: mmap.mmap, position: int, length: int) -> bool:
+    """Whether a chunk record's fixed fields agree with its length (the specification, "Chunk": three uint64
+    times and size, a uint32 CRC, the compression string, the uint64-prefixed records), before it is copied."""
+    fixed = position + 9 + 8 + 8 + 8 + 4
+    if length < 8 + 8 + 8 + 4 + 4 + 8:
+        return False
+    uncompressed_size = struct.unpack_from("<Q", data, position + 9 + 16)[0]
+    name_length = struct.unpack_from("<I", data, fixed)[0]
+    if name_length > 4 or uncompressed_size > RECORD_SIZE_LIMIT or 8 + 8 + 8 + 4 + 4 + name_length + 8 > length:
+        return False
+    if bytes(data[fixed + 4: fixed + 4 + name_length]) not in (b"", b"zstd", b"lz4"):
+        return False
+    records_length = struct.unpack_from("<Q", data, fixed + 4 + name_length)[0]
+    return 8 + 8 + 8 + 4 + 4 + name_length + 8 + records_length == length
 
 
 def _resume_after(data: mmap.mmap, position: int, end: int, damage: _Damaged) -> int | None:

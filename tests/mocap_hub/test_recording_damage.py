@@ -15,6 +15,7 @@ import logging
 import os
 import struct
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -352,3 +353,35 @@ def test_bvh_export_of_a_missing_person_names_the_persons_there(session: tuple[P
     err = capsys.readouterr().err
     assert "person 99 is not in the input" in err and ", ".join(map(str, persons)) in err
     assert not os.path.exists(tmp_path / "x.bvh")
+
+
+def test_false_record_starts_in_damage_are_ruled_out_before_they_are_parsed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Ten false statistics records, each claiming the rest of a 1 MB file: each was once parsed whole (copied,
+    # and walked by mcap's parser) before the reader looked at what follows it; 50 MB took 40 s.
+    import mocap_hub.recording as recording
+
+    def rec(opcode: int, body: bytes) -> bytes:
+        return struct.pack("<BQ", opcode, len(body)) + body
+
+    out = bytearray(recording.MCAP_MAGIC + rec(0x01, struct.pack("<I", 0) + struct.pack("<I", 1) + b"x"))
+    out += b"\x20" + b"\xff" * 8  # no record has opcode 0x20: damage, and the search for a record start begins
+    total = len(out) + 10 * 15 + 1_000_000
+    for _ in range(10):
+        length = total - len(out) - 9 - 1  # one byte left after it: no record follows, so it is no record
+        out += struct.pack("<BQHI", 0x07, length, 1, length - 6)
+    out += bytes(1_000_000)
+    path = tmp_path / "false-starts.mcap"
+    path.write_bytes(bytes(out))
+    parsed: list[int] = []
+    real = recording._parse_record
+
+    def counting(data: Any, position: int, end: int, in_chunk: bool = False) -> Any:
+        parsed.append(data[position])  # the opcode
+        return real(data, position, end, in_chunk)
+
+    monkeypatch.setattr(recording, "_parse_record", counting)
+    reader = recording.RecordingReader(path)
+    assert list(reader.messages()) == [] and reader.truncated is not None
+    assert 0x07 not in parsed  # none of the false statistics records was parsed
