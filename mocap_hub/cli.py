@@ -187,13 +187,17 @@ def _preflight(config: HubConfig) -> None:
     ZeroMQ endpoint (bound once here and released), the VMC host, the ports file's folder, the recordings folder."""
     import zmq
 
-    probe: zmq.Socket[bytes] = zmq.Context.instance().socket(zmq.ROUTER)
+    # A context of its own, terminated: term() waits until the listener is closed (closed alone, libzmq lets it
+    # go later, and the hub's own bind just after failed "address in use" now and then: 18 times in 300)
+    ctx = zmq.Context()
+    probe: zmq.Socket[bytes] = ctx.socket(zmq.ROUTER)
     try:
         probe.bind(config.zmq_endpoint)
     except zmq.ZMQError as exc:
         raise ConfigError(f"zmq_endpoint {config.zmq_endpoint}: cannot bind: {exc.strerror}") from None
     finally:
         probe.close(linger=0)
+        ctx.term()
     if config.vmc_enabled:
         try:
             socket.getaddrinfo(config.vmc_host, config.vmc_port, type=socket.SOCK_DGRAM)
