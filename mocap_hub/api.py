@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mocap_hub import __version__
+from mocap_hub.calibration import HAND_ROTATION_TOLERANCE, nearest_pose
 from mocap_hub.config import MAX_OUTPUT_RATE_HZ, MIN_OUTPUT_RATE_HZ, HubConfig
 from mocap_hub.security import ApiGuard, is_loopback
 from mocap_hub.service import HubService
@@ -39,7 +40,7 @@ log = logging.getLogger(__name__)
 API_VERSION = "1.0"
 STATIC_DIR = Path(__file__).parent / "viewer" / "static"
 #: tolerance for a hand-set transform's rotation part to count as a rotation
-ROTATION_TOLERANCE = 1e-3
+ROTATION_TOLERANCE = HAND_ROTATION_TOLERANCE
 #: a hand-set sensor position farther than this from the world origin is a typo (a room, not a stadium)
 MAX_TRANSLATION_M = 100.0
 
@@ -248,10 +249,8 @@ def _rigid_transform(matrix: list[list[float]]) -> np.ndarray:
         raise HTTPException(422, detail=f"world_from_sensor's translation must be within {MAX_TRANSLATION_M:g} m "
                                         f"of the world origin (metres, not millimetres)")
     # A matrix typed or printed with a few decimals is a rotation within the tolerance, not within the engine's
-    # 1e-6: the nearest rotation (polar decomposition) is what is set.
-    u, _, vt = np.linalg.svd(rotation)
-    m[:3, :3] = u @ vt
-    return m
+    # 1e-6: the nearest rotation is what is set.
+    return nearest_pose(m)
 
 
 def _finite(value: Any) -> Any:

@@ -75,6 +75,7 @@ from mocap_hub.posegraph import (
     edge_moments,
     kabsch_from_moments,
     matrix_from_rotvec,
+    project_to_rotation,
     residual_coefficients,
     residual_ss_from_moments,
     rotation_angle_rad,
@@ -1661,15 +1662,26 @@ _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
 
 
+#: how far from a rotation a pose typed or printed by hand (a few decimals) may be: it is taken as the nearest one
+#: (the engine's own check, _check_pose, wants 1e-6)
+HAND_ROTATION_TOLERANCE = 1e-3
+
+
+def nearest_pose(pose: FloatArray) -> FloatArray:
+    """A (4, 4) pose with its rotation part replaced by the nearest rotation (posegraph.project_to_rotation)."""
+    out = np.array(pose, dtype=np.float64)
+    out[:3, :3] = project_to_rotation(out[:3, :3])
+    return out
+
+
 def _saved_pose(value: Any) -> FloatArray:
-    """A pose from a calibration file: a rotation part within 1e-3 of one (a file edited by hand, with a few
-    decimals) becomes the nearest rotation, then the engine's own check (_check_pose)."""
+    """A pose from a calibration file: a rotation part within HAND_ROTATION_TOLERANCE of one (a file edited by
+    hand) becomes the nearest rotation, then the engine's own check (_check_pose)."""
     pose = np.array(value, dtype=np.float64)
     if pose.shape == (4, 4) and np.all(np.isfinite(pose)):
         rotation = pose[:3, :3]
-        if np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) and np.linalg.det(rotation) > 0:
-            u, _, vt = np.linalg.svd(rotation)
-            pose[:3, :3] = u @ vt
+        if np.allclose(rotation @ rotation.T, np.eye(3), atol=HAND_ROTATION_TOLERANCE) and np.linalg.det(rotation) > 0:
+            pose = nearest_pose(pose)
     return _check_pose(pose, "world_from_sensor")
 
 
