@@ -666,6 +666,18 @@ def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, A
     return {**options, "calibration_path": None}
 
 
+def _recorded_max_sensors(metadata: dict[str, dict[str, str]]) -> int:
+    """The live hub's max_sensors, so a replay refuses the HELLOs it refused (the packets were recorded before
+    ingest judged them); the default for a recording that does not say."""
+    from mocap_hub.ingest import MAX_SENSORS
+
+    try:
+        value = json.loads(metadata.get("mocap-hub", {}).get("config", "{}")).get("max_sensors")
+    except (ValueError, RecursionError, AttributeError):  # (not JSON, or not an object: warned about elsewhere)
+        return MAX_SENSORS
+    return value if type(value) is int and 1 <= value <= 256 else MAX_SENSORS
+
+
 def _engine_options_of(settings: dict[str, Any]) -> dict[str, Any]:
     """The engine options of these hub settings, checked by both HubConfig and EngineConfig (HubConfig lets some
     wrong types through, e.g. an integer for potential_references); TypeError or ValueError if refused."""
@@ -738,7 +750,7 @@ def replay(
             engine_options = _recorded_engine_options(reader.metadata)
             engine_options.update(options)
             engine = factory(engine_options, now_ns)
-            ingest = Ingest(engine, now_ns=now_ns)
+            ingest = Ingest(engine, now_ns=now_ns, max_sensors=_recorded_max_sensors(reader.metadata))
         assert ingest is not None  # for mypy: set together with engine
         clock_ns[0] = message.log_time_ns
         if regrid_period_ns is not None:

@@ -375,3 +375,13 @@ def test_a_recording_the_disk_stopped_counts_what_it_holds(tmp_path: Path) -> No
     claimed, readable, error = result.stdout.split()
     assert error == "OSError" and 0 < int(readable) < 600
     assert int(claimed) == int(readable)
+
+
+def test_a_replay_refuses_the_sensors_the_live_hub_refused(tmp_path: Path) -> None:
+    # The HELLOs are recorded as packets before ingest judges them: a replay with the default max_sensors once took
+    # the third sensor that a hub with max_sensors = 2 had refused.
+    path, service = _record_session(tmp_path, duration_s=1.0, max_sensors=2)
+    live = sorted(service.ingest.sensors)
+    assert len(live) == 2
+    replayed = {view.sensor_id for _, tick in replay(path) if tick is not None for view in tick[2].sensors}
+    assert sorted(replayed) == live
