@@ -152,10 +152,10 @@ class JsonlParser:
     def _sensor(self, obj: dict[str, Any], line: int) -> SensorRecord:
         sensor, model, topology = obj.get("sensor"), obj.get("model"), obj.get("topology")
         # the ids go on the wire (HELLO) and into eval's JSON output, which both need printable UTF-8
-        if not _is_id_text(sensor):
+        if not _is_id_text(sensor) or "/" in sensor:  # (a HELLO's sensor_id has no "/": a REST API path segment)
             raise self._error(
-                line, f"sensor must be a non-empty string of printable text, at most {MAX_ID_BYTES} UTF-8 bytes, "
-                f"got {sensor!r}"
+                line, f"sensor must be a non-empty string of printable text without '/', at most {MAX_ID_BYTES} "
+                f"UTF-8 bytes, got {sensor!r}"
             )
         if not _is_id_text(model):
             raise self._error(

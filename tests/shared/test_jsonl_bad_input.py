@@ -100,6 +100,7 @@ def test_a_file_that_is_not_gzip_at_all_is_a_reader_error_naming_it(tmp_path: Pa
         (json.dumps({**SENSOR, "sensor": "k2", "model": "m\ud800"}), "model must be a non-empty string"),
         (json.dumps({**SENSOR, "sensor": "k\n2"}), "sensor must be a non-empty string of printable text"),
         (json.dumps({**SENSOR, "sensor": "k" * 65}), "at most 64 UTF-8 bytes"),  # the wire protocol's limit
+        (json.dumps({**SENSOR, "sensor": "rack1/k2"}), "without '/'"),  # a HELLO's sensor id has none
         # a body id the wire protocol cannot carry (uint64) once ended the whole evaluation
         (json.dumps({**_frame(9), "bodies": [{**_frame(9)["bodies"][0], "id": 2**64}]}),  # type: ignore[index]
          "id must be a non-negative integer below 2**64"),
