@@ -34,6 +34,7 @@ from typing import Literal
 
 from mocap_node.sources.base import BodyObservation, SensorFrame, SensorInfo
 from mocap_node.sources.importformat import (
+    BadLines,
     SensorDescription,
     frame_records,
     list_sensors,
@@ -51,7 +52,6 @@ log = logging.getLogger(__name__)
 Pace = Literal["realtime", "fast"]
 PACES = ("realtime", "fast")
 _MAX_KEPT_ERRORS = 100
-_WARN_FIRST = 10  # warn for the first few bad lines of a file, then every 100th
 _READ_BATCH = 32  # frames read from the file per trip to the worker thread
 
 
@@ -198,6 +198,7 @@ class JsonlReplaySource(_PacedReplay):
         self.sensors = {s.info.sensor_id: s for s in list_sensors(self.path)}
         self.sensor = self.sensors[choose_sensor("replay", self.path, sensor_id, self.sensors)]
         super().__init__(self.sensor.info, pace, loop, start_ns, now_ns, sleep)
+        self._bad_lines = BadLines("replay")
 
     def _anchor_ns(self) -> int:
         for record in read_jsonl(self.path, on_error=lambda error: None):
@@ -215,11 +216,10 @@ class JsonlReplaySource(_PacedReplay):
                 yield sensor_frame(record)
 
     def _bad_line(self, error: CorruptLineError) -> None:
-        self.stats.bad_lines += 1
         if len(self.stats.errors) < _MAX_KEPT_ERRORS:
             self.stats.errors.append(error)
-        if self.stats.bad_lines <= _WARN_FIRST or self.stats.bad_lines % 100 == 0:
-            log.warning("replay: skipped a corrupt line (%d so far): %s", self.stats.bad_lines, error)
+        self._bad_lines(error)  # (counted and logged, rate-limited)
+        self.stats.bad_lines = self._bad_lines.count
 
 
 class NtuReplaySource(_PacedReplay):
