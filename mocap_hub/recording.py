@@ -91,8 +91,21 @@ class RecordedMessage:
     sensor_id: str = ""
     type: bytes = b""
 
-    def json(self) -> Any:
-        return json.loads(self.data)
+    def json(self) -> dict[str, Any]:
+        """The message's JSON object (events, fused messages); ValueError saying what it is instead."""
+        return json_object(self.data)
+
+
+def json_object(data: bytes) -> dict[str, Any]:
+    """A recorded message's JSON object; ValueError saying what it is instead (a damaged or foreign file's may be
+    anything)."""
+    try:
+        value = json.loads(data)
+    except (ValueError, RecursionError) as exc:  # (bad UTF-8 and bad JSON are both ValueErrors)
+        raise ValueError(f"not JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"not a JSON object: {data[:40]!r}")
+    return value
 
 
 class Recorder:
@@ -767,7 +780,7 @@ def replay(
             ingest.handle(message.sensor_id.encode(), message.type, message.data, message.log_time_ns)
         elif message.kind == "event":
             try:
-                _apply_event(engine, ingest, _event_of(message), set(options), skipped)
+                _apply_event(engine, ingest, message.json(), set(options), skipped)
             except (TypeError, ValueError, CalibrationError) as exc:  # the engine's refusal, or the event's shape
                 skipped(f"a recorded event at {message.log_time_ns} ns: {exc}")
         elif message.kind == "fused" and regrid_period_ns is None:
@@ -779,17 +792,6 @@ def replay(
     if skipped.count:
         log.warning("replay of %s: %d recorded events (or parts of them) could not be used and were skipped",
                     path, skipped.count)
-
-
-def _event_of(message: RecordedMessage) -> dict[str, Any]:
-    """A recorded event's JSON object; ValueError saying what it is instead."""
-    try:
-        event = json.loads(message.data)
-    except (ValueError, RecursionError) as exc:  # (bad UTF-8 and bad JSON are both ValueErrors)
-        raise ValueError(f"not JSON ({exc})") from None
-    if not isinstance(event, dict):
-        raise ValueError(f"not a JSON object: {message.data[:40]!r}")
-    return event
 
 
 def _string(event: dict[str, Any], key: str, what: str) -> str:

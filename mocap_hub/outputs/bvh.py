@@ -31,7 +31,6 @@ joints_m, bone_length_m, frame_time_s)` any sequence of uniform skeletons.
 
 from __future__ import annotations
 
-import json
 import logging
 import warnings
 from collections.abc import Iterable, Sequence
@@ -339,12 +338,9 @@ def export_bvh(recording: str | Path, bvh_path: str | Path, person_id: int | Non
 def _skeleton_message(data: bytes) -> dict[str, Any]:
     """A recorded /fused message, checked as far as person_track and export_ticks read it; ValueError naming the
     first thing wrong. (Other message types pass: they are left out later.)"""
-    try:
-        message = json.loads(data)
-    except (ValueError, RecursionError) as exc:  # (bad UTF-8 and bad JSON are both ValueErrors)
-        raise ValueError(f"not JSON ({exc})") from None
-    if not isinstance(message, dict):
-        raise ValueError(f"not a JSON object: {data[:40]!r}")
+    from mocap_hub.recording import json_object
+
+    message = json_object(data)
     if message.get("type") != "skeleton":
         return message
     t_tick_ns = message.get("t_tick_ns")
