@@ -267,9 +267,8 @@ def read_lines(path: str | Path, on_error: Callable[[CorruptLineError], None]) -
     """The text lines of a JSON Lines file (`.gz`: gzipped) with their 1-based numbers, any byte-order mark removed.
 
     A line that is not UTF-8 is passed to on_error and skipped. Damage that stops the reading part way (a gzipped
-    file cut short, a bad CRC, bytes after the end) ends the lines, those before it standing: it is logged (once
-    per file, and callers rate-limit what on_error gets) and passed to on_error too, as an error on the first line
-    not read, so that it is counted. A file that cannot be opened, or gives not even one line (not gzip at all,
+    file cut short, a bad CRC, bytes after the end) ends the lines, those before it standing: it is passed to
+    on_error as an error on the first line not read, so that it is counted and logged as the bad lines are. A file that cannot be opened, or gives not even one line (not gzip at all,
     say), raises ReaderError naming it.
     """
     number = 0
@@ -287,8 +286,7 @@ def read_lines(path: str | Path, on_error: Callable[[CorruptLineError], None]) -
             raise ReaderError(f"{path}: cannot read: {exc}") from exc
         why = "ends early" if isinstance(exc, EOFError) else "is damaged here"
         message = f"the file {why} ({exc}); read up to its last whole line, {number}"
-        logger.warning("%s:%d: %s", path, number + 1, message)
-        on_error(CorruptLineError(str(path), number + 1, message))
+        on_error(CorruptLineError(str(path), number + 1, message))  # (on_error logs it: not here as well)
 
 
 def read_jsonl(
