@@ -40,7 +40,7 @@ from mocap_node.sources.importformat import (
     list_sensors,
     sensor_frame,
 )
-from shared.errors import CorruptLineError
+from shared.errors import CorruptLineError, ReaderError
 from shared.readers import ntu
 from shared.readers.jsonl import FrameRecord, read_jsonl
 from shared.topology import KINECT_V2
@@ -154,8 +154,15 @@ class _PacedReplay:
                 close = getattr(file_frames, "close", None)
                 if close is not None:
                     close()
-            if not self._loop or n_frames == 0:
+            if not self._loop:
                 return
+            if n_frames == 0:
+                if self.stats.loops == 0:
+                    return  # (a file with no frame for this sensor ends at once: the agent says why)
+                # The file changed under a looping replay (replaced, emptied, spoilt): an error, so that a
+                # supervisor restarting on failure restarts the node (it once ended "source ended", exit 0).
+                raise ReaderError(f"replay of {self._info.sensor_id}: no frame on pass {self.stats.loops + 1} of a "
+                                  f"looping replay: was the file replaced or damaged?")
             self.stats.loops += 1
             shift_ns += loop_shift_ns
 

@@ -222,3 +222,21 @@ async def test_shipped_kinectmultitrack_replays_two_sensors() -> None:
     fit_median_m = np.median(np.linalg.norm(fitted_side - joints_front[:, torso], axis=-1))
     recorded_median_m = np.median(np.linalg.norm(recorded_side[:, torso] - joints_front[:, torso], axis=-1))
     assert fit_median_m < 0.06 < recorded_median_m
+
+
+async def test_a_looping_replay_whose_file_is_spoilt_fails_instead_of_ending(tmp_path: Path) -> None:
+    # (it once ended "source ended", exit 0, so a supervisor that restarts on failure left the node down)
+    from shared.errors import ReaderError
+
+    path = tmp_path / "take.jsonl"
+    shutil.copy(TWO_SENSORS, path)
+    source = JsonlReplaySource(path, "k2", pace="fast", loop=True)
+    frames = []
+    with pytest.raises(ReaderError, match="looping replay"):
+        async for frame in source:
+            frames.append(frame)
+            if len(frames) == 2:  # during the first pass: the next pass reads the spoilt file
+                lines = path.read_text().splitlines()
+                path.write_text("\n".join(lines[:1] + ["{not json"] * (len(lines) - 1)) + "\n")
+    assert source.stats.loops >= 1 and len(frames) >= 2
+    await source.aclose()
