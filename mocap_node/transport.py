@@ -61,8 +61,11 @@ ZMTP_HEARTBEAT_TIMEOUT_MS = 3000
 # ROUTER without handover that still held our identity on an older connection when this one arrived (a hub stalled
 # past the heartbeat timeout, then resumed) never reads this one, even once the old one is gone. Each redial that
 # did not help doubles the wait, up to REDIAL_MAX_S (a hub that refuses this node on purpose is not dialled hard).
+# A redial onto a hub that is still stalled is such a connection again once the hub resumes, so the cap is what
+# a node may stay unheard after a long stall: at 60 s, 21 s after a 75 s stall ended; one TCP connect every 10 s
+# to a hub that refuses the node is nothing.
 REDIAL_AFTER_HELLOS = 3
-REDIAL_MAX_S = 60.0
+REDIAL_MAX_S = 10.0
 # pyzmq's constants are enums, and arithmetic on them builds a new enum member (microseconds each, at every
 # frame): the link uses them as plain ints.
 _EVENTS = int(zmq.EVENTS)
