@@ -645,15 +645,7 @@ def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, A
     that today's checks refuse (an older hub's range, or a damaged file) is left out, with a warning."""
     from mocap_hub.config import FIELDS
 
-    try:
-        recorded = json.loads(metadata.get("mocap-hub", {}).get("config", "{}"))
-    except (ValueError, RecursionError):
-        log.warning("replay: the recorded settings are not JSON; using the defaults")
-        recorded = {}
-    if not isinstance(recorded, dict):
-        log.warning("replay: the recorded settings are a JSON %s, not an object; using the defaults",
-                    type(recorded).__name__)
-        recorded = {}
+    recorded = _recorded_settings(metadata, warn=True)
     known: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in recorded.items() if k in FIELDS}
     if "ray_bias_mm" not in known:
         # Made before the hub corrected the trackers' ray bias (or saying nothing): it fused without, and its
@@ -679,16 +671,32 @@ def _recorded_engine_options(metadata: dict[str, dict[str, str]]) -> dict[str, A
     return {**options, "calibration_path": None}
 
 
+def _recorded_settings(metadata: dict[str, dict[str, str]], warn: bool = False) -> dict[str, Any]:
+    """The hub settings a recording says it was made with ({} when it says none, or nothing readable)."""
+    try:
+        recorded = json.loads(metadata.get("mocap-hub", {}).get("config", "{}"))
+    except (ValueError, RecursionError):
+        if warn:
+            log.warning("replay: the recorded settings are not JSON; using the defaults")
+        return {}
+    if not isinstance(recorded, dict):
+        if warn:
+            log.warning("replay: the recorded settings are a JSON %s, not an object; using the defaults",
+                        type(recorded).__name__)
+        return {}
+    return recorded
+
+
 def _recorded_max_sensors(metadata: dict[str, dict[str, str]]) -> int:
     """The live hub's max_sensors, so a replay refuses the HELLOs it refused (the packets were recorded before
-    ingest judged them); the default for a recording that does not say."""
-    from mocap_hub.ingest import MAX_SENSORS
+    ingest judged them); the default for a recording that does not say, or says something today's checks refuse."""
+    from mocap_hub.config import HubConfig
 
+    value = _recorded_settings(metadata).get("max_sensors", HubConfig.max_sensors)
     try:
-        value = json.loads(metadata.get("mocap-hub", {}).get("config", "{}")).get("max_sensors")
-    except (ValueError, RecursionError, AttributeError):  # (not JSON, or not an object: warned about elsewhere)
-        return MAX_SENSORS
-    return value if type(value) is int and 1 <= value <= 256 else MAX_SENSORS
+        return HubConfig(max_sensors=value).max_sensors
+    except (TypeError, ValueError):
+        return HubConfig.max_sensors
 
 
 def _engine_options_of(settings: dict[str, Any]) -> dict[str, Any]:
