@@ -627,7 +627,7 @@ class FusionEngine:
             may_create[ref_index] = True
         person_index = self._tracker.associate(
             t, sensor_ids, s_of, aligned.body_id, world[:, ROOT] if n else np.zeros((0, 3)), size, calibrated,
-            may_create,
+            may_create, facing_deg=(aligned.alpha_deg, aligned.beta_deg),
         )  # fmt: skip
         persons = list(self._tracker.persons)
         n_persons = len(persons)

@@ -9,7 +9,8 @@ the fused persons:
 - an uncalibrated sensor's bodies (before calibration: no common frame) by size: the total tracked bone length,
   again by Hungarian assignment, also with the pairing bonus; a single body with a single person just pairs;
 - unmatched bodies of sensors allowed to create persons (the reference, and locked sensors) become new persons,
-  one per cluster of nearby unmatched bodies. A new person takes the id of a person who left recently if their
+  one per cluster of nearby unmatched bodies; a body whose own skeleton is turned sideways (the caller's
+  may_start) waits up to BIRTH_WAIT_S for a better view first. A new person takes the id of a person who left recently if their
   bone lengths agree (someone leaving and coming back keeps their id), else a new id.
 
 A person not seen for `lost_after_s` leaves; the tracker remembers them for `forget_after_s`.
@@ -47,6 +48,17 @@ BONE_HISTORY = 240
 BONE_MIN_SAMPLES = 10
 BONE_REFRESH_TICKS = 30
 BONE_ROWS_PER_TICK = 4
+#: A person's left and right are those of the view that starts them: flip repair judges every later view
+#: against that person. A tracker seeing someone side-on (90-120 deg) mirrors them at random (SENSORS.md), and
+#: its skeleton then looks turned 60-90 deg: a body whose own facing angles (associate's facing_deg: the
+#: node's alpha and beta) are not both within BIRTH_FACING_DEG starts a person only once it has waited
+#: BIRTH_WAIT_S unmatched, unless it turns to a better view first. pair30 two_people seed 1: the actor behind,
+#: first seen side-on and mirrored, was born with its labels swapped and kept them for 15 s (463 mirrored output
+#: frames; 155.7 mm against the reference alone's 79.5).
+BIRTH_FACING_DEG = 60.0
+BIRTH_WAIT_S = 1.0
+#: a body unmatched again after this long starts its wait over
+_WAIT_GAP_NS = 200_000_000
 #: up to this many (body, person) pairs a tick, the first match is worked out in Python floats (cheaper than numpy
 #: calls on so few)
 _MATCH_IN_PYTHON = 64
@@ -160,11 +172,15 @@ class PersonTracker:
         sticky_bonus_m: float = STICKY_BONUS_M,
         lost_after_s: float = LOST_AFTER_S,
         forget_after_s: float = FORGET_AFTER_S,
+        birth_wait_s: float = BIRTH_WAIT_S,
     ) -> None:
         self.gate_m = float(gate_m)
         self.sticky_bonus_m = float(sticky_bonus_m)
         self.lost_after_ns = int(lost_after_s * 1e9)
         self.forget_after_ns = int(forget_after_s * 1e9)
+        self.birth_wait_ns = int(birth_wait_s * 1e9)
+        # (sensor_id, body_id) -> (when it began waiting to start a person, when it last waited)
+        self._waiting: dict[tuple[str, int], tuple[int, int]] = {}
         self.persons: list[Person] = []
         self._lost: list[_Lost] = []
         self._next_id = 0
@@ -207,14 +223,16 @@ class PersonTracker:
         size_m: FloatArray,
         calibrated: npt.NDArray[np.bool_],
         may_create: npt.NDArray[np.bool_],
+        facing_deg: tuple[FloatArray, FloatArray] | None = None,
     ) -> IntArray:
         """Assign N sensor bodies to persons, creating and retiring persons as needed.
 
         body_sensor: (N,) index into sensor_ids; body_ids: (N,) each sensor's own body id; roots_world_m: (N, 3)
         Spine in the world frame (NaN for uncalibrated sensors); size_m: (N,) total tracked bone length, for the
         size heuristic; calibrated: (S,) whether each sensor has a usable world transform; may_create: (S,)
-        whose unmatched bodies may start a person. Returns (N,) the index in self.persons of each body's person,
-        -1 for unassigned bodies.
+        whose unmatched bodies may start a person; facing_deg: (alpha, beta), each (N,), the bodies' own facing
+        angles (None: every body may start a person at once; else BIRTH_FACING_DEG). Returns (N,) the index in self.persons of each body's
+        person, -1 for unassigned bodies.
         """
         self._retire(t_ns)
         n = len(body_sensor)
@@ -253,6 +271,8 @@ class PersonTracker:
             if unmatched.any()
             else np.zeros(0, dtype=np.intp)
         )
+        if facing_deg is not None and len(fresh):
+            fresh = self._ready_to_start(t_ns, keys, fresh, facing_deg)
         new_roots: list[FloatArray] = []
         new_index: list[int] = []
         for b in fresh:
@@ -284,6 +304,29 @@ class PersonTracker:
             self._written = None
         self._update_sizes(assigned, size_m)
         return assigned
+
+    def _ready_to_start(
+        self, t_ns: int, keys: list[tuple[str, int]], fresh: IntArray, facing_deg: tuple[FloatArray, FloatArray]
+    ) -> IntArray:
+        """The bodies of fresh (unmatched, of creating sensors) that start persons this tick: those facing their
+        sensor within BIRTH_FACING_DEG (upper and lower body), and those that waited BIRTH_WAIT_S unmatched."""
+        alpha, beta = (np.abs(np.asarray(a, dtype=np.float64)[fresh]).tolist() for a in facing_deg)
+        waiting = self._waiting
+        ready = []
+        for b, a, c in zip(fresh.tolist(), alpha, beta, strict=True):  # a few new bodies at most
+            key = keys[b]
+            since, last = waiting.get(key, (t_ns, t_ns))
+            if t_ns - last > _WAIT_GAP_NS:
+                since = t_ns
+            if (a <= BIRTH_FACING_DEG and c <= BIRTH_FACING_DEG) or t_ns - since >= self.birth_wait_ns:
+                waiting.pop(key, None)
+                ready.append(b)
+            else:
+                waiting[key] = (since, t_ns)
+        if len(waiting) > 64:
+            for key in [k for k, (_, last) in waiting.items() if t_ns - last > _WAIT_GAP_NS]:
+                del waiting[key]
+        return np.array(ready, dtype=np.intp)
 
     def _write_pairing(self, keys: list[tuple[str, int]], ids: list[int], previous_ids: list[int]) -> None:
         """Pair every body (keys) with its person id (ids): nothing to write when these keys got the same ids last

@@ -282,3 +282,44 @@ def test_forgetting_a_sensor_drops_the_persons_only_it_saw() -> None:
     index = tracker.associate(TICK_NS, IDS, sensors, bodies, roots, sizes, calibrated, calibrated)
     assert [p.person_id for p in tracker.persons] == [ids[0]]
     np.testing.assert_array_equal(index, [0, 0, 0])
+
+
+def _start(tracker: PersonTracker, t_ns: int, alpha_deg: float, beta_deg: float, body_id: int = 3) -> int:
+    """One body of the creating sensor s0 with its own facing angles; returns how many persons there are."""
+    tracker.associate(t_ns, IDS, np.array([0]), np.array([body_id]), np.array([[0.0, 1.0, 2.5]]), np.array([3.0]),
+                      np.ones(3, bool), np.array([True, False, False]),
+                      facing_deg=(np.array([alpha_deg]), np.array([beta_deg])))  # fmt: skip
+    return len(tracker.persons)
+
+
+def test_a_body_facing_its_sensor_starts_a_person_at_once() -> None:
+    assert _start(PersonTracker(), 0, 10.0, -20.0) == 1
+
+
+@pytest.mark.parametrize(("alpha", "beta"), [(80.0, 10.0), (10.0, -75.0), (math.nan, 0.0)])
+def test_a_body_turned_sideways_waits_before_it_starts_a_person(alpha: float, beta: float) -> None:
+    """A side view's labels are a coin toss (the trackers mirror at 90-120 deg), and a person keeps the labels of
+    the view that starts it: a body turned past BIRTH_FACING_DEG (or not known) starts one only after
+    BIRTH_WAIT_S unmatched."""
+    tracker = PersonTracker()
+    wait_ticks = math.ceil(persons_module.BIRTH_WAIT_S * 1e9 / TICK_NS)
+    counts = [_start(tracker, k * TICK_NS, alpha, beta) for k in range(wait_ticks + 1)]
+    assert counts[:wait_ticks] == [0] * wait_ticks
+    assert counts[wait_ticks] == 1
+
+
+def test_a_waiting_body_that_turns_to_its_sensor_starts_a_person_then() -> None:
+    tracker = PersonTracker()
+    assert [_start(tracker, k * TICK_NS, 85.0, 85.0) for k in range(5)] == [0] * 5
+    assert _start(tracker, 5 * TICK_NS, 40.0, 30.0) == 1
+
+
+def test_a_body_gone_for_a_while_waits_afresh() -> None:
+    """The wait counts while the body keeps waiting: one seen turned sideways long ago, gone, and back turned
+    sideways waits the whole time again (its old wait says nothing about this view)."""
+    tracker = PersonTracker()
+    wait_ticks = math.ceil(persons_module.BIRTH_WAIT_S * 1e9 / TICK_NS)
+    assert _start(tracker, 0, 85.0, 85.0) == 0
+    back = 2 * wait_ticks * TICK_NS
+    counts = [_start(tracker, back + k * TICK_NS, 85.0, 85.0) for k in range(wait_ticks)]
+    assert counts == [0] * wait_ticks
