@@ -298,6 +298,35 @@ def rigid_error(estimate: npt.ArrayLike, truth: npt.ArrayLike) -> tuple[FloatArr
     return np.where(bad, np.nan, rotation_deg), np.where(bad, np.nan, translation_mm)
 
 
+def rigid_fit(source: npt.ArrayLike, target: npt.ArrayLike) -> FloatArray:
+    """(4, 4) the rigid transform T minimising sum |target - T source|^2 (Kabsch: the SVD of the centred points'
+    cross-covariance, no reflection). source, target: (N, 3) corresponding points, N >= 3 not all on a line."""
+    p = np.asarray(source, dtype=np.float64)
+    q = np.asarray(target, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or q.shape != p.shape or len(p) < 3:
+        raise ValueError(f"rigid_fit: source and target must be the same (N >= 3, 3); got {p.shape} and {q.shape}")
+    p_mean, q_mean = p.mean(axis=0), q.mean(axis=0)
+    u, _, vt = np.linalg.svd((p - p_mean).T @ (q - q_mean))
+    flip = np.sign(np.linalg.det(vt.T @ u.T))
+    rotation = vt.T @ np.diag([1.0, 1.0, flip]) @ u.T
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    out[:3, 3] = q_mean - rotation @ p_mean
+    return out
+
+
+def labels_swapped(estimate_m: npt.ArrayLike, truth_m: npt.ArrayLike) -> BoolArray:
+    """(...,) skeletons (..., 20, 3) whose left/right joints lie nearer the true ones with their labels swapped
+    (mean distance over the lateral joints known); False where none is known. Shapes broadcast."""
+    e = np.asarray(estimate_m, dtype=np.float64)
+    t = np.asarray(truth_m, dtype=np.float64)
+    lateral = np.flatnonzero(UNIFORM.mirror != np.arange(UNIFORM.n_joints))
+    as_labelled = _nanmean(np.linalg.norm(e[..., lateral, :] - t[..., lateral, :], axis=-1), axis=-1)
+    swapped = _nanmean(np.linalg.norm(e[..., UNIFORM.mirror[lateral], :] - t[..., lateral, :], axis=-1), axis=-1)
+    with np.errstate(invalid="ignore"):
+        return np.asarray(swapped < as_labelled)
+
+
 def time_to_hold_s(t_s: npt.ArrayLike, ok: npt.ArrayLike, since_s: float = -math.inf) -> float:
     """Seconds from since_s until ok became True and stayed True to the end (NaN if it never settles).
 

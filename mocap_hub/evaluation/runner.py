@@ -33,7 +33,7 @@ from mocap_hub.offline import OfflineRun, node_frame, run_offline
 from mocap_node.sim import Scenario, SimulatedRoom
 from mocap_node.sources.base import SensorFrame, SensorInfo
 from shared import protocol
-from shared.topology import ROOT
+from shared.topology import ROOT, JointStatus
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -53,6 +53,8 @@ DEFAULT_DURATION_S = {
 #: issue 7's calibration targets (robust method): typical and ideal presets
 CALIBRATION_TARGETS = {"typical": (1.0, 50.0), "ideal": (0.05, 1.0)}
 _ACTOR_GATE_M = 0.5  # a sensor body farther than this from every actor's true Spine is no actor's
+#: issue 7 asks for calibration on target within 2 s: the batch fit (_batch_fit) says what those 2 s of data allow
+BATCH_FIT_WINDOW_S = 2.0
 _REPLAY_LATENCY_NS = 30_000_000
 _REPLAY_PING_NS = 500_000_000
 
@@ -111,17 +113,22 @@ class _RecordingEngine(FusionEngine):
 
     def __init__(self, config: EngineConfig, on_tick: Callable[[], None] | None = None) -> None:
         super().__init__(config)
-        self.aligned_history: list[tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray]] = []
+        #: per tick (sensor slot, body id, joints (N, 20, 3), status (N, 20)) of the aligned skeletons
+        self.aligned_history: list[
+            tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray, npt.NDArray[np.int8]]
+        ] = []
         self._on_tick = on_tick
 
     def tick(self, t_tick_hub_ns: int | None = None) -> FusedTick:
         result = super().tick(t_tick_hub_ns)
         aligned = self.last_aligned
         if aligned is None:
-            self.aligned_history.append((np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 20, 3))))
+            self.aligned_history.append(
+                (np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 20, 3)), np.zeros((0, 20), np.int8))
+            )
         else:
             self.aligned_history.append(
-                (aligned.sensor_index.copy(), aligned.body_id.copy(), aligned.joints_m.copy())
+                (aligned.sensor_index.copy(), aligned.body_id.copy(), aligned.joints_m.copy(), aligned.status.copy())
             )
         if self._on_tick is not None:
             self._on_tick()
@@ -282,30 +289,91 @@ def _without_truth(ticks: Sequence[FusedTick], sensor_ids: Sequence[str], rate_h
 
 
 # --- the simulated case -----------------------------------------------------------------------------------------
-def _single_sensor_rows(
+def _actor_rows(
     run: OfflineRun, engine: _RecordingEngine, sensor_ids: Sequence[str], actor_roots: FloatArray
-) -> FloatArray:
-    """(S, T, A, 20, 3) each sensor's own skeleton of each actor in the room, through its true extrinsics,
-    NaN where it has none. The sensor body nearest an actor's true Spine (within 0.5 m) stands for that actor."""
+) -> npt.NDArray[np.intp]:
+    """(S, T, A) which row of each tick's aligned skeletons (engine.aligned_history) stands for each actor in each
+    sensor's view, -1 for none: the sensor body nearest the actor's true Spine (within 0.5 m) through the sensor's
+    true extrinsics."""
     n_ticks, n_actors = run.truth_m.shape[:2]
     slots = engine.sensor_slots()
-    out = np.full((len(sensor_ids), n_ticks, n_actors, 20, 3), np.nan)
+    out = np.full((len(sensor_ids), n_ticks, n_actors), -1, dtype=np.intp)
     where = {sid: k for k, sid in enumerate(sensor_ids)}
     poses = {sid: run.room.true_world_from_sensor(sid, int(run.t_sample_true_ns[0])) for sid in sensor_ids}
     moves = bool(run.room.scenario.sensor_moves)
-    for i, (sensor_index, _, joints) in enumerate(engine.aligned_history[-n_ticks:]):
+    for i, (sensor_index, _, joints, _) in enumerate(engine.aligned_history[-n_ticks:]):
         for s_slot in np.unique(sensor_index).tolist():
             sid = slots[s_slot]
             k = where[sid]
             pose = run.room.true_world_from_sensor(sid, int(run.t_sample_true_ns[i])) if moves else poses[sid]
-            room = _transform(joints[sensor_index == s_slot], pose)  # (B, 20, 3)
-            distance = np.linalg.norm(room[:, None, ROOT] - actor_roots[i][None], axis=-1)  # (B, A)
+            rows = np.flatnonzero(sensor_index == s_slot)
+            room = _transform(joints[rows, ROOT], pose)  # (B, 3)
+            distance = np.linalg.norm(room[:, None] - actor_roots[i][None], axis=-1)  # (B, A)
             for a in range(n_actors):
                 if not np.isfinite(distance[:, a]).any():
                     continue
                 b = int(np.nanargmin(distance[:, a]))
                 if distance[b, a] <= _ACTOR_GATE_M:
-                    out[k, i, a] = room[b]
+                    out[k, i, a] = rows[b]
+    return out
+
+
+def _single_sensor_rows(run: OfflineRun, engine: _RecordingEngine, sensor_ids: Sequence[str],
+                        rows: npt.NDArray[np.intp]) -> FloatArray:
+    """(S, T, A, 20, 3) each sensor's own skeleton of each actor in the room, through its true extrinsics, NaN
+    where it has none; rows: _actor_rows."""
+    n_sensors, n_ticks, n_actors = rows.shape
+    out = np.full((n_sensors, n_ticks, n_actors, 20, 3), np.nan)
+    poses = {sid: run.room.true_world_from_sensor(sid, int(run.t_sample_true_ns[0])) for sid in sensor_ids}
+    moves = bool(run.room.scenario.sensor_moves)
+    for i, (_, _, joints, _) in enumerate(engine.aligned_history[-n_ticks:]):
+        for k, sid in enumerate(sensor_ids):
+            mine = rows[k, i]
+            if (mine < 0).all():
+                continue
+            pose = run.room.true_world_from_sensor(sid, int(run.t_sample_true_ns[i])) if moves else poses[sid]
+            for a in np.flatnonzero(mine >= 0).tolist():
+                out[k, i, a] = _transform(joints[mine[a]], pose)
+    return out
+
+
+def _batch_fit(
+    run: OfflineRun, engine: _RecordingEngine, sensor_ids: Sequence[str], anchor_k: int, rows: npt.NDArray[np.intp],
+    singles: FloatArray, t_s: FloatArray, window_s: float = BATCH_FIT_WINDOW_S,
+) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Per non-anchor sensor, what the data of the first window_s allows: one rigid fit (metrics.rigid_fit) of
+    every joint the sensor and the anchor both track in that time, onto the anchor's, from the views of each
+    actor whose labels are right (oracle: the ground truth says which views are mirrored, which the engine
+    must find out), its error as the sensor's pose error (rotation deg, translation mm) and the joints used.
+    None for a sensor that never saw an actor at the same time as the anchor."""
+    n_ticks = rows.shape[1]
+    history = engine.aligned_history[-n_ticks:]
+    swapped = metrics.labels_swapped(singles, run.truth_m[None])  # (S, T, A)
+    window = np.flatnonzero(t_s <= window_s)
+    anchor_pose = run.room.true_world_from_sensor(sensor_ids[anchor_k], int(run.t_sample_true_ns[0]))
+    out: dict[str, dict[str, Any]] = {}
+    for k, sid in enumerate(sensor_ids):
+        if k == anchor_k:
+            continue
+        source, target = [], []
+        for i in window.tolist():
+            _, _, joints, status = history[i]
+            for a in np.flatnonzero((rows[k, i] >= 0) & (rows[anchor_k, i] >= 0)).tolist():
+                if swapped[k, i, a] or swapped[anchor_k, i, a]:
+                    continue
+                mine, theirs = rows[k, i, a], rows[anchor_k, i, a]
+                both = (status[mine] == JointStatus.TRACKED) & (status[theirs] == JointStatus.TRACKED)
+                source.append(joints[mine][both])
+                target.append(joints[theirs][both])
+        used = int(sum(len(p) for p in source))
+        if used < 3:
+            out[sid] = {"rotation_error_deg": None, "translation_error_mm": None, "joint_pairs": used}
+            continue
+        anchor_from_sensor = metrics.rigid_fit(np.concatenate(source), np.concatenate(target))
+        truth = run.room.true_world_from_sensor(sid, int(run.t_sample_true_ns[0]))
+        rotation, translation = metrics.rigid_error(anchor_pose @ anchor_from_sensor, truth)
+        out[sid] = {"rotation_error_deg": _num(rotation, 4), "translation_error_mm": _num(translation, 2),
+                    "joint_pairs": used}  # fmt: skip
     return out
 
 
@@ -411,7 +479,7 @@ def _paper_5_1(
         synced_b = singles[k, :, 0]
         # C: the same local skeleton through the estimated calibration, then the engine world onto the room
         synced_c = np.full((n_ticks, 20, 3), np.nan)
-        for i, (sensor_index, _, joints) in enumerate(engine.aligned_history[-n_ticks:]):
+        for i, (sensor_index, _, joints, _) in enumerate(engine.aligned_history[-n_ticks:]):
             if not np.isfinite(synced_b[i]).any():
                 continue
             rows = np.flatnonzero(np.array([slots[j] == sid for j in sensor_index.tolist()], dtype=bool))
@@ -488,7 +556,8 @@ def evaluate_run(run: OfflineRun, engine: _RecordingEngine, spec: SimulationSpec
     anchor_k = sensor_ids.index(anchor) if anchor in sensor_ids else 0
     truth = run.truth_m  # (T, A, 20, 3)
     fused_room, matches = _fused_rows(run, room_from_world(run))
-    singles = _single_sensor_rows(run, engine, sensor_ids, truth[:, :, ROOT])  # (S, T, A, 20, 3)
+    actor_rows = _actor_rows(run, engine, sensor_ids, truth[:, :, ROOT])  # (S, T, A)
+    singles = _single_sensor_rows(run, engine, sensor_ids, actor_rows)  # (S, T, A, 20, 3)
 
     settled = t_s >= spec.settle_s
     anchor_position = run.room.true_world_from_sensor(sensor_ids[anchor_k], 0)[:3, 3]
@@ -519,6 +588,8 @@ def evaluate_run(run: OfflineRun, engine: _RecordingEngine, spec: SimulationSpec
 
     calibration, calibration_series = _calibration_section(run, sensor_ids, views, t_s, config.calibration_method,
                                                            spec.preset)  # fmt: skip
+    for sid, fit in _batch_fit(run, engine, sensor_ids, anchor_k, actor_rows, singles, t_s).items():
+        calibration[sid]["batch_fit_2s"] = fit
     paper_5_1, paper_series = _paper_5_1(singles, views, run, engine, sensor_ids, anchor_k)
     fused_actor0 = fused_room[:, 0]
     dt_s = 1.0 / config.output_rate_hz

@@ -175,8 +175,13 @@ def _issue7_targets(results: dict[str, Evaluation]) -> list[list[str]]:
                 met = t <= 2.0 and deg <= max_deg and mm <= max_mm if method == "robust" else None
                 label = (f"calibration ({preset}): <= {max_deg} deg and <= {max_mm:g} mm within 2 s, and held"
                          + ("" if method == "robust" else " (paper: reported beside)"))  # fmt: skip
+                # (the sensors with a common view: the others are placed through them)
+                fits = [f for c in cal.values() if (f := c.get("batch_fit_2s") or {}).get("rotation_error_deg") is not None]
+                bound = (f"; an oracle batch fit of the first 2 s: worst {fmt(_worst([f.get('rotation_error_deg') for f in fits]), ' deg', 3)}"
+                         f" / {fmt(_worst([f.get('translation_error_mm') for f in fits]), ' mm', 1)}"
+                         if method == "robust" else "")  # fmt: skip
                 _target(rows, label, key, f"on target after {fmt(t, ' s', 2)}; worst from 2 s {fmt(deg, ' deg', 3)} / "
-                                          f"{fmt(mm, ' mm', 1)}", met)  # fmt: skip
+                                          f"{fmt(mm, ' mm', 1)}{bound}", met)  # fmt: skip
     for rig, suffix in (("arc3", ""), ("arc3", "-refk1"), ("ring4", "")):
         for method in ("robust", "paper"):
             key = f"{rig}-sensor_moved-typical-{method}{suffix}"
@@ -256,8 +261,17 @@ def _calibration_rows(runs: list[SuiteRun], results: dict[str, Evaluation]) -> l
                 fmt(c["max_rotation_error_after_2s_deg"], "", 3), fmt(c["max_translation_error_after_2s_mm"], "", 1),
                 fmt(c["final_rotation_error_deg"], "", 3), fmt(c["final_translation_error_mm"], "", 1),
                 fmt(c.get("relock_s"), "", 2) if "moved_at_s" in c else "",
+                _batch_fit_cell(c.get("batch_fit_2s")),
             ])  # fmt: skip
     return rows
+
+
+def _batch_fit_cell(fit: dict[str, Any] | None) -> str:
+    if not fit:
+        return ""
+    if fit.get("rotation_error_deg") is None:
+        return "no common view"
+    return f"{fmt(fit['rotation_error_deg'], '', 3)} / {fmt(fit['translation_error_mm'], '', 1)}"
 
 
 def _paper_rows(runs: list[SuiteRun], results: dict[str, Evaluation]) -> list[list[str]]:
@@ -377,10 +391,14 @@ def render_report(runs: list[SuiteRun], results: dict[str, Evaluation], kmt: Eva
         "",
         "Per non-anchor sensor: final state, time to the first LOCKED state (s), time until the error reaches the "
         "target (typical 1 deg / 50 mm, ideal 0.05 deg / 1 mm) and holds to the end (s), the worst error from 2 s on "
-        "(deg / mm; 3 s after a bump spared), the final error, and after a bump the re-lock time (s).",
+        "(deg / mm; 3 s after a bump spared), the final error, after a bump the re-lock time (s), and what the first "
+        "2 s of data allow: one rigid fit (Kabsch) of every joint the sensor and the anchor both track in those 2 s, "
+        "from the views whose labels are right (the ground truth says which are mirrored, which the engine must find "
+        "out), its error in deg / mm ('no common view': never an unmirrored view of an actor at the same time as "
+        "the anchor; the engine places such a sensor through the others).",
         "",
         markdown_table(["run", "sensor", "state", "lock", "on target", "worst deg", "worst mm", "final deg",
-                        "final mm", "re-lock"], _calibration_rows(runs, results)),
+                        "final mm", "re-lock", "batch fit 2 s"], _calibration_rows(runs, results)),
         "",
         "## The paper's metric (5.1)",
         "",

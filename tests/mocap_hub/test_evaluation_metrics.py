@@ -159,6 +159,26 @@ def test_rigid_error_of_a_known_perturbation() -> None:
     assert math.isnan(rotation_deg[1]) and math.isnan(translation_mm[1])
 
 
+def test_rigid_fit_recovers_a_transform_and_refuses_too_few_points(rng: np.random.Generator) -> None:
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("zyx", [20.0, -35.0, 5.0], degrees=True).as_matrix()
+    truth[:3, 3] = (0.4, -1.0, 2.5)
+    source = rng.normal(0.0, 0.5, (40, 3))
+    target = source @ truth[:3, :3].T + truth[:3, 3]
+    np.testing.assert_allclose(metrics.rigid_fit(source, target), truth, atol=1e-9)
+    # a reflection fits mirrored points better, but is not a pose: the fit stays a rotation
+    mirrored = target * np.array([1.0, 1.0, -1.0])
+    assert np.linalg.det(metrics.rigid_fit(source, mirrored)[:3, :3]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="rigid_fit"):
+        metrics.rigid_fit(source[:2], target[:2])
+
+
+def test_labels_swapped_finds_a_skeleton_with_left_and_right_exchanged() -> None:
+    truth = _skeletons(1)[0]
+    assert metrics.labels_swapped(np.stack([truth + 0.02, truth[UNIFORM.mirror]]), truth).tolist() == [False, True]
+    assert not metrics.labels_swapped(np.full((20, 3), np.nan), truth)
+
+
 def test_time_to_hold_and_to_first() -> None:
     t = np.arange(10.0)
     ok = np.array([0, 0, 1, 0, 1, 1, 1, 1, 1, 1], dtype=bool)

@@ -69,6 +69,14 @@ def test_json_has_the_documented_keys(short_run: dict[str, Any]) -> None:
     assert s["accuracy"]["fused"]["mpjpe_mm"] < 60.0
     assert s["accuracy"]["best_single"]["mpjpe_mm"] <= s["accuracy"]["reference_alone"]["mpjpe_mm"] + 1e-6
     assert s["calibration"][s["reference_sensor"]]["anchor"] is True
+    # what the first 2 s of (ideal) data allow: a batch fit onto the anchor within hundredths of a degree
+    for sid, c in s["calibration"].items():
+        if c["anchor"]:
+            assert "batch_fit_2s" not in c
+            continue
+        fit = c["batch_fit_2s"]
+        assert fit["joint_pairs"] > 200, sid
+        assert fit["rotation_error_deg"] < 0.05 and fit["translation_error_mm"] < 2.0, (sid, fit)
     assert s["clock"]["samples"] == 0  # nothing after 5 s in a 3 s run
 
 
