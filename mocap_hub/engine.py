@@ -40,6 +40,7 @@ from mocap_hub.alignment import AlignedBodies, CaptureDejitter, FrameAligner
 from mocap_hub.calibration import CalibrationState, RuntimeCalibrator, SensorCalibration, level_from_tilt
 from mocap_hub.clock import ClockModel
 from mocap_hub.flip import (
+    FeetPrior,
     FlipRepair,
     MotionPrior,
     consensus_forward,
@@ -116,6 +117,8 @@ _QUALITY_SETTLE_TICKS = 8
 #: two sensors whose calibrated positions are closer than this cannot both be right (see _reject_colliding_poses)
 _COLLISION_M = 0.6
 _COLLISION_BLOCK_NS = 3_000_000_000
+_NO_STATUS = np.zeros(N_UNIFORM_JOINTS, dtype=np.int8)  # (UNKNOWN)
+_TRACKED_STATUS = np.int8(JointStatus.TRACKED)
 #: the pose watchdog (see _watch_poses): averaging rate per tick, ticks before judging, limits
 _WATCH_EVERY_TICKS = 3
 _WATCH_RATE = _WATCH_EVERY_TICKS / 30.0
@@ -317,6 +320,8 @@ class FusionEngine:
         self._tracker = PersonTracker()
         self._flip = FlipRepair()
         self._motion = MotionPrior()
+        self._feet = FeetPrior()
+        self._fused_status: dict[int, npt.NDArray[np.int8]] = {}  # person id -> (20,) its last output's statuses
         self._first_alphas: list[FloatArray] = []
         self._first_joints: dict[str, FloatArray] = {}
         self._blocked_until: dict[str, int] = {}
@@ -650,6 +655,13 @@ class FusionEngine:
                 backwards = self._motion.backwards(forward_direction(predicted), walking)
                 predicted = np.where(backwards[:, None, None], predicted[:, UNIFORM.mirror], predicted)
             self._motion.forget(person_keys)
+            # And feet point forwards: a prediction whose feet point against the forward of its labels has them
+            # swapped (a person first seen from behind, turned to the sensors). Its feet no sensor tracked are
+            # where the engine put them, which FeetPrior must not read.
+            statuses = np.array([self._fused_status.get(key, _NO_STATUS) for key in person_keys])
+            turned = self._feet.backwards(person_keys, t, predicted, statuses == _TRACKED_STATUS)
+            if turned.any():
+                predicted = np.where(turned[:, None, None], predicted[:, UNIFORM.mirror], predicted)
 
         # Each person's facing angles to every sensor, from the prediction: upper (alpha) and lower (beta) body in
         # one pass, rows 0..P-1 and P..2P-1 (for flip repair's witnesses and for the ranking).
@@ -798,6 +810,7 @@ class FusionEngine:
                     continue
                 mine = person_index == k
                 self._tracker.observe(t, k, fused[k, ROOT], fused[k], aligned.bone_length_m[mine])
+                self._fused_status[person.person_id] = fused_status[k]
                 lead_k = int(lead[k])
                 out_persons.append(
                     FusedPerson(
@@ -814,6 +827,8 @@ class FusionEngine:
             live = {p.person_id for p in self._tracker.persons}
             for gone in [pid for pid in self._smoothers if pid not in live]:
                 del self._smoothers[gone]
+            for gone in [pid for pid in self._fused_status if pid not in live]:
+                del self._fused_status[gone]
         views = self._sensor_views(
             sensor_ids, report, s_of, aligned.body_id, world, person_index, persons, alpha, beta, rank_upper,
             rank_lower, mirrored, lead, reference,

@@ -618,3 +618,70 @@ class MotionPrior:
             del self._history[key]
         for key in [k for k in self._backwards_ns if k not in alive]:
             del self._backwards_ns[key]
+
+
+#: FeetPrior's joints, gathered at once: the shoulders and hips (right, left) for the forward of the labels,
+#: then the ankles and feet (left, right)
+_FEET_PRIOR_JOINTS = np.array([UNIFORM.index(name) for name in (
+    "ShoulderRight", "ShoulderLeft", "HipRight", "HipLeft", "AnkleLeft", "FootLeft", "AnkleRight", "FootRight")])
+#: A fused skeleton whose feet point this far from the forward direction of its labels faces backwards ...
+FEET_BACKWARDS_COS = -0.5
+#: ... once it has for this long (seconds) without a break.
+FEET_HOLD_S = 0.5
+#: feet shorter than this (m, horizontal, both summed) point nowhere
+_FEET_MIN_M = 0.02
+
+
+class FeetPrior:
+    """Feet point forwards: a fused skeleton whose feet point against the forward direction its left/right labels
+    give has those labels swapped.
+
+    A tracker seeing a back still reports a front, with the labels swapped over the measured positions
+    (SENSORS.md): the feet it reports point away from it, against the reported forward. A person whose views
+    were all taken the wrong way round (one first seen from behind) keeps swapped labels while it faces the
+    sensors; nothing in the fit of the views to it says so, but its feet point backwards. The direction of the
+    feet (ankle to foot, horizontal, both feet summed) is independent of the labels; a person faces backwards
+    once it has, with its feet seen, for FEET_HOLD_S without a break. Keys identify persons across ticks."""
+
+    def __init__(self, hold_s: float = FEET_HOLD_S) -> None:
+        self.hold_ns = int(hold_s * 1e9)
+        self._since: dict[Hashable, int] = {}
+        self.corrections = 0
+
+    def backwards(
+        self, keys: Sequence[Hashable], t_ns: int, joints_m: FloatArray, tracked: npt.ArrayLike | None = None
+    ) -> BoolArray:
+        """(P,) which of the skeletons (P, 20, 3) (Y up) have faced against their feet for hold_s, at t_ns.
+        tracked: (P, 20) bool, the joints some sensor tracked (a foot counts only with its ankle; default all):
+        a foot no sensor sees is where the engine put it, which says nothing. In Python floats: a handful of
+        persons, eight joints each."""
+        points = np.asarray(joints_m, dtype=np.float64).take(_FEET_PRIOR_JOINTS, axis=1).tolist()
+        seen = (np.ones((len(keys), 8), dtype=bool) if tracked is None
+                else np.asarray(tracked, dtype=bool).take(_FEET_PRIOR_JOINTS, axis=1)).tolist()  # fmt: skip
+        result = np.zeros(len(keys), dtype=bool)
+        since = self._since
+        for p, key in enumerate(keys):  # per person (a handful)
+            (srx, _, srz), (slx, _, slz), (hrx, _, hrz), (hlx, _, hlz), *feet = points[p]
+            rx, rz = (srx - slx) + (hrx - hlx), (srz - slz) + (hrz - hlz)  # right, from the labels
+            fx = fz = 0.0
+            for (ax, _, az), (tx, _, tz), ankle_seen, foot_seen in ((feet[0], feet[1], *seen[p][4:6]),
+                                                                      (feet[2], feet[3], *seen[p][6:8])):
+                if ankle_seen and foot_seen and math.isfinite(tx - ax + tz - az):
+                    fx += tx - ax
+                    fz += tz - az
+            # forward = up x right = (right_z, 0, -right_x): cos of its angle with the feet
+            norms = math.hypot(rx, rz) * math.hypot(fx, fz)
+            against = (math.hypot(fx, fz) >= _FEET_MIN_M and math.isfinite(norms) and norms > 0.0
+                       and (rz * fx - rx * fz) / norms < FEET_BACKWARDS_COS)  # fmt: skip
+            if against:
+                start = since.setdefault(key, t_ns)
+                if t_ns - start >= self.hold_ns:
+                    result[p] = True
+                    del since[key]
+                    self.corrections += 1
+            else:  # feet unseen, or not against: the hold starts again (it must be unbroken)
+                since.pop(key, None)
+        if len(since) > len(keys):
+            for key in [k for k in since if k not in set(keys)]:
+                del since[key]
+        return result

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from skeletons import standing_skeleton
 
-from mocap_hub.flip import FlipRepair, consensus_forward, forward_direction, lateral_fit_m
+from mocap_hub.flip import (
+    FEET_HOLD_S,
+    FeetPrior,
+    FlipRepair,
+    consensus_forward,
+    forward_direction,
+    lateral_fit_m,
+)
 from shared.topology import UNIFORM
 
 
@@ -156,3 +163,33 @@ def test_a_side_view_noisier_than_a_back_view_turns_no_one_given_the_facing_angl
         turned = wrong.decide([("front", 0), ("back", 0)], _front_and_back_views(rng, truth),
                               np.stack([truth[UNIFORM.mirror]] * 2), facing_deg=np.array([170.0, 10.0]))  # fmt: skip
     assert turned.tolist() == [False, True] and wrong.turned_persons == 1
+
+
+TICK_NS = 33_333_333
+
+
+def _feet_turns(prior: FeetPrior, skeletons: list[np.ndarray], tracked: np.ndarray | None = None) -> list[bool]:
+    """FeetPrior.backwards for one person at 30 Hz, one skeleton a tick."""
+    return [bool(prior.backwards([7], k * TICK_NS, s[None], None if tracked is None else tracked[None])[0])
+            for k, s in enumerate(skeletons)]  # fmt: skip
+
+
+def test_a_person_whose_feet_point_against_its_labels_is_turned_after_the_hold() -> None:
+    """A tracker seeing a back reports a front with the labels swapped over the measured positions: the feet
+    still point the way the person faces, against the forward of the swapped labels."""
+    hold_ticks = int(np.ceil(FEET_HOLD_S * 1e9 / TICK_NS))
+    swapped = standing_skeleton(yaw_deg=30.0)[UNIFORM.mirror]
+    turns = _feet_turns(FeetPrior(), [swapped] * (hold_ticks + 1))
+    assert turns == [False] * hold_ticks + [True]
+    assert not any(_feet_turns(FeetPrior(), [standing_skeleton(yaw_deg=30.0)] * (3 * hold_ticks)))
+
+
+def test_feet_unseen_or_a_break_in_the_hold_turn_no_one() -> None:
+    hold_ticks = int(np.ceil(FEET_HOLD_S * 1e9 / TICK_NS))
+    swapped = standing_skeleton()[UNIFORM.mirror]
+    feet_unseen = np.ones(20, dtype=bool)
+    feet_unseen[[UNIFORM.index("FootLeft"), UNIFORM.index("FootRight")]] = False
+    assert not any(_feet_turns(FeetPrior(), [swapped] * (3 * hold_ticks), feet_unseen))
+    # against, then one tick of agreement, then against again: the hold starts over
+    broken = [swapped] * (hold_ticks - 1) + [standing_skeleton()] + [swapped] * (hold_ticks - 1)
+    assert not any(_feet_turns(FeetPrior(), broken))
