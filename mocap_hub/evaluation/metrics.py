@@ -299,16 +299,15 @@ def rigid_error(estimate: npt.ArrayLike, truth: npt.ArrayLike) -> tuple[FloatArr
 
 
 def rigid_fit(source: npt.ArrayLike, target: npt.ArrayLike) -> FloatArray:
-    """(4, 4) the rigid transform T minimising sum |target - T source|^2 (Kabsch: the SVD of the centred points'
-    cross-covariance, no reflection). source, target: (N, 3) corresponding points, N >= 3 not all on a line."""
+    """(4, 4) the rigid transform T minimising sum |target - T source|^2 (Kabsch on the centred points:
+    scipy's Rotation.align_vectors, a rotation, never a reflection). source, target: (N, 3) corresponding
+    points, N >= 3 not all on a line."""
     p = np.asarray(source, dtype=np.float64)
     q = np.asarray(target, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or q.shape != p.shape or len(p) < 3:
         raise ValueError(f"rigid_fit: source and target must be the same (N >= 3, 3); got {p.shape} and {q.shape}")
     p_mean, q_mean = p.mean(axis=0), q.mean(axis=0)
-    u, _, vt = np.linalg.svd((p - p_mean).T @ (q - q_mean))
-    flip = np.sign(np.linalg.det(vt.T @ u.T))
-    rotation = vt.T @ np.diag([1.0, 1.0, flip]) @ u.T
+    rotation = Rotation.align_vectors(q - q_mean, p - p_mean)[0].as_matrix()
     out = np.eye(4)
     out[:3, :3] = rotation
     out[:3, 3] = q_mean - rotation @ p_mean
