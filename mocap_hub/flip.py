@@ -626,7 +626,15 @@ _FEET_PRIOR_JOINTS = np.array([UNIFORM.index(name) for name in (
     "ShoulderRight", "ShoulderLeft", "HipRight", "HipLeft", "AnkleLeft", "FootLeft", "AnkleRight", "FootRight")])
 #: A fused skeleton whose feet point this far from the forward direction of its labels faces backwards ...
 FEET_BACKWARDS_COS = -0.5
-#: ... once it has for this long (seconds) without a break.
+#: ... once it has for this long (seconds) without a break. Unbroken, because a tracker's view of the back is
+#: noisy (typical: 75 mm per axis on a 10 cm foot) and its feet then point backwards for up to 0.6 s at a time
+#: with the labels right (pair30 turntable seed 3 at 3.0-3.7 s: cos -0.3 to -0.97 a tick, truth +0.8): an
+#: exponential average of the cosine (rate 0.1, below -0.5) or a sum of them (CUSUM) turned right persons over in
+#: typical runs (pair30 turntable seed 3, arc3 walk seed 6, arc3 turntable seed 4: 0 -> 36, 26 -> 57, 1 -> 54
+#: mirrored frames), though either would have turned harsh's mirrored persons sooner (arc3 harsh seeds 1, 3, 4:
+#: 217, 226, 323 mm with the hold; 182, 132, 182 with the average). Measured cosine per tick: typical, labels
+#: right, mean +0.8 (0-5 % of ticks below -0.5), but +0.44 (22 %) with the back to every sensor; harsh, labels
+#: right +0.36, swapped -0.37.
 FEET_HOLD_S = 0.5
 #: feet shorter than this (m, horizontal, both summed) point nowhere
 _FEET_MIN_M = 0.02
