@@ -650,15 +650,19 @@ class FusionEngine:
             # the same wrong way (the actor started with their back to the sensors). People walk forwards: a
             # prediction walking backwards is mirrored, so it is swapped before the views are judged against it.
             person_keys = [p.person_id for p in persons]
+            # the statuses of each person's last output, none for a person no view is assigned to this tick
+            viewed = np.bincount(person_index[person_index >= 0], minlength=n_persons) > 0
+            statuses = np.array([self._fused_status.get(key, _NO_STATUS) if seen else _NO_STATUS
+                                 for key, seen in zip(person_keys, viewed.tolist(), strict=True)])  # fmt: skip
             walking = self._motion.walking_direction(person_keys, t, predicted[:, ROOT])
             if not np.isnan(walking).all():  # nobody walking (the usual case): nobody walks backwards
                 backwards = self._motion.backwards(forward_direction(predicted), walking)
                 predicted = np.where(backwards[:, None, None], predicted[:, UNIFORM.mirror], predicted)
+                statuses = np.where(backwards[:, None], statuses[:, UNIFORM.mirror], statuses)
             self._motion.forget(person_keys)
             # And feet point forwards: a prediction whose feet point against the forward of its labels has them
             # swapped (a person first seen from behind, turned to the sensors). Its feet no sensor tracked are
             # where the engine put them, which FeetPrior must not read.
-            statuses = np.array([self._fused_status.get(key, _NO_STATUS) for key in person_keys])
             turned = self._feet.backwards(person_keys, t, predicted, statuses == _TRACKED_STATUS)
             if turned.any():
                 predicted = np.where(turned[:, None, None], predicted[:, UNIFORM.mirror], predicted)
@@ -807,6 +811,7 @@ class FusionEngine:
         if results is not None:
             for k, person in enumerate(persons):
                 if not observed[k].any():
+                    self._fused_status.pop(person.person_id, None)  # its output is the prediction's
                     continue
                 mine = person_index == k
                 self._tracker.observe(t, k, fused[k, ROOT], fused[k], aligned.bone_length_m[mine])

@@ -668,6 +668,10 @@ class FeetPrior:
                 else np.asarray(tracked, dtype=bool).take(_FEET_PRIOR_JOINTS, axis=1)).tolist()  # fmt: skip
         result = np.zeros(len(keys), dtype=bool)
         since = self._since
+        if since and not since.keys() <= set(keys):
+            # a person gone (or renamed) loses its hold: one coming back must hold again from the start
+            for key in since.keys() - set(keys):
+                del since[key]
         for p, key in enumerate(keys):  # per person (a handful)
             (srx, _, srz), (slx, _, slz), (hrx, _, hrz), (hlx, _, hlz), *feet = points[p]
             rx, rz = (srx - slx) + (hrx - hlx), (srz - slz) + (hrz - hlz)  # right, from the labels
@@ -689,7 +693,4 @@ class FeetPrior:
                     self.corrections += 1
             else:  # feet unseen, or not against: the hold starts again (it must be unbroken)
                 since.pop(key, None)
-        if len(since) > len(keys):
-            for key in [k for k in since if k not in set(keys)]:
-                del since[key]
         return result

@@ -10,7 +10,7 @@ the fused persons:
   again by Hungarian assignment, also with the pairing bonus; a single body with a single person just pairs;
 - unmatched bodies of sensors allowed to create persons (the reference, and locked sensors) become new persons,
   one per cluster of nearby unmatched bodies; a body whose own skeleton is turned sideways (the caller's
-  may_start) waits up to BIRTH_WAIT_S for a better view first. A new person takes the id of a person who left recently if their
+  facing_deg) waits up to BIRTH_WAIT_S for a better view first. A new person takes the id of a person who left recently if their
   bone lengths agree (someone leaving and coming back keeps their id), else a new id.
 
 A person not seen for `lost_after_s` leaves; the tracker remembers them for `forget_after_s`.
@@ -57,8 +57,6 @@ BONE_ROWS_PER_TICK = 4
 #: frames; 155.7 mm against the reference alone's 79.5).
 BIRTH_FACING_DEG = 60.0
 BIRTH_WAIT_S = 1.0
-#: a body unmatched again after this long starts its wait over
-_WAIT_GAP_NS = 200_000_000
 #: up to this many (body, person) pairs a tick, the first match is worked out in Python floats (cheaper than numpy
 #: calls on so few)
 _MATCH_IN_PYTHON = 64
@@ -181,6 +179,8 @@ class PersonTracker:
         self.birth_wait_ns = int(birth_wait_s * 1e9)
         # (sensor_id, body_id) -> (when it began waiting to start a person, when it last waited)
         self._waiting: dict[tuple[str, int], tuple[int, int]] = {}
+        self._last_association_ns: int | None = None
+        self._previous_association_ns: int | None = None
         self.persons: list[Person] = []
         self._lost: list[_Lost] = []
         self._next_id = 0
@@ -235,6 +235,8 @@ class PersonTracker:
         person, -1 for unassigned bodies.
         """
         self._retire(t_ns)
+        # (the time of the association before this one: a body waiting to start a person waits at every one)
+        self._previous_association_ns, self._last_association_ns = self._last_association_ns, t_ns
         n = len(body_sensor)
         if n == 0:
             return np.full(0, -1, dtype=np.intp)
@@ -309,22 +311,26 @@ class PersonTracker:
         self, t_ns: int, keys: list[tuple[str, int]], fresh: IntArray, facing_deg: tuple[FloatArray, FloatArray]
     ) -> IntArray:
         """The bodies of fresh (unmatched, of creating sensors) that start persons this tick: those facing their
-        sensor within BIRTH_FACING_DEG (upper and lower body), and those that waited BIRTH_WAIT_S unmatched."""
+        sensor within BIRTH_FACING_DEG (upper and lower body, those of the two that are known; a body with
+        neither known waits), and those that waited BIRTH_WAIT_S, unmatched at every association since."""
         alpha, beta = (np.abs(np.asarray(a, dtype=np.float64)[fresh]).tolist() for a in facing_deg)
         waiting = self._waiting
+        previous = self._previous_association_ns
         ready = []
         for b, a, c in zip(fresh.tolist(), alpha, beta, strict=True):  # a few new bodies at most
             key = keys[b]
             since, last = waiting.get(key, (t_ns, t_ns))
-            if t_ns - last > _WAIT_GAP_NS:
+            if last != previous:  # not waiting at the association before this one: the wait starts now
                 since = t_ns
-            if (a <= BIRTH_FACING_DEG and c <= BIRTH_FACING_DEG) or t_ns - since >= self.birth_wait_ns:
+            known = [angle for angle in (a, c) if math.isfinite(angle)]
+            facing = bool(known) and max(known) <= BIRTH_FACING_DEG
+            if facing or t_ns - since >= self.birth_wait_ns:
                 waiting.pop(key, None)
                 ready.append(b)
             else:
                 waiting[key] = (since, t_ns)
         if len(waiting) > 64:
-            for key in [k for k, (_, last) in waiting.items() if t_ns - last > _WAIT_GAP_NS]:
+            for key in [k for k, (_, last) in waiting.items() if last != t_ns]:
                 del waiting[key]
         return np.array(ready, dtype=np.intp)
 

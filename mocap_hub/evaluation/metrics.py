@@ -301,12 +301,17 @@ def rigid_error(estimate: npt.ArrayLike, truth: npt.ArrayLike) -> tuple[FloatArr
 def rigid_fit(source: npt.ArrayLike, target: npt.ArrayLike) -> FloatArray:
     """(4, 4) the rigid transform T minimising sum |target - T source|^2 (Kabsch on the centred points:
     scipy's Rotation.align_vectors, a rotation, never a reflection). source, target: (N, 3) corresponding
-    points, N >= 3 not all on a line."""
+    points, finite, N >= 3 not all on a line (ValueError otherwise)."""
     p = np.asarray(source, dtype=np.float64)
     q = np.asarray(target, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or q.shape != p.shape or len(p) < 3:
         raise ValueError(f"rigid_fit: source and target must be the same (N >= 3, 3); got {p.shape} and {q.shape}")
+    if not (np.isfinite(p).all() and np.isfinite(q).all()):
+        raise ValueError("rigid_fit: the points must be finite")
     p_mean, q_mean = p.mean(axis=0), q.mean(axis=0)
+    spread = np.linalg.svd(p - p_mean, compute_uv=False)
+    if spread[1] <= 1e-9 * max(spread[0], 1.0):
+        raise ValueError("rigid_fit: the source points lie on a line (no rotation about it is determined)")
     rotation = Rotation.align_vectors(q - q_mean, p - p_mean)[0].as_matrix()
     out = np.eye(4)
     out[:3, :3] = rotation

@@ -344,8 +344,10 @@ def _batch_fit(
     """Per non-anchor sensor, what the data of the first window_s allows: one rigid fit (metrics.rigid_fit) of
     every joint the sensor and the anchor both track in that time, onto the anchor's, from the views of each
     actor whose labels are right (oracle: the ground truth says which views are mirrored, which the engine
-    must find out), its error as the sensor's pose error (rotation deg, translation mm) and the joints used.
-    None for a sensor that never saw an actor at the same time as the anchor."""
+    must find out), its error as the sensor's pose error (rotation deg, translation mm) and the joints used;
+    the errors None where no such joints are (no unmirrored view of an actor at the same time as the anchor in
+    the window, or none to fit: fewer than three, or all on a line). The sensors' true poses at the start: the
+    scenarios move sensors later than the window."""
     n_ticks = rows.shape[1]
     history = engine.aligned_history[-n_ticks:]
     swapped = metrics.labels_swapped(singles, run.truth_m[None])  # (S, T, A)
@@ -366,10 +368,11 @@ def _batch_fit(
                 source.append(joints[mine][both])
                 target.append(joints[theirs][both])
         used = int(sum(len(p) for p in source))
-        if used < 3:
+        try:
+            anchor_from_sensor = metrics.rigid_fit(np.concatenate(source), np.concatenate(target))
+        except ValueError:  # too few, not finite, or on a line
             out[sid] = {"rotation_error_deg": None, "translation_error_mm": None, "joint_pairs": used}
             continue
-        anchor_from_sensor = metrics.rigid_fit(np.concatenate(source), np.concatenate(target))
         truth = run.room.true_world_from_sensor(sid, int(run.t_sample_true_ns[0]))
         rotation, translation = metrics.rigid_error(anchor_pose @ anchor_from_sensor, truth)
         out[sid] = {"rotation_error_deg": _num(rotation, 4), "translation_error_mm": _num(translation, 2),

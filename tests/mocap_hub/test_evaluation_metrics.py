@@ -171,6 +171,11 @@ def test_rigid_fit_recovers_a_transform_and_refuses_too_few_points(rng: np.rando
     assert np.linalg.det(metrics.rigid_fit(source, mirrored)[:3, :3]) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="rigid_fit"):
         metrics.rigid_fit(source[:2], target[:2])
+    on_a_line = np.outer(np.arange(5.0), [1.0, 2.0, 0.5])
+    with pytest.raises(ValueError, match="on a line"):
+        metrics.rigid_fit(on_a_line, on_a_line)
+    with pytest.raises(ValueError, match="finite"):
+        metrics.rigid_fit(np.where(np.arange(40)[:, None] == 3, np.nan, source), target)
 
 
 def test_labels_swapped_finds_a_skeleton_with_left_and_right_exchanged() -> None:

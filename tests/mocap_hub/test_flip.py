@@ -193,3 +193,17 @@ def test_feet_unseen_or_a_break_in_the_hold_turn_no_one() -> None:
     # against, then one tick of agreement, then against again: the hold starts over
     broken = [swapped] * (hold_ticks - 1) + [standing_skeleton()] + [swapped] * (hold_ticks - 1)
     assert not any(_feet_turns(FeetPrior(), broken))
+
+
+def test_a_person_who_leaves_mid_hold_holds_again_from_the_start_when_back() -> None:
+    """A hold belongs to a person while it is there: one that left facing against its feet, and comes back
+    (its id returned to it), must hold the whole time again."""
+    hold_ticks = int(np.ceil(FEET_HOLD_S * 1e9 / TICK_NS))
+    swapped, right = standing_skeleton()[UNIFORM.mirror], standing_skeleton()
+    prior = FeetPrior()
+    for k in range(hold_ticks - 2):  # person 0 against, nearly long enough; person 1 right
+        assert not prior.backwards([0, 1], k * TICK_NS, np.stack([swapped, right])).any()
+    later = 10 * hold_ticks
+    for k in range(hold_ticks - 2, later):  # person 0 gone
+        assert not prior.backwards([1], k * TICK_NS, right[None]).any()
+    assert not prior.backwards([1, 0], later * TICK_NS, np.stack([right, swapped])).any()

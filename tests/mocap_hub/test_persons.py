@@ -296,11 +296,11 @@ def test_a_body_facing_its_sensor_starts_a_person_at_once() -> None:
     assert _start(PersonTracker(), 0, 10.0, -20.0) == 1
 
 
-@pytest.mark.parametrize(("alpha", "beta"), [(80.0, 10.0), (10.0, -75.0), (math.nan, 0.0)])
+@pytest.mark.parametrize(("alpha", "beta"), [(80.0, 10.0), (10.0, -75.0), (math.nan, 100.0), (math.nan, math.nan)])
 def test_a_body_turned_sideways_waits_before_it_starts_a_person(alpha: float, beta: float) -> None:
     """A side view's labels are a coin toss (the trackers mirror at 90-120 deg), and a person keeps the labels of
-    the view that starts it: a body turned past BIRTH_FACING_DEG (or not known) starts one only after
-    BIRTH_WAIT_S unmatched."""
+    the view that starts it: a body turned past BIRTH_FACING_DEG (by either known angle, or with neither known)
+    starts one only after BIRTH_WAIT_S unmatched."""
     tracker = PersonTracker()
     wait_ticks = math.ceil(persons_module.BIRTH_WAIT_S * 1e9 / TICK_NS)
     counts = [_start(tracker, k * TICK_NS, alpha, beta) for k in range(wait_ticks + 1)]
@@ -315,11 +315,31 @@ def test_a_waiting_body_that_turns_to_its_sensor_starts_a_person_then() -> None:
 
 
 def test_a_body_gone_for_a_while_waits_afresh() -> None:
-    """The wait counts while the body keeps waiting: one seen turned sideways long ago, gone, and back turned
-    sideways waits the whole time again (its old wait says nothing about this view)."""
+    """The wait counts while the body waits at every association: one seen turned sideways, gone for a while
+    (associations without it), and back turned sideways waits the whole time again."""
     tracker = PersonTracker()
     wait_ticks = math.ceil(persons_module.BIRTH_WAIT_S * 1e9 / TICK_NS)
     assert _start(tracker, 0, 85.0, 85.0) == 0
-    back = 2 * wait_ticks * TICK_NS
-    counts = [_start(tracker, back + k * TICK_NS, 85.0, 85.0) for k in range(wait_ticks)]
+    for k in range(1, 2 * wait_ticks):  # nobody there
+        tracker.associate(k * TICK_NS, IDS, np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 3)),
+                          np.zeros(0), np.ones(3, bool), np.array([True, False, False]))  # fmt: skip
+    back = 2 * wait_ticks
+    counts = [_start(tracker, (back + k) * TICK_NS, 85.0, 85.0) for k in range(wait_ticks)]
     assert counts == [0] * wait_ticks
+
+
+@pytest.mark.parametrize("rate_hz", [30.0, 4.0, 1.0])
+def test_the_wait_is_a_time_whatever_the_tick_rate(rate_hz: float) -> None:
+    """A body turned sideways starts a person once BIRTH_WAIT_S has passed, at any output rate (one that
+    restarted the wait after a fixed gap never started it below 5 Hz)."""
+    tracker = PersonTracker()
+    period_ns = round(1e9 / rate_hz)
+    started = next(k for k in range(100) if _start(tracker, k * period_ns, 85.0, 85.0) == 1)
+    assert started * period_ns >= persons_module.BIRTH_WAIT_S * 1e9
+    assert (started - 1) * period_ns < persons_module.BIRTH_WAIT_S * 1e9
+
+
+def test_a_body_facing_its_sensor_with_one_angle_unknown_starts_at_once() -> None:
+    """Hips unknown (beta NaN) and shoulders face-on: the known angle decides; with neither known it waits."""
+    assert _start(PersonTracker(), 0, 5.0, math.nan) == 1
+    assert _start(PersonTracker(), 0, math.nan, math.nan) == 0
