@@ -10,8 +10,8 @@ the fused persons:
   again by Hungarian assignment, also with the pairing bonus; a single body with a single person just pairs;
 - unmatched bodies of sensors allowed to create persons (the reference, and locked sensors) become new persons,
   one per cluster of nearby unmatched bodies; a body whose own skeleton is turned sideways (the caller's
-  facing_deg) waits up to BIRTH_WAIT_S for a better view first. A new person takes the id of a person who left recently if their
-  bone lengths agree (someone leaving and coming back keeps their id), else a new id.
+  facing_deg) waits up to BIRTH_WAIT_S for a better view first. A new person takes the id of a person who left
+  recently if their bone lengths agree (someone leaving and coming back keeps their id), else a new id.
 
 A person not seen for `lost_after_s` leaves; the tracker remembers them for `forget_after_s`.
 
@@ -51,8 +51,8 @@ BONE_ROWS_PER_TICK = 4
 #: A person's left and right are those of the view that starts them: flip repair judges every later view
 #: against that person. A tracker seeing someone side-on (90-120 deg) mirrors them at random (SENSORS.md), and
 #: its skeleton then looks turned 60-90 deg: a body whose own facing angles (associate's facing_deg: the
-#: node's alpha and beta) are not both within BIRTH_FACING_DEG starts a person only once it has waited
-#: BIRTH_WAIT_S unmatched, unless it turns to a better view first. pair30 two_people seed 1: the actor behind,
+#: node's alpha and beta; those known, a body with neither waits) are not within BIRTH_FACING_DEG starts a
+#: person only once it has waited BIRTH_WAIT_S unmatched, unless it turns to a better view first. pair30 two_people seed 1: the actor behind,
 #: first seen side-on and mirrored, was born with its labels swapped and kept them for 15 s (463 mirrored output
 #: frames; 155.7 mm against the reference alone's 79.5).
 BIRTH_FACING_DEG = 60.0
@@ -231,8 +231,8 @@ class PersonTracker:
         Spine in the world frame (NaN for uncalibrated sensors); size_m: (N,) total tracked bone length, for the
         size heuristic; calibrated: (S,) whether each sensor has a usable world transform; may_create: (S,)
         whose unmatched bodies may start a person; facing_deg: (alpha, beta), each (N,), the bodies' own facing
-        angles (None: every body may start a person at once; else BIRTH_FACING_DEG). Returns (N,) the index in self.persons of each body's
-        person, -1 for unassigned bodies.
+        angles (None: every body may start a person at once; else BIRTH_FACING_DEG). Returns (N,) the index in
+        self.persons of each body's person, -1 for unassigned bodies.
         """
         self._retire(t_ns)
         # (the time of the association before this one: a body waiting to start a person waits at every one)
