@@ -55,6 +55,9 @@ CALIBRATION_TARGETS = {"typical": (1.0, 50.0), "ideal": (0.05, 1.0)}
 _ACTOR_GATE_M = 0.5  # a sensor body farther than this from every actor's true Spine is no actor's
 #: issue 7 asks for calibration on target within 2 s: the batch fit (_batch_fit) says what those 2 s of data allow
 BATCH_FIT_WINDOW_S = 2.0
+#: ... and a moved sensor to re-lock within 3 s: the batch fit of those 3 s after the bump
+RELOCK_WINDOW_S = 3.0
+_AFTER_BUMP_S = 0.1
 _REPLAY_LATENCY_NS = 30_000_000
 _REPLAY_PING_NS = 500_000_000
 
@@ -337,46 +340,80 @@ def _single_sensor_rows(run: OfflineRun, engine: _RecordingEngine, sensor_ids: S
     return out
 
 
+def _pair_fit(
+    history: Sequence[tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray, npt.NDArray[np.int8]]],
+    rows: npt.NDArray[np.intp], swapped: npt.NDArray[np.bool_], k: int, partner: int, ticks: npt.NDArray[np.intp],
+) -> tuple[FloatArray | None, int]:  # fmt: skip
+    """(partner_from_sensor (4, 4) or None, joints used): one rigid fit (metrics.rigid_fit) of every joint sensor
+    k and the partner both track at `ticks`, from the views of each actor whose labels are right (swapped: (S,
+    T, A), the oracle's), onto the partner's. None where there are none to fit (fewer than three, or on a line)."""
+    source, target = [], []
+    for i in ticks.tolist():
+        _, _, joints, status = history[i]
+        for a in np.flatnonzero((rows[k, i] >= 0) & (rows[partner, i] >= 0)).tolist():
+            if swapped[k, i, a] or swapped[partner, i, a]:
+                continue
+            mine, theirs = rows[k, i, a], rows[partner, i, a]
+            both = (status[mine] == JointStatus.TRACKED) & (status[theirs] == JointStatus.TRACKED)
+            source.append(joints[mine][both])
+            target.append(joints[theirs][both])
+    used = int(sum(len(p) for p in source))
+    if not used:
+        return None, 0
+    try:
+        return metrics.rigid_fit(np.concatenate(source), np.concatenate(target)), used
+    except ValueError:  # too few, not finite, or on a line
+        return None, used
+
+
 def _batch_fit(
     run: OfflineRun, engine: _RecordingEngine, sensor_ids: Sequence[str], anchor_k: int, rows: npt.NDArray[np.intp],
     singles: FloatArray, t_s: FloatArray, window_s: float = BATCH_FIT_WINDOW_S,
-) -> dict[str, dict[str, Any]]:  # fmt: skip
-    """Per non-anchor sensor, what the data of the first window_s allows: one rigid fit (metrics.rigid_fit) of
-    every joint the sensor and the anchor both track in that time, onto the anchor's, from the views of each
-    actor whose labels are right (oracle: the ground truth says which views are mirrored, which the engine
-    must find out), its error as the sensor's pose error (rotation deg, translation mm) and the joints used;
-    the errors None where no such joints are (no unmirrored view of an actor at the same time as the anchor in
-    the window, or none to fit: fewer than three, or all on a line). The sensors' true poses at the start: the
-    scenarios move sensors later than the window."""
+) -> dict[str, dict[str, dict[str, Any]]]:  # fmt: skip
+    """What the data allow an estimator that already knew which views are mirrored (the ground truth says), per
+    sensor: {"batch_fit_2s": ...} for each non-anchor sensor, one rigid fit (_pair_fit) of the first window_s
+    onto the anchor, its error as the sensor's pose error (rotation deg, translation mm) and the joints used;
+    and for a sensor moved during the run {"batch_fit_after_move": ...}, the same fit of the RELOCK_WINDOW_S
+    after the bump onto the unmoved sensor with the most joints in common, its error as the error of the pose
+    relative to that sensor (true poses after the bump), and the sensor it took. The errors None where no joints
+    are to fit (no unmirrored view of an actor at the same time, fewer than three joints, or on a line)."""
     n_ticks = rows.shape[1]
     history = engine.aligned_history[-n_ticks:]
     swapped = metrics.labels_swapped(singles, run.truth_m[None])  # (S, T, A)
-    window = np.flatnonzero(t_s <= window_s)
-    anchor_pose = run.room.true_world_from_sensor(sensor_ids[anchor_k], int(run.t_sample_true_ns[0]))
-    out: dict[str, dict[str, Any]] = {}
+    room = run.room
+    t0 = int(run.t_sample_true_ns[0])
+    out: dict[str, dict[str, dict[str, Any]]] = {sid: {} for sid in sensor_ids}
+
+    def entry(fit: FloatArray | None, used: int, partner_pose: FloatArray, truth: FloatArray) -> dict[str, Any]:
+        if fit is None:
+            return {"rotation_error_deg": None, "translation_error_mm": None, "joint_pairs": used}
+        rotation, translation = metrics.rigid_error(partner_pose @ fit, truth)
+        return {"rotation_error_deg": _num(rotation, 4), "translation_error_mm": _num(translation, 2),
+                "joint_pairs": used}  # fmt: skip
+
+    first = np.flatnonzero(t_s <= window_s)
+    anchor_pose = room.true_world_from_sensor(sensor_ids[anchor_k], t0)
     for k, sid in enumerate(sensor_ids):
-        if k == anchor_k:
+        if k != anchor_k:
+            fit, used = _pair_fit(history, rows, swapped, k, anchor_k, first)
+            out[sid]["batch_fit_2s"] = entry(fit, used, anchor_pose, room.true_world_from_sensor(sid, t0))
+    moves = {room.rig.sensors[room._move_index(m.sensor)].sensor_id: m.at_s for m in room.scenario.sensor_moves}
+    for sid, at_s in moves.items():
+        k = sensor_ids.index(sid)
+        # (from a tick after the bump whose skeletons are interpolated between frames both after it)
+        after = np.flatnonzero((t_s >= at_s + _AFTER_BUMP_S) & (t_s <= at_s + RELOCK_WINDOW_S))
+        if not len(after):
             continue
-        source, target = [], []
-        for i in window.tolist():
-            _, _, joints, status = history[i]
-            for a in np.flatnonzero((rows[k, i] >= 0) & (rows[anchor_k, i] >= 0)).tolist():
-                if swapped[k, i, a] or swapped[anchor_k, i, a]:
-                    continue
-                mine, theirs = rows[k, i, a], rows[anchor_k, i, a]
-                both = (status[mine] == JointStatus.TRACKED) & (status[theirs] == JointStatus.TRACKED)
-                source.append(joints[mine][both])
-                target.append(joints[theirs][both])
-        used = int(sum(len(p) for p in source))
-        try:
-            anchor_from_sensor = metrics.rigid_fit(np.concatenate(source), np.concatenate(target))
-        except ValueError:  # too few, not finite, or on a line
-            out[sid] = {"rotation_error_deg": None, "translation_error_mm": None, "joint_pairs": used}
+        t_end = int(run.t_sample_true_ns[after[-1]])
+        fits = [(*_pair_fit(history, rows, swapped, k, j, after), j)
+                for j, other in enumerate(sensor_ids) if other != sid and other not in moves]  # fmt: skip
+        if not fits:
             continue
-        truth = run.room.true_world_from_sensor(sid, int(run.t_sample_true_ns[0]))
-        rotation, translation = metrics.rigid_error(anchor_pose @ anchor_from_sensor, truth)
-        out[sid] = {"rotation_error_deg": _num(rotation, 4), "translation_error_mm": _num(translation, 2),
-                    "joint_pairs": used}  # fmt: skip
+        fit, used, j = max(fits, key=lambda f: f[1])
+        out[sid]["batch_fit_after_move"] = {
+            **entry(fit, used, room.true_world_from_sensor(sensor_ids[j], t_end), room.true_world_from_sensor(sid, t_end)),
+            "partner": sensor_ids[j],
+        }
     return out
 
 
@@ -591,8 +628,8 @@ def evaluate_run(run: OfflineRun, engine: _RecordingEngine, spec: SimulationSpec
 
     calibration, calibration_series = _calibration_section(run, sensor_ids, views, t_s, config.calibration_method,
                                                            spec.preset)  # fmt: skip
-    for sid, fit in _batch_fit(run, engine, sensor_ids, anchor_k, actor_rows, singles, t_s).items():
-        calibration[sid]["batch_fit_2s"] = fit
+    for sid, fits in _batch_fit(run, engine, sensor_ids, anchor_k, actor_rows, singles, t_s).items():
+        calibration[sid].update(fits)
     paper_5_1, paper_series = _paper_5_1(singles, views, run, engine, sensor_ids, anchor_k)
     fused_actor0 = fused_room[:, 0]
     dt_s = 1.0 / config.output_rate_hz

@@ -191,8 +191,13 @@ def _issue7_targets(results: dict[str, Evaluation]) -> list[list[str]]:
             relock = _worst([c.get("relock_s") for c in moved])
             who = ", ".join(f"{sid}{' (the anchor)' if c['anchor'] else ''}" for sid, c in s[key]["calibration"].items()
                             if "moved_at_s" in c)  # fmt: skip
+            oracle = ""
+            if method == "robust":
+                fits = [c["batch_fit_after_move"] for c in moved if c.get("batch_fit_after_move")]
+                oracle = "".join(f"; an oracle batch fit of the 3 s after the bump: {_batch_fit_cell(f)} (onto {f['partner']})"
+                                 for f in fits)  # fmt: skip
             _target(rows, "moved 0.5 m and turned 15 deg: re-locks within 3 s" + ("" if method == "robust" else " (paper)"),
-                    key, f"{who}: re-lock (on target and held) after {fmt(relock, ' s', 2)}",
+                    key, f"{who}: re-lock (on target and held) after {fmt(relock, ' s', 2)}{oracle}",
                     relock <= 3.0 if method == "robust" else None)  # fmt: skip
     for rig, need, label in (("arc3", 110.0, "arc3 at least +-110 deg"), ("ring4", 180.0, "ring4 the full 360 deg")):
         key = f"{rig}-turntable-typical-robust"
@@ -262,6 +267,7 @@ def _calibration_rows(runs: list[SuiteRun], results: dict[str, Evaluation]) -> l
                 fmt(c["final_rotation_error_deg"], "", 3), fmt(c["final_translation_error_mm"], "", 1),
                 fmt(c.get("relock_s"), "", 2) if "moved_at_s" in c else "",
                 _batch_fit_cell(c.get("batch_fit_2s")),
+                _batch_fit_cell(c.get("batch_fit_after_move")),
             ])  # fmt: skip
     return rows
 
@@ -270,7 +276,7 @@ def _batch_fit_cell(fit: dict[str, Any] | None) -> str:
     if not fit:
         return ""
     if fit.get("rotation_error_deg") is None:
-        return "no common view"
+        return "no common view"  # (or nothing to fit in it)
     return f"{fmt(fit['rotation_error_deg'], '', 3)} / {fmt(fit['translation_error_mm'], '', 1)}"
 
 
@@ -395,10 +401,14 @@ def render_report(runs: list[SuiteRun], results: dict[str, Evaluation], kmt: Eva
         "2 s of data allow: one rigid fit (Kabsch) of every joint the sensor and the anchor both track in those 2 s, "
         "from the views whose labels are right (the ground truth says which are mirrored, which the engine must find "
         "out), its error in deg / mm ('no common view': never an unmirrored view of an actor at the same time as "
-        "the anchor; the engine places such a sensor through the others).",
+        "the anchor; the engine places such a sensor through the others), and for a sensor bumped the same fit of "
+        "the 3 s after the bump onto the unmoved sensor with the most joints in common. The fits weigh every "
+        "joint alike, side views and guesses too: a reference for what those seconds hold, not a bound (a fit "
+        "weighting each joint by its expected error could do better).",
         "",
         markdown_table(["run", "sensor", "state", "lock", "on target", "worst deg", "worst mm", "final deg",
-                        "final mm", "re-lock", "batch fit 2 s"], _calibration_rows(runs, results)),
+                        "final mm", "re-lock", "batch fit 2 s", "batch fit 3 s after bump"],
+                       _calibration_rows(runs, results)),
         "",
         "## The paper's metric (5.1)",
         "",

@@ -266,3 +266,16 @@ def test_a_replay_refuses_a_file_given_twice_and_unknown_references() -> None:
         run_replay([KMT, KMT], engine_config())
     with pytest.raises(ValueError, match=r"potential references \['zz'\]"):
         run_replay([KMT], engine_config(potential_references=("zz",)), max_duration_s=1.0)
+
+
+def test_a_bumped_sensor_gets_a_batch_fit_of_the_seconds_after_the_bump(tmp_path: Path) -> None:
+    """Exact data: the oracle fit of the 3 s after the bump onto an unmoved sensor is the moved pose, to the
+    trackers' interpolation (a few hundredths of a degree); the unmoved sensors have none."""
+    s = _eval_json(tmp_path, "moved.json", "--rig", "arc3", "--scenario", "sensor_moved", "--preset", "ideal",
+                   "--seed", "1", "--duration", "13.2")  # fmt: skip
+    moved = {sid: c for sid, c in s["calibration"].items() if "moved_at_s" in c}
+    assert list(moved) == ["k2"]
+    fit = moved["k2"]["batch_fit_after_move"]
+    assert fit["partner"] in ("k1", "k3") and fit["joint_pairs"] > 200
+    assert fit["rotation_error_deg"] < 0.1 and fit["translation_error_mm"] < 3.0, fit
+    assert all("batch_fit_after_move" not in c for sid, c in s["calibration"].items() if sid != "k2")
