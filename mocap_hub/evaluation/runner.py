@@ -340,6 +340,11 @@ def _single_sensor_rows(run: OfflineRun, engine: _RecordingEngine, sensor_ids: S
     return out
 
 
+def _moved_at_s(room: SimulatedRoom) -> dict[str, float]:
+    """{sensor_id: when it is bumped (s of room time)} of the scenario's sensor moves."""
+    return {room.rig.sensors[room._move_index(m.sensor)].sensor_id: m.at_s for m in room.scenario.sensor_moves}
+
+
 def _pair_fit(
     history: Sequence[tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], FloatArray, npt.NDArray[np.int8]]],
     rows: npt.NDArray[np.intp], swapped: npt.NDArray[np.bool_], k: int, partner: int, ticks: npt.NDArray[np.intp],
@@ -397,7 +402,7 @@ def _batch_fit(
         if k != anchor_k:
             fit, used = _pair_fit(history, rows, swapped, k, anchor_k, first)
             out[sid]["batch_fit_2s"] = entry(fit, used, anchor_pose, room.true_world_from_sensor(sid, t0))
-    moves = {room.rig.sensors[room._move_index(m.sensor)].sensor_id: m.at_s for m in room.scenario.sensor_moves}
+    moves = _moved_at_s(room)
     for sid, at_s in moves.items():
         k = sensor_ids.index(sid)
         # (from a tick after the bump whose skeletons are interpolated between frames both after it)
@@ -469,7 +474,7 @@ def _calibration_section(
     rotation_deg, translation_mm = metrics.rigid_error(est_room, truth)
     max_deg, max_mm = CALIBRATION_TARGETS.get(preset, CALIBRATION_TARGETS["typical"])
     anchor = run.engine.world_anchor
-    moves = {run.room.rig.sensors[run.room._move_index(m.sensor)].sensor_id: m.at_s for m in run.room.scenario.sensor_moves}
+    moves = _moved_at_s(run.room)
     out: dict[str, Any] = {}
     for k, sid in enumerate(sensor_ids):
         rot, trans = rotation_deg[:, k], translation_mm[:, k]
