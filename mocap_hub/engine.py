@@ -854,6 +854,9 @@ class FusionEngine:
             and facing; each sensor's agreement with the fused result, and the watch on the sensors' poses."""
             cpu_start = time.thread_time_ns()
             t_start = clock()
+            # the persons' bone-length estimates from this tick's samples (observe above), counted as persons' work
+            self._tracker.update_bones()
+            t_bones = clock()
             if n_persons and reference is not None:
                 local_has = local[pick]
                 weight = self._calibration_weights(
@@ -881,7 +884,8 @@ class FusionEngine:
             self._maybe_save(t, report)
             t_end = clock()
             row = self._stage_ns[tick_no % _STAGE_HISTORY]
-            row[4] += t_calibrated - t_start
+            row[1] += t_bones - t_start
+            row[4] += t_calibrated - t_bones
             row[5] += t_end - t_calibrated
             row[8] += time.thread_time_ns() - cpu_start
             row[9] += t_end - t_start

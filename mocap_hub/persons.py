@@ -38,13 +38,24 @@ IntArray = npt.NDArray[np.intp]
 
 #: bone k's mirror bone (left <-> right), for symmetric bone lengths
 _MIRROR_BONE = BONE_OF_JOINT[UNIFORM.mirror[BONE_CHILD]]
+#: estimate_person_bones' pooled columns: the bones that come first in their mirror pair (and the middle bones),
+#: their mirrors, and each bone's column
+_POOL_FIRST = np.flatnonzero(np.arange(N_BONES) <= _MIRROR_BONE)
+_POOL_SECOND = _MIRROR_BONE[_POOL_FIRST]
+_POOL_COLUMN = np.searchsorted(_POOL_FIRST, np.minimum(np.arange(N_BONES), _MIRROR_BONE))
 
 GATE_M = 0.6
 STICKY_BONUS_M = 0.25
 LOST_AFTER_S = 1.0
 FORGET_AFTER_S = 30.0
 RETURN_BONE_MATCH_M = 0.03
-BONE_HISTORY = 240
+#: measured rows a person's bone lengths are estimated from: 8 s at BONE_ROWS_PER_TICK rows a tick (30 Hz). The
+#: trackers' length errors change with the view (a side view's far arm), so seconds of turning average them: 240
+#: rows (2 s) against 960, 13 typical runs (arc3 and ring4 turntable seeds 1-3, pair30 turntable, two_people on
+#: ring4 and pair30, arc3 walk, figure8, occlusion and sensor_moved): fused MPJPE 0.1-0.8 mm lower in every run
+#: (arc3 turntable seed 1 46.8 -> 46.0), the output's bone-length std 8.7 -> 4.0 mm; sampling every 4th tick
+#: instead (240 rows, 8 s) lost 1.6 mm on the occlusion run, whose passer is seen briefly.
+BONE_HISTORY = 960
 BONE_MIN_SAMPLES = 10
 BONE_REFRESH_TICKS = 30
 BONE_ROWS_PER_TICK = 4
@@ -90,7 +101,8 @@ class Person:
         return self.root_m + self.velocity_mps * dt_s
 
     def add_bone_samples(self, bone_length_m: FloatArray) -> None:
-        """Add (N, 19) measured bone lengths (NaN where not measured); rows with nothing measured are skipped."""
+        """Add (N, 19) measured bone lengths (NaN where not measured); rows with nothing measured are skipped. The
+        estimate follows in update_bone_estimate."""
         rows = np.atleast_2d(bone_length_m)
         measured = np.isfinite(rows).sum(axis=1).tolist()
         # The views that measured the most bones, a few per tick, so that the history spans seconds even with
@@ -113,24 +125,37 @@ class Person:
             self._bone_next = (start + n_rows) % BONE_HISTORY
             self._bone_count += n_rows
         self._ticks_since_refresh += 1
-        if self._ticks_since_refresh >= BONE_REFRESH_TICKS or self._bone_count <= 4 * BONE_MIN_SAMPLES:
+
+    def update_bone_estimate(self) -> bool:
+        """Estimate bone_length_m again from the samples when it is due: every BONE_REFRESH_TICKS calls of
+        add_bone_samples, and at each while the person has few samples. Returns whether it did."""
+        if self._ticks_since_refresh >= BONE_REFRESH_TICKS or (
+            self._ticks_since_refresh and self._bone_count <= 4 * BONE_MIN_SAMPLES
+        ):
             self._ticks_since_refresh = 0
             self.bone_length_m = estimate_person_bones(self._bone_samples)
+            return True
+        return False
 
     @property
     def bone_samples(self) -> int:
         return self._bone_count
 
 
-def _column_median(values: FloatArray, count: npt.NDArray[np.intp]) -> FloatArray:
-    """(C,) the median of each column's finite values of values (N, C), whose counts are `count`; NaN where none
-    (a sort with NaN pushed last: several times cheaper than np.nanmedian on these sizes)."""
+def _column_quantiles(values: FloatArray, count: npt.NDArray[np.intp], fractions: Sequence[float]) -> FloatArray:
+    """(len(fractions), C) quantiles of each column's finite values of values (N, C), whose counts are `count`,
+    interpolated linearly between order statistics (numpy's default method); NaN where a column has none. One sort,
+    NaN pushed last, for every fraction (several times cheaper than np.nanquantile on these sizes)."""
     ordered = np.sort(np.where(np.isfinite(values), values, np.inf), axis=0)
     columns = np.arange(values.shape[1])
-    low = ordered[np.maximum(count - 1, 0) // 2, columns]
-    high = ordered[np.maximum(count, 1) // 2, columns]
-    median = np.where(count % 2 == 1, low, 0.5 * (low + np.where(count > 0, high, low)))
-    return np.where(count > 0, median, np.nan)
+    last = np.maximum(count - 1, 0)
+    position = last * np.asarray(fractions, dtype=np.float64)[:, None]
+    low = np.floor(position).astype(np.intp)
+    high = np.minimum(low + 1, last)
+    below, above = ordered[low, columns], ordered[high, columns]
+    with np.errstate(invalid="ignore"):  # (inf - inf in a column with no value, masked below)
+        quantile = below + (position - low) * np.where(high > low, above - below, 0.0)
+    return np.where(count > 0, quantile, np.nan)
 
 
 def estimate_person_bones(samples_m: FloatArray, min_samples: int = BONE_MIN_SAMPLES) -> FloatArray:
@@ -140,18 +165,22 @@ def estimate_person_bones(samples_m: FloatArray, min_samples: int = BONE_MIN_SAM
     Left and right samples are pooled (the body is symmetric, and a mirrored view swaps them). A measured length
     is the distance between two noisy joints, which is longer than the bone on average: with per-axis noise sigma
     on the bone vector, the median measured length is about sqrt(L^2 + 2 sigma^2). sigma is estimated from the
-    spread of the samples (1.4826 MAD, the noise along the bone) and taken out: L = sqrt(median^2 - 2 sigma^2),
-    never below half the median. Short bones (hands, feet) gain several centimetres otherwise.
+    spread of the samples (interquartile range / 1.349, the noise along the bone) and taken out:
+    L = sqrt(median^2 - 2 sigma^2), never below half the median. Short bones (hands, feet) gain several
+    centimetres otherwise. (The spread was 1.4826 MAD, which needs a second sort: the quartiles cost 0.32 ms
+    against 0.51 on 960 rows, and fused MPJPE was 0.02-0.2 mm lower in each of 13 typical runs.)
     """
-    pooled = np.concatenate([samples_m, samples_m[:, _MIRROR_BONE]], axis=0)
+    # One column per pair of mirror bones (its own samples, then its mirror's) and per middle bone (its samples
+    # twice, which leaves median and spread as they are): 11 columns to sort instead of 19.
+    pooled = np.concatenate([samples_m[:, _POOL_FIRST], samples_m[:, _POOL_SECOND]], axis=0)
     count = np.isfinite(pooled).sum(axis=0)
     default = default_bone_lengths()
     if not (count >= min_samples).any():
         return default
-    median = _column_median(pooled, count)
-    sigma = 1.4826 * _column_median(np.abs(pooled - median), count)
+    q1, median, q3 = _column_quantiles(pooled, count, (0.25, 0.5, 0.75))
+    sigma = (q3 - q1) / 1.349  # the interquartile range of a normal spread (from the one sort the median needs)
     corrected = np.sqrt(np.maximum(median**2 - 2.0 * sigma**2, (0.5 * median) ** 2))
-    return np.where(count >= min_samples, corrected, default)
+    return np.where(count >= min_samples, corrected, default[_POOL_FIRST])[_POOL_COLUMN]
 
 
 @dataclass
@@ -606,9 +635,17 @@ class PersonTracker:
         person.last_seen_ns = t_ns
         person.fused_joints_m = np.asarray(joints_m, dtype=np.float64).copy()
         person.add_bone_samples(bone_length_m)
-        if not person.return_checked and person.bone_samples >= 2 * BONE_MIN_SAMPLES:
-            person.return_checked = True
-            self._maybe_return(person)
+
+    def update_bones(self) -> None:
+        """Each person's bone-length estimate from the samples observe() added, where due, and a new person whose
+        bones are estimated well enough checked against the persons who left. Not part of observe(): an estimate
+        costs a few hundred microseconds once a second, which the engine spends after its output."""
+        for person in list(self.persons):
+            if person.update_bone_estimate() and not person.return_checked and (
+                person.bone_samples >= 2 * BONE_MIN_SAMPLES
+            ):
+                person.return_checked = True
+                self._maybe_return(person)
 
     def _maybe_return(self, person: Person) -> None:
         """A new person whose measured bones match someone who left recently is that person coming back."""

@@ -79,7 +79,11 @@ def test_fused_person_follows_the_truth(mode: str, rng: np.random.Generator) -> 
     assert (person.status == JointStatus.TRACKED).all()
     assert ((person.confidence > 0) & (person.confidence <= 1)).all()
     assert person.lead_sensor == "k2" and person.reference_sensor == "k2"
-    np.testing.assert_allclose(bone_lengths(person.joints_m), person.bone_length_m, atol=1e-9)
+    # every tick's output carries the bone lengths its skeleton was built with (the estimate is refreshed after
+    # the output, so a refresh tick too)
+    for tick in ticks:
+        for fused in tick.persons:
+            np.testing.assert_allclose(bone_lengths(fused.joints_m), fused.bone_length_m, atol=1e-9)
     assert last.t_tick_ns - last.t_sample_ns == 10_000_000
     views = {v.sensor_id: v for v in last.sensors}
     assert set(views) == {"k1", "k2", "k3"}

@@ -59,6 +59,7 @@ def test_a_person_leaves_and_comes_back_with_the_same_id() -> None:
         index = tracker.associate(t_ns, IDS, np.array([0]), np.array([7]), root, np.array([3.0]),
                                   np.ones(3, bool), np.ones(3, bool))  # fmt: skip
         tracker.observe(t_ns, int(index[0]), root[0], np.full((20, 3), np.nan), bones[None])
+        tracker.update_bones()  # (the engine's learning, after its output)
         return [tracker.persons[int(index[0])].person_id]
 
     seen = [tick(k * TICK_NS, True) for k in range(30)]
@@ -93,6 +94,20 @@ def test_before_calibration_bodies_match_by_size() -> None:
                               np.array([size_big, size_small]), np.array([True, False, False]),
                               np.array([True, False, False]))  # fmt: skip
     assert [tracker.persons[i].person_id for i in index] == [1, 0]
+
+
+def test_observing_stores_bone_samples_and_updating_estimates_them() -> None:
+    tracker = PersonTracker()
+    bones = default_bone_lengths(1.9)
+    index = tracker.associate(0, IDS, np.array([0]), np.array([0]), np.array([[0.0, 1.0, 2.5]]), np.array([3.0]),
+                              np.ones(3, bool), np.ones(3, bool))  # fmt: skip
+    for _ in range(12):
+        tracker.observe(0, int(index[0]), np.array([0.0, 1.0, 2.5]), np.full((20, 3), np.nan), bones[None])
+    person = tracker.persons[0]
+    np.testing.assert_allclose(person.bone_length_m, default_bone_lengths())  # observed, not estimated yet
+    tracker.update_bones()
+    np.testing.assert_allclose(person.bone_length_m, bones)
+    assert not person.update_bone_estimate()  # nothing new since
 
 
 def test_bone_estimate_pools_left_and_right_and_falls_back_to_defaults(rng: np.random.Generator) -> None:
