@@ -56,7 +56,7 @@ from mocap_hub.merge import (
     merge_weighted,
     tracked_variance_weight,
 )
-from mocap_hub.persons import Person, PersonTracker
+from mocap_hub.persons import MIRROR_BONE, Person, PersonTracker
 from mocap_hub.ranking import ReferenceSelector, lead_sensors, locality_mask, locality_order, ranks
 from shared import protocol
 from shared.errors import CalibrationError, ClockError
@@ -809,12 +809,16 @@ class FusionEngine:
 
         out_persons: list[FusedPerson] = []
         if results is not None:
+            # the views' measured bone lengths, a view swapped back by flip repair with its left and right swapped too
+            measured_bones = aligned.bone_length_m
+            if mirrored.any():
+                measured_bones = np.where(mirrored[:, None], measured_bones[:, MIRROR_BONE], measured_bones)
             for k, person in enumerate(persons):
                 if not observed[k].any():
                     self._fused_status.pop(person.person_id, None)  # its output is the prediction's
                     continue
                 mine = person_index == k
-                self._tracker.observe(t, k, fused[k, ROOT], fused[k], aligned.bone_length_m[mine])
+                self._tracker.observe(t, k, fused[k, ROOT], fused[k], measured_bones[mine])
                 self._fused_status[person.person_id] = fused_status[k]
                 lead_k = int(lead[k])
                 out_persons.append(

@@ -37,12 +37,15 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 #: bone k's mirror bone (left <-> right), for symmetric bone lengths
-_MIRROR_BONE = BONE_OF_JOINT[UNIFORM.mirror[BONE_CHILD]]
-#: estimate_person_bones' pooled columns: the bones that come first in their mirror pair (and the middle bones),
-#: their mirrors, and each bone's column
-_POOL_FIRST = np.flatnonzero(np.arange(N_BONES) <= _MIRROR_BONE)
-_POOL_SECOND = _MIRROR_BONE[_POOL_FIRST]
-_POOL_COLUMN = np.searchsorted(_POOL_FIRST, np.minimum(np.arange(N_BONES), _MIRROR_BONE))
+MIRROR_BONE = BONE_OF_JOINT[UNIFORM.mirror[BONE_CHILD]]
+#: estimate_person_bones keeps a person's left and right bone lengths apart where the two sides' medians differ by
+#: more than this many times their spread (interquartile range / 1.349), and pools them otherwise. The simulator's
+#: actor (the CMU clip) has a left shoulder 14 mm wider than its right: pooled, the ideal preset's fused MPJPE was
+#: 4.3 mm against the reference sensor's 0.95 (arc3 turntable; ring4 4.0, pair30 4.2, arc3 walk 7.1), kept apart
+#: 1.4 (1.3, 1.5, 5.1). Under the typical preset (spreads of 10-20 mm, the side views' biases as large) the sides
+#: stay pooled: 27 typical runs (turntable, walk, two_people, occlusion, figure8, sensor_moved; several seeds)
+#: moved by -0.27 to +0.21 mm against pooling always, +0.03 on average; 2 or 4 here gave the same.
+ASYMMETRY_SPREADS = 3.0
 
 GATE_M = 0.6
 STICKY_BONUS_M = 0.25
@@ -160,27 +163,40 @@ def _column_quantiles(values: FloatArray, count: npt.NDArray[np.intp], fractions
 
 def estimate_person_bones(samples_m: FloatArray, min_samples: int = BONE_MIN_SAMPLES) -> FloatArray:
     """(19,) bone lengths from (N, 19) measured samples (NaN where not measured), the default table for bones
-    with fewer than min_samples.
+    with fewer than min_samples (own and mirror's together).
 
-    Left and right samples are pooled (the body is symmetric, and a mirrored view swaps them). A measured length
-    is the distance between two noisy joints, which is longer than the bone on average: with per-axis noise sigma
-    on the bone vector, the median measured length is about sqrt(L^2 + 2 sigma^2). sigma is estimated from the
-    spread of the samples (interquartile range / 1.349, the noise along the bone) and taken out:
-    L = sqrt(median^2 - 2 sigma^2), never below half the median. Short bones (hands, feet) gain several
-    centimetres otherwise. (The spread was 1.4826 MAD, which needs a second sort: the quartiles cost 0.32 ms
-    against 0.51 on 960 rows, and fused MPJPE was 0.02-0.2 mm lower in each of 13 typical runs.)
+    A measured length is the distance between two noisy joints, which is longer than the bone on average: with
+    per-axis noise sigma on the bone vector, the median measured length is about sqrt(L^2 + 2 sigma^2). sigma is
+    estimated from the spread of the samples (interquartile range / 1.349, the noise along the bone) and taken
+    out: L = sqrt(median^2 - 2 sigma^2), never below half the median. Short bones (hands, feet) gain several
+    centimetres otherwise.
+
+    Left and right are pooled (the count-weighted mean of the two sides' medians and spreads), unless the sides'
+    medians differ by more than ASYMMETRY_SPREADS times their mean spread: trackers whose samples spread by sigma
+    carry biases of that order too (a side view's far arm), so they cannot tell a smaller asymmetry from their
+    own error, while precise ones can (see ASYMMETRY_SPREADS). A bone seen too rarely takes its mirror's.
     """
-    # One column per pair of mirror bones (its own samples, then its mirror's) and per middle bone (its samples
-    # twice, which leaves median and spread as they are): 11 columns to sort instead of 19.
-    pooled = np.concatenate([samples_m[:, _POOL_FIRST], samples_m[:, _POOL_SECOND]], axis=0)
-    count = np.isfinite(pooled).sum(axis=0)
+    count = np.isfinite(samples_m).sum(axis=0)
     default = default_bone_lengths()
     if not (count >= min_samples).any():
         return default
-    q1, median, q3 = _column_quantiles(pooled, count, (0.25, 0.5, 0.75))
-    sigma = (q3 - q1) / 1.349  # the interquartile range of a normal spread (from the one sort the median needs)
+    q1, median, q3 = _column_quantiles(samples_m, count, (0.25, 0.5, 0.75))
+    sigma = (q3 - q1) / 1.349
+    mirror_count, mirror_median, mirror_sigma = count[MIRROR_BONE], median[MIRROR_BONE], sigma[MIRROR_BONE]
+    total = count + mirror_count
+    with np.errstate(invalid="ignore"):  # (NaN medians of unseen bones: their zero counts weigh them out)
+        distinct = (count >= min_samples) & (mirror_count >= min_samples) & (
+            np.abs(median - mirror_median) > ASYMMETRY_SPREADS * 0.5 * (sigma + mirror_sigma)
+        )
+    share = count / np.maximum(total, 1)
+    own = share > 0
+    mirror = share < 1
+    pooled_median = np.where(own, median, 0.0) * share + np.where(mirror, mirror_median, 0.0) * (1 - share)
+    pooled_sigma = np.where(own, sigma, 0.0) * share + np.where(mirror, mirror_sigma, 0.0) * (1 - share)
+    median = np.where(distinct, median, pooled_median)
+    sigma = np.where(distinct, sigma, pooled_sigma)
     corrected = np.sqrt(np.maximum(median**2 - 2.0 * sigma**2, (0.5 * median) ** 2))
-    return np.where(count >= min_samples, corrected, default[_POOL_FIRST])[_POOL_COLUMN]
+    return np.where(total >= min_samples, corrected, default)
 
 
 @dataclass

@@ -15,7 +15,7 @@ from mocap_node.sim import load_rig
 from shared import protocol
 from shared.kinematics import bone_lengths, default_bone_lengths
 from shared.packets import pack_bodies
-from shared.topology import UNIFORM, JointStatus
+from shared.topology import BONE_OF_JOINT, UNIFORM, JointStatus
 
 PERIOD_NS = 33_333_333
 HAND_L, HAND_R = UNIFORM.index("HandLeft"), UNIFORM.index("HandRight")
@@ -129,6 +129,32 @@ def test_a_mirrored_view_is_swapped_back(rng: np.random.Generator) -> None:
         truth = room.truth(tick.t_sample_ns)
         assert np.linalg.norm(joints[HAND_L] - truth[HAND_L]) < np.linalg.norm(joints[HAND_L] - truth[HAND_R])
     assert room.engine.stats()["flips"] >= 1
+
+
+class _WideLeftShoulder(Room):
+    """The actor's left arm 20 mm further out than the right (a left shoulder bone 20 mm longer), measured to 1 mm."""
+
+    def truth(self, t_ns: int) -> np.ndarray:
+        joints = super().truth(t_ns)
+        shoulder = joints[UNIFORM.index("ShoulderLeft")] - joints[UNIFORM.index("ShoulderCenter")]
+        arm = [UNIFORM.index(f"{name}Left") for name in ("Shoulder", "Elbow", "Wrist", "Hand")]
+        joints[arm] += 0.02 * shoulder / np.linalg.norm(shoulder)
+        return joints
+
+
+def test_a_mirrored_views_bone_lengths_are_swapped_back_too(rng: np.random.Generator) -> None:
+    """Two of three sensors report the actor mirrored: their views are swapped back, and so are the bone lengths
+    they measured, so the person's left shoulder comes out the longer one (left unswapped, two thirds of the left
+    samples would be the right's)."""
+    room = _WideLeftShoulder(FusionEngine(EngineConfig(render_delay_s=0.01)), rng, noise_m=0.001)
+    for k in range(10):
+        room.step(k)
+    room.mirrored = {"k1", "k3"}
+    ticks = [room.step(k) for k in range(10, 90)]
+    assert {v.sensor_id: v.mirrored for v in ticks[-1].sensors} == {"k1": True, "k2": False, "k3": True}
+    lengths = ticks[-1].persons[0].bone_length_m
+    left, right = BONE_OF_JOINT[UNIFORM.index("ShoulderLeft")], BONE_OF_JOINT[UNIFORM.index("ShoulderRight")]
+    assert lengths[left] - lengths[right] == pytest.approx(0.02, abs=0.003)
 
 
 def test_without_flip_repair_the_mirrored_view_pulls_the_hands(rng: np.random.Generator) -> None:

@@ -122,6 +122,19 @@ def test_bone_estimate_pools_left_and_right_and_falls_back_to_defaults(rng: np.r
     np.testing.assert_allclose(got[others], truth[others], atol=0.006)
 
 
+def test_bone_estimate_keeps_an_asymmetry_precise_samples_show_and_pools_noisy_ones(rng: np.random.Generator) -> None:
+    """A left shoulder 14 mm wider than the right (the simulator's actor): measured to a millimetre the sides stay
+    apart; measured with 15 mm of noise (where the trackers' biases are as large) they are pooled."""
+    truth = default_bone_lengths(1.8)
+    left, right = BONE_OF_JOINT[UNIFORM.index("ShoulderLeft")], BONE_OF_JOINT[UNIFORM.index("ShoulderRight")]
+    truth[left] += 0.014
+    precise = estimate_person_bones(truth + rng.normal(0, 0.001, (400, 19)))
+    np.testing.assert_allclose(precise[[left, right]], truth[[left, right]], atol=0.001)
+    noisy = estimate_person_bones(truth + rng.normal(0, 0.015, (400, 19)))
+    assert abs(noisy[left] - noisy[right]) < 0.001
+    np.testing.assert_allclose(noisy[left], truth[[left, right]].mean(), atol=0.004)
+
+
 def _two_persons(tracker: PersonTracker) -> None:
     """Persons 0 and 1 at x = 0 and x = 1 (2.5 m in front of the sensors), from the reference's bodies."""
     roots = np.array([[0.0, 1.0, 2.5], [1.0, 1.0, 2.5]])
