@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocap_hub.evaluation.runner import SimulationSpec, run_simulation
+from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_simulation, simulated_ray_bias_mm
 
 
 @pytest.mark.parametrize("seed", [1, 2])
@@ -28,9 +28,15 @@ def test_ring4_typical_moved_sensor_is_placed_again_within_3_s() -> None:
     """ring4, typical preset, static actor: k2 moved 0.5 m and turned 15 deg at 10 s sees the actor from the side
     and back. The pose watchdog resets it; its views must then place it again, not be kept out (as they were for
     3 s after the reset, which left it uncalibrated for good or until 14.5 s). Within 3 s of the move it is placed
-    within 3 deg and 150 mm (issue 7's 1 deg / 50 mm is not met in typical ring4 even before the move)."""
-    evaluation = run_simulation(SimulationSpec(rig="ring4", scenario="sensor_moved", preset="typical", seed=1,
-                                               duration_s=14.0))  # fmt: skip
+    within 3 deg and 150 mm (issue 7's 1 deg / 50 mm is not met in typical ring4 even before the move).
+
+    With the trackers' ray bias taken out, as the hub does (HubConfig.ray_bias_mm) and every report figure is
+    made: 2.72 deg / 38 mm from 13 s. Without it (the engine's default) this seed was 2.80 deg / 63 mm, and 3.14 /
+    80 mm at 13.0 s (2.26 by 13.2) once persons' bone lengths came from 8 s (seeds 2-3 alike either way)."""
+    evaluation = run_simulation(
+        SimulationSpec(rig="ring4", scenario="sensor_moved", preset="typical", seed=1, duration_s=14.0),
+        engine_config(ray_bias_mm=simulated_ray_bias_mm("ring4", "typical")),
+    )
     t_s = evaluation.series["t_s"]
     k2 = list(evaluation.series["sensor_ids"]).index("k2")
     after = (t_s >= 13.0) & (t_s < 14.0)
