@@ -575,24 +575,9 @@ class FusionEngine:
         self.last_aligned = aligned
         sensor_ids = list(self._aligner.sensor_ids)
         n_sensors = len(sensor_ids)
-        if self._report_cache is None or self._ticks - self._report_tick >= _REPORT_EVERY_TICKS:
-            self._report_cache = {c.sensor_id: c for c in self._calibrator.report()}
-            self._report_tick = self._ticks
-        report = self._report_cache
+        # (refreshed by the last tick's learning when due, unless a call since dropped it)
+        report, posed, state_health, usable_reference = self._calibration_report(sensor_ids)
         world_from_sensor = self._calibrator.world_from_sensor(sensor_ids) if n_sensors else np.zeros((0, 4, 4))
-        derived = self._report_derived
-        if derived is None or derived[0] is not report or derived[1] != sensor_ids:
-            # Only a refreshed report (or a sensor added or removed) changes these: not worked out every tick.
-            states = [report[s].state if s in report else CalibrationState.UNCALIBRATED for s in sensor_ids]
-            derived = (
-                report,
-                sensor_ids,
-                np.array([s != CalibrationState.UNCALIBRATED for s in states], dtype=bool),
-                self._sensor_health(states, report, sensor_ids),
-                np.array([s in _USABLE_REFERENCE for s in states], dtype=bool),
-            )
-            self._report_derived = derived
-        _, _, posed, state_health, usable_reference = derived
         reference = self._selector.reference
         if reference not in self._sensors:
             reference = None
@@ -886,16 +871,45 @@ class FusionEngine:
                 if tick_no % _WATCH_EVERY_TICKS == 0:
                     self._watch_poses(t, sensor_ids, calibrated, ref_index, s_of, person_index, residual)
             self._maybe_save(t, report)
+            # the report the next tick reads, if due by then, worked out now rather than on its way to the output
+            # (nothing changes the calibration in between but a call, which drops the report)
+            t_saved = clock()
+            self._calibration_report(list(self._aligner.sensor_ids))
             t_end = clock()
             row = self._stage_ns[tick_no % _STAGE_HISTORY]
             row[1] += t_bones - t_start
             row[4] += t_calibrated - t_bones
-            row[5] += t_end - t_calibrated
+            row[0] += t_end - t_saved
+            row[5] += t_saved - t_calibrated
             row[8] += time.thread_time_ns() - cpu_start
             row[9] += t_end - t_start
 
         self._learn = learn
         return FusedTick(t_tick, tuple(out_persons), views, t_sample_ns=t)
+
+    def _calibration_report(
+        self, sensor_ids: list[str]
+    ) -> tuple[dict[str, SensorCalibration], npt.NDArray[np.bool_], FloatArray, npt.NDArray[np.bool_]]:
+        """The calibration report the ticks read, refreshed every _REPORT_EVERY_TICKS ticks (a report of 32
+        sensors costs 0.4 ms), and what follows from it per sensor (in sensor_ids' order): posed (not
+        uncalibrated), the calibration's health and usable as a reference."""
+        if self._report_cache is None or self._ticks - self._report_tick >= _REPORT_EVERY_TICKS:
+            self._report_cache = {c.sensor_id: c for c in self._calibrator.report()}
+            self._report_tick = self._ticks
+        report = self._report_cache
+        derived = self._report_derived
+        if derived is None or derived[0] is not report or derived[1] != sensor_ids:
+            # Only a refreshed report (or a sensor added or removed) changes these: not worked out every tick.
+            states = [report[s].state if s in report else CalibrationState.UNCALIBRATED for s in sensor_ids]
+            derived = (
+                report,
+                sensor_ids,
+                np.array([s != CalibrationState.UNCALIBRATED for s in states], dtype=bool),
+                self._sensor_health(states, report, sensor_ids),
+                np.array([s in _USABLE_REFERENCE for s in states], dtype=bool),
+            )
+            self._report_derived = derived
+        return report, derived[2], derived[3], derived[4]
 
     def finish_tick(self) -> None:
         """Run the last tick's learning if it has not run yet (see tick()). The live hub calls it right after
