@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from shared.topology import UNIFORM
+from shared.topology import BONE_CHILD, BONE_LEVELS, BONE_PARENT, UNIFORM
 
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -84,9 +84,33 @@ class Motion:
         pose = self._sample(u)
         if self.blend_s > 0:
             x = np.clip(u / self.blend_s, 0.0, 1.0)
-            w = (x * x * (3.0 - 2.0 * x))[..., None, None]  # smoothstep
-            pose = np.where(w < 1.0, w * pose + (1.0 - w) * self._sample(u + self.loop_s), pose)
+            w = x * x * (3.0 - 2.0 * x)  # smoothstep
+            seam = np.flatnonzero(w < 1.0)
+            if len(seam):
+                start, end = pose[seam], self._sample(u[seam] + self.loop_s)
+                ws = w[seam, None, None]
+                pose[seam] = _rigid_blend(start, end, ws)
         return pose
+
+
+def _rigid_blend(a: FloatArray, b: FloatArray, w: FloatArray) -> FloatArray:
+    """(K, 20, 3) the cross-fade w * a + (1 - w) * b of two poses (w: (K, 1, 1)) with each bone at the blend of its
+    two lengths, walked out from the root along the blended bone directions. Blending positions alone shortens
+    every bone that points differently in the two poses: the CMU clip's right arm, moving at its seam, came out
+    up to 5 cm short for 0.5 s a loop (bone-length std 13.6 mm over a run, against 0 in the clip), which no
+    rigid body does and no fusion with fixed bone lengths can follow."""
+    blended = w * a + (1.0 - w) * b
+    bone_a = a[:, BONE_CHILD] - a[:, BONE_PARENT]
+    bone_b = b[:, BONE_CHILD] - b[:, BONE_PARENT]
+    length = w * np.linalg.norm(bone_a, axis=-1, keepdims=True) + (1.0 - w) * np.linalg.norm(bone_b, axis=-1, keepdims=True)
+    direction = blended[:, BONE_CHILD] - blended[:, BONE_PARENT]
+    norm = np.linalg.norm(direction, axis=-1, keepdims=True)
+    step = np.where(norm > 1e-12, direction * (length / np.maximum(norm, 1e-12)), w * bone_a + (1.0 - w) * bone_b)
+    out = blended.copy()
+    for level in BONE_LEVELS:  # each joint from its parent, placed already
+        out[:, BONE_CHILD[level]] = out[:, BONE_PARENT[level]] + step[:, level]
+    # the whole body moved so the hip centre keeps its blended place (where the clip pins it, "in_place")
+    return out + (blended[:, HIP_CENTER] - out[:, HIP_CENTER])[:, None]
 
 
 def procedural_joints(t_s: FloatArray) -> FloatArray:

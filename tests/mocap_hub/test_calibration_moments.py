@@ -110,11 +110,13 @@ def test_report_is_cached_until_something_changes_and_poses_are_copies() -> None
 
 @pytest.mark.parametrize("ratio", [0.0, 0.6])
 def test_mirrored_frames_are_used_swapped_back_when_the_test_is_on(ratio: float) -> None:
-    """b reports the actor left/right swapped in most frames (a back view that claims the front): with the test
-    on, b is placed as well as with clean data; off, the swapped majority misplaces it."""
+    """b reports the actor left/right swapped in 4 frames of 5 (a back view that claims the front): with the test
+    on, b is placed as well as with clean data; off, the swapped majority misplaces it (turned half round). (At 2
+    frames of 3 the clean third alone places b now, with the test off too, since the simulator's actor keeps its
+    bones rigid through the clip's seam.)"""
     views, ids = _static_views(POSES, 6.0)
     swapped = views.copy()
-    mirrored = np.arange(len(views)) % 3 != 0
+    mirrored = np.arange(len(views)) % 5 != 0
     swapped[mirrored, 1] = views[mirrored, 1][..., UNIFORM.mirror, :]
     config = dataclasses.replace(CalibratorConfig(), mirror_fit_ratio=ratio)
     cal = RuntimeCalibrator(config=config)

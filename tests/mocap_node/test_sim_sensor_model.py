@@ -11,7 +11,7 @@ from mocap_node.sim import sensor_model as sm
 from mocap_node.sim.actor import Actor, ActorSpec, PathSpec, procedural_joints, yaw_matrices
 from mocap_node.sim.presets import TYPICAL
 from mocap_node.sim.streams import CounterStream
-from shared.topology import KINECT_V1, UNIFORM
+from shared.topology import BONE_CHILD, BONE_OF_JOINT, BONE_PARENT, KINECT_V1, UNIFORM
 
 
 def test_segment_distance_matches_dense_sampling(rng: np.random.Generator) -> None:
@@ -172,6 +172,18 @@ def test_paths_and_turntable_place_the_actor() -> None:
     spin = Actor(ActorSpec(motion="procedural", turntable_dps=36.0))
     yaw, _ = spin.yaw_position(np.array([0.0, 10.0]))
     assert np.degrees(yaw[1] - yaw[0]) == pytest.approx(360.0)
+
+
+def test_the_cross_faded_seam_keeps_the_bones_rigid() -> None:
+    """The clip's bones keep their lengths (its head aside, which the clip itself moves by a millimetre) through
+    the seam too, where the cross-fade of positions alone shortened the right arm by up to 5 cm."""
+    motion = Actor(ActorSpec(motion="default")).motion
+    t = np.arange(0.0, 2 * motion.loop_s, 1.0 / 60.0)
+    joints = motion.at(t)
+    lengths = np.linalg.norm(joints[:, BONE_CHILD] - joints[:, BONE_PARENT], axis=-1)
+    clip = np.linalg.norm(motion.joints_m[0, BONE_CHILD] - motion.joints_m[0, BONE_PARENT], axis=-1)
+    body = np.arange(len(clip)) != BONE_OF_JOINT[UNIFORM.index("Head")]
+    assert np.abs(lengths[:, body] - clip[body]).max() < 1e-4
 
 
 def test_the_clip_loops_without_a_jump_at_the_seam() -> None:
