@@ -110,14 +110,18 @@ class ScriptedSource:
 class PacedScriptedSource(ScriptedSource):
     """The scripted frames pushed from loop timers (a base.PacedSource, as the simulator is)."""
 
-    def __init__(self, n_frames: int | None = None) -> None:
+    def __init__(self, n_frames: int | None = None, start: asyncio.Event | None = None) -> None:
         super().__init__(n_frames)
         self.pushed = 0
+        #: set: the frames begin (None: at once)
+        self.start = start
 
     def __aiter__(self) -> AsyncIterator[SensorFrame]:
         raise AssertionError("a paced source is not iterated by the agent")
 
     async def deliver(self, on_frame: Callable[[SensorFrame], None]) -> None:
+        if self.start is not None:
+            await self.start.wait()
         loop = asyncio.get_running_loop()
         done: asyncio.Future[None] = loop.create_future()
         timer: asyncio.TimerHandle | None = None
@@ -395,10 +399,14 @@ async def test_source_ending_stops_the_agent(context: zmq.asyncio.Context) -> No
 
 async def test_a_paced_source_pushes_frames_and_its_end_stops_the_agent(context: zmq.asyncio.Context) -> None:
     hub = Hub(context)
-    source = PacedScriptedSource(n_frames=30)
+    # The frames begin once the hub has the node's HELLO: 30 frames take 0.3 s, and on a loaded machine the
+    # connection took longer (the source ran out first, its frames dropped and the HELLO never out: 3 runs in 25).
+    source = PacedScriptedSource(n_frames=30, start=asyncio.Event())
     agent = NodeAgent(config(hub), source, context=context)
     run = asyncio.create_task(agent.run(asyncio.Event()))
     await hub.accept()
+    assert source.start is not None
+    source.start.set()
     frame = await hub.expect(protocol.Frame)
     assert isinstance(frame, protocol.Frame) and frame.bodies[0].body_id == 3
     bye = await hub.expect(protocol.Bye)  # the source ran out: the agent stops by itself
