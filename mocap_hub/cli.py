@@ -250,7 +250,7 @@ def _fuse(args: argparse.Namespace) -> int:
     if isinstance(references, tuple) and references:  # (an id not in the recording left every sensor uncalibrated, and no person, without a word)
         from mocap_hub.recording import RecordingReader
 
-        sensors = {m.sensor_id for m in RecordingReader(args.recording).messages() if m.kind == "packet"}
+        sensors = RecordingReader(args.recording).sensor_ids()  # (a finished file's summary: no second read)
         unknown = sorted(set(references) - sensors)
         if unknown:
             raise ConfigError(f"--potential-references: {unknown} not in {args.recording}; its sensors: "

@@ -258,6 +258,17 @@ class RecordingReader:
         self.skipped_messages = 0
         self._warned = False
 
+    def sensor_ids(self) -> set[str]:
+        """The sensors whose packets the recording holds: from a finished file's summary (its channels, each
+        declared at its first message), else by reading every message."""
+        with open(self.path, "rb") as file:
+            if file.read(len(MCAP_MAGIC)) == MCAP_MAGIC:
+                with mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                    declared, _ = _summary(data, len(data))
+                if declared:
+                    return {sensor for kind, sensor, _ in map(_channel_kind, declared.values()) if kind == "packet"}
+        return {m.sensor_id for m in self.messages() if m.kind == "packet"}
+
     def messages(self) -> Iterator[RecordedMessage]:
         self.truncated = None
         self.skipped_records = self.skipped_messages = 0

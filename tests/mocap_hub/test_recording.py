@@ -189,6 +189,18 @@ def test_fuse_refuses_potential_references_the_recording_does_not_have(
     assert "['zz'] not in" in capsys.readouterr().err
 
 
+def test_sensor_ids_come_from_the_summary_or_from_the_messages(session: tuple[Path, HubService],
+                                                                tmp_path: Path) -> None:
+    """A finished recording's sensors from its summary; cut (no summary), from reading its messages: the same."""
+    path, _ = session
+    everything = {m.sensor_id for m in RecordingReader(path).messages() if m.kind == "packet"}
+    assert len(everything) == 3 and RecordingReader(path).sensor_ids() == everything
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size * 3 // 4])
+    reader = RecordingReader(cut)
+    assert reader.sensor_ids() == everything and reader.truncated is not None  # (read to its cut end)
+
+
 def test_export_to_json_lines(session: tuple[Path, HubService], tmp_path: Path) -> None:
     path, _ = session
     out = tmp_path / "frames.jsonl"
