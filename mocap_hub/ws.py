@@ -18,6 +18,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from itertools import compress
+from operator import is_
 from typing import Any
 
 import msgpack
@@ -133,11 +134,11 @@ class _CalibrationLists:
 
     def get(self, views: Sequence[Any]) -> tuple[list[Any], list[Any], list[str]]:
         """(per view: world_from_sensor as 4x4 lists rounded to 6 decimals, residual_mm rounded to 2, state name)."""
-        calibrations = tuple(v.calibration for v in views)
-        poses = tuple(c.world_from_sensor for c in calibrations)
-        if (len(poses) == len(self._poses)
-                and all(a is b for a, b in zip(calibrations, self._calibrations, strict=True))
-                and all(a is b for a, b in zip(poses, self._poses, strict=True))):
+        calibrations = tuple([v.calibration for v in views])
+        poses = tuple([c.world_from_sensor for c in calibrations])
+        # (map with operator.is_: the identity tests in C, a fifth of a generator's cost at 32 sensors)
+        if (len(poses) == len(self._poses) and all(map(is_, calibrations, self._calibrations))
+                and all(map(is_, poses, self._poses))):
             return self._lists
         stacked = np.stack([np.asarray(p, dtype=np.float64) for p in poses])
         transforms = nan_to_none(stacked, 6)
@@ -193,7 +194,9 @@ def _message(tick: Any, seq: int, with_skeletons: bool, arrays: bool) -> dict[st
     n_joints = len(UNIFORM.joint_names)
     persons = _person_entries(tick.persons, sensor_ids, n_joints, arrays)
     transforms, residuals, states = _calibration_lists.get(views) if views else ([], [], [])
-    angles = (_lists_or_none(_rounded(np.array([(v.alpha_deg, v.beta_deg) for v in views], dtype=np.float64), 100.0))
+    # (two flat lists into one (2, S) array, then its transpose: a third of the cost of a list of pairs)
+    angles = (_lists_or_none(_rounded(np.array([[v.alpha_deg for v in views], [v.beta_deg for v in views]],
+                                               dtype=np.float64).T, 100.0))
               if views else [])
     skeletons: list[list[dict[str, Any]]] = [[] for _ in views]
     if with_skeletons and views:
