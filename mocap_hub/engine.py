@@ -327,6 +327,8 @@ class FusionEngine:
         self._blocked_until: dict[str, int] = {}
         self._watch_state = np.zeros((0, 3))
         self._report_cache: dict[str, SensorCalibration] | None = None
+        #: (report, its sorted (sensor, state) pairs) for _maybe_save
+        self._report_summary: tuple[dict[str, SensorCalibration], tuple[tuple[str, str], ...]] | None = None
         self._report_tick = 0
         self.rejected_calibrations = 0
         self._quality: dict[tuple[str, int], tuple[FloatArray, float, float, int]] = {}
@@ -1321,7 +1323,10 @@ class FusionEngine:
         path = self._config.calibration_path
         if not path or self._save_blocked:
             return
-        summary = tuple(sorted((s, c.state.value) for s, c in report.items()))
+        cached = self._report_summary
+        if cached is None or cached[0] is not report:  # (the report is refreshed every few ticks, not every tick)
+            cached = self._report_summary = (report, tuple(sorted((s, c.state.value) for s, c in report.items())))
+        summary = cached[1]
         due = self._last_saved_ns is None or t - self._last_saved_ns >= _SAVE_INTERVAL_NS
         if summary != self._saved_report or (due and any(c.state == CalibrationState.LOCKED for c in report.values())):
             try:
