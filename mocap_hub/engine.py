@@ -86,6 +86,14 @@ _SAVE_INTERVAL_NS = 10_000_000_000
 _LATENCY_HISTORY = 512
 #: the calibration report (states, residuals) is refreshed this often; poses are read every tick
 _REPORT_EVERY_TICKS = 5
+#: The output smoothing's One Euro filter (EngineConfig.smoothing): a still joint low-passed at 1 Hz, the cutoff
+#: rising 8 Hz per m/s of the joint's speed (a hand at 1 m/s at 9 Hz). shared.filters' defaults (0.8 Hz per m/s)
+#: lag a moving limb by several centimetres: smoothing made the typical preset's fused MPJPE worse (arc3 turntable
+#: 45.8 -> 53.5 mm, walk 53.5 -> 62.9; ring4 41.1 -> 52.2), where with these it is better in each of 13 typical
+#: runs (arc3 turntable 45.8 -> 43.5, walk 53.5 -> 51.0, pair30 60.3 -> 56.9, ring4 two_people 37.8 -> 37.5) and
+#: the jitter half (arc3 40.5 -> 21.9 m/s^2). Its lag still costs exact data: the ideal preset 0.9 -> 13 mm.
+SMOOTHING_MIN_CUTOFF_HZ = 1.0
+SMOOTHING_BETA = 8.0
 #: the render delay before any frame latency is measured: frames typically travel 50-100 ms
 _INITIAL_RENDER_DELAY_NS = 120_000_000
 #: health of a sensor's calibration by state, scaled down further by its residual (see _sensor_health)
@@ -145,7 +153,7 @@ class EngineConfig:
     output_rate_hz: ticks per second of the output. deadline_s: a frame serves a tick only if its capture time is
     within this of the tick's time (default one output period). calibration_method: "robust" or "paper"
     (mocap_hub.calibration). merge_mode: "weighted" (default) or "table" (the paper's Table 2). flip_repair: find
-    and swap back mirrored views. smoothing: One Euro smoothing of the fused joints (shared.filters defaults).
+    and swap back mirrored views. smoothing: One Euro smoothing of the fused joints (SMOOTHING_MIN_CUTOFF_HZ, SMOOTHING_BETA).
     potential_references: sensor ids that may serve as the reference (empty: every sensor). switch_angle_deg: the
     reference switches when the actor turns more than this from it. locality_k: merge only sensors within k
     places of the lead sensor in the locality order (None: all). calibration_path: a JSON file the calibration is
@@ -789,7 +797,11 @@ class FusionEngine:
             for k, person in enumerate(persons):
                 joints_k = fused[k]
                 if cfg.smoothing and observed[k].any():
-                    joints_k = self._smoothers.setdefault(person.person_id, OneEuroFilter())(t, joints_k)
+                    smoother = self._smoothers.get(person.person_id)
+                    if smoother is None:
+                        smoother = self._smoothers[person.person_id] = OneEuroFilter(SMOOTHING_MIN_CUTOFF_HZ,
+                                                                                     SMOOTHING_BETA)
+                    joints_k = smoother(t, joints_k)
                 smoothed.append(joints_k)
         t7 = clock()
         stage[6] = t7 - t6

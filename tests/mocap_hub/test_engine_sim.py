@@ -12,6 +12,7 @@ import pytest
 
 from mocap_hub.engine import EngineConfig, FusionEngine
 from mocap_hub.evaluation import metrics
+from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_simulation, simulated_ray_bias_mm
 from mocap_hub.offline import OfflineRun, run_offline, yaw_bins
 from mocap_node.sim import SimulatedRoom
 
@@ -149,6 +150,24 @@ def test_pair30_an_actor_first_seen_side_on_is_not_born_mirrored() -> None:
     print(f"\npair30 two actors, 1.5-4 s: {n} fused skeletons, {mirrored} mirrored")
     assert n >= 2 * 30 * 2.0  # both actors, nearly every tick of the 2.5 s
     assert mirrored == 0
+
+
+def test_output_smoothing_is_more_accurate_and_half_the_jitter() -> None:
+    """arc3 turntable, typical preset, 8 s: the One Euro smoothing (EngineConfig.smoothing) lowers the fused MPJPE
+    and roughly halves its jitter. With shared.filters' defaults (a cutoff rising 0.8 Hz per m/s) its lag made
+    the error worse (arc3 turntable over 26 s: 45.8 -> 53.5 mm)."""
+    summaries = {}
+    for smoothing in (False, True):
+        config = engine_config(smoothing=smoothing, ray_bias_mm=simulated_ray_bias_mm("arc3", "typical"))
+        summaries[smoothing] = run_simulation(
+            SimulationSpec(rig="arc3", scenario="turntable", preset="typical", seed=1, duration_s=8.0), config
+        ).summary
+    error = {k: v["accuracy"]["fused"]["mpjpe_mm"] for k, v in summaries.items()}
+    jitter = {k: v["jitter_mps2"]["fused"] for k, v in summaries.items()}
+    print(f"\nsmoothing off / on: {error[False]:.1f} / {error[True]:.1f} mm, jitter {jitter[False]:.1f} / "
+          f"{jitter[True]:.1f} m/s^2")
+    assert error[True] < error[False]
+    assert jitter[True] < 0.65 * jitter[False]
 
 
 def test_clock_skew_aligned_skeletons_within_1ms_of_true_capture_time() -> None:
