@@ -807,17 +807,14 @@ class FusionEngine:
         stage[6] = t7 - t6
 
         out_persons: list[FusedPerson] = []
+        observed_persons: list[int] = []
         if results is not None:
             # the views' measured bone lengths, a view swapped back by flip repair with its left and right swapped too
-            measured_bones = aligned.bone_length_m
-            if mirrored.any():
-                measured_bones = np.where(mirrored[:, None], measured_bones[:, MIRROR_BONE], measured_bones)
             for k, person in enumerate(persons):
                 if not observed[k].any():
                     self._fused_status.pop(person.person_id, None)  # its output is the prediction's
                     continue
-                mine = person_index == k
-                self._tracker.observe(t, k, fused[k, ROOT], fused[k], measured_bones[mine])
+                observed_persons.append(k)  # (recorded with the tracker in learn(), after the output)
                 self._fused_status[person.person_id] = fused_status[k]
                 lead_k = int(lead[k])
                 out_persons.append(
@@ -857,7 +854,15 @@ class FusionEngine:
             and facing; each sensor's agreement with the fused result, and the watch on the sensors' poses."""
             cpu_start = time.thread_time_ns()
             t_start = clock()
-            # the persons' bone-length estimates from this tick's samples (observe above), counted as persons' work
+            # Each person seen this tick recorded with the tracker (its root, velocity and skeleton for the next
+            # tick's prediction, the views' measured bone lengths, a view swapped back by flip repair with its
+            # left and right swapped too), then the bone-length estimates: the persons' work of the tick.
+            if observed_persons:
+                measured_bones = aligned.bone_length_m
+                if mirrored.any():
+                    measured_bones = np.where(mirrored[:, None], measured_bones[:, MIRROR_BONE], measured_bones)
+                for k in observed_persons:
+                    self._tracker.observe(t, k, fused[k, ROOT], fused[k], measured_bones[person_index == k])
             self._tracker.update_bones()
             t_bones = clock()
             if n_persons and reference is not None:
