@@ -87,7 +87,7 @@ _LATENCY_HISTORY = 512
 #: the calibration report (states, residuals) is refreshed this often; poses are read every tick
 _REPORT_EVERY_TICKS = 5
 #: The output smoothing's One Euro filter (EngineConfig.smoothing): a still joint low-passed at 1 Hz, the cutoff
-#: rising 8 Hz per m/s of the joint's speed (a hand at 1 m/s at 9 Hz). shared.filters' defaults (0.8 Hz per m/s)
+#: rising 8 Hz per m/s of the joint's speed (a hand at 1 m/s at 9 Hz). shared.filters' earlier default (0.8 Hz per m/s)
 #: lag a moving limb by several centimetres: smoothing made the typical preset's fused MPJPE worse (arc3 turntable
 #: 45.8 -> 53.5 mm, walk 53.5 -> 62.9; ring4 41.1 -> 52.2), where with these it is better in each of 13 typical
 #: runs (arc3 turntable 45.8 -> 43.5, walk 53.5 -> 51.0, pair30 60.3 -> 56.9, ring4 two_people 37.8 -> 37.5) and

@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from mocap_node.sources.base import SensorFrame
 from shared import protocol
-from shared.filters import JointAveragingFilter, OneEuroFilter
+from shared.filters import ONE_EURO_BETA, ONE_EURO_MIN_CUTOFF_HZ, JointAveragingFilter, OneEuroFilter
 from shared.packets import pack_bodies
 from shared.protocol import MAX_BODIES
 from shared.topology import N_UNIFORM_JOINTS, ROOT, JointStatus, Topology, to_uniform
@@ -71,8 +71,8 @@ class Smoothing:
 
     mode: str = "none"
     window: int = 3
-    one_euro_min_cutoff_hz: float = 1.0
-    one_euro_beta: float = 0.8
+    one_euro_min_cutoff_hz: float = ONE_EURO_MIN_CUTOFF_HZ
+    one_euro_beta: float = ONE_EURO_BETA
 
     def __post_init__(self) -> None:
         if self.mode not in ("none", "average", "one_euro"):

@@ -17,11 +17,15 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Defaults tuned for joint positions in metres at 30 Hz: a still joint is low-passed at 1 Hz (jitter of a few
-#: millimetres vanishes); each m/s of speed raises the cutoff by 0.8 Hz, so a hand at 2 m/s is filtered at 2.6 Hz.
-#: The derivative itself is low-passed at 1 Hz before it sets the cutoff.
+#: Defaults for joint positions in metres at 30 Hz: a still joint is low-passed at 1 Hz (jitter of a few
+#: millimetres vanishes); each m/s of speed raises the cutoff by 4 Hz, so a hand at 2 m/s is filtered at 9 Hz.
+#: The derivative itself is low-passed at 1 Hz before it sets the cutoff. Measured on one simulated sensor's
+#: stream (typical preset, arc3 k2, MPJPE of its unmirrored frames; turntable / walk / occlusion): unfiltered
+#: 88.0 / 91.8 / 78.6 mm, beta 0.8 (the earlier default, a hand at 2 m/s at 2.6 Hz, lagging it by centimetres)
+#: 85.2 / 86.3 / 77.9, beta 4 81.5 / 84.1 / 73.9, beta 8 82.2 / 85.6 / 74.2. The hub's output smoothing, on
+#: the fused skeleton, has its own (mocap_hub.engine.SMOOTHING_BETA).
 ONE_EURO_MIN_CUTOFF_HZ = 1.0
-ONE_EURO_BETA = 0.8
+ONE_EURO_BETA = 4.0
 ONE_EURO_D_CUTOFF_HZ = 1.0
 
 

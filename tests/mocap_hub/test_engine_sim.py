@@ -154,7 +154,7 @@ def test_pair30_an_actor_first_seen_side_on_is_not_born_mirrored() -> None:
 
 def test_output_smoothing_is_more_accurate_and_half_the_jitter() -> None:
     """arc3 turntable, typical preset, 8 s: the One Euro smoothing (EngineConfig.smoothing) lowers the fused MPJPE
-    and roughly halves its jitter. With shared.filters' defaults (a cutoff rising 0.8 Hz per m/s) its lag made
+    and roughly halves its jitter. With a cutoff rising 0.8 Hz per m/s (shared.filters' earlier default) its lag made
     the error worse (arc3 turntable over 26 s: 45.8 -> 53.5 mm)."""
     summaries = {}
     for smoothing in (False, True):
