@@ -87,8 +87,8 @@ _LATENCY_HISTORY = 512
 #: the calibration report (states, residuals) is refreshed this often; poses are read every tick
 _REPORT_EVERY_TICKS = 5
 #: The output smoothing's One Euro filter (EngineConfig.smoothing): a still joint low-passed at 1 Hz, the cutoff
-#: rising 8 Hz per m/s of the joint's speed (a hand at 1 m/s at 9 Hz). shared.filters' earlier default (0.8 Hz per m/s)
-#: lag a moving limb by several centimetres: smoothing made the typical preset's fused MPJPE worse (arc3 turntable
+#: rising 8 Hz per m/s of the joint's speed (a hand at 1 m/s at 9 Hz). shared.filters' earlier default (0.8 Hz per
+#: m/s) lagged a moving limb by several centimetres: smoothing made the typical preset's fused MPJPE worse (arc3 turntable
 #: 45.8 -> 53.5 mm, walk 53.5 -> 62.9; ring4 41.1 -> 52.2), where with these it is better in each of 13 typical
 #: runs (arc3 turntable 45.8 -> 43.5, walk 53.5 -> 51.0, pair30 60.3 -> 56.9, ring4 two_people 37.8 -> 37.5) and
 #: the jitter half (arc3 40.5 -> 21.9 m/s^2). Its lag still costs exact data: the ideal preset 0.9 -> 13 mm.
@@ -809,7 +809,6 @@ class FusionEngine:
         out_persons: list[FusedPerson] = []
         observed_persons: list[int] = []
         if results is not None:
-            # the views' measured bone lengths, a view swapped back by flip repair with its left and right swapped too
             for k, person in enumerate(persons):
                 if not observed[k].any():
                     self._fused_status.pop(person.person_id, None)  # its output is the prediction's
