@@ -159,6 +159,17 @@ def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generat
             "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
 
 
+def numpy_add_reference_us() -> float:
+    """How loaded the machine is: the thread CPU cost of one tiny numpy operation, us (about 0.5-0.9 on an idle
+    core of the development machine, which varies by half within a session); the fusion's stage costs are mostly
+    such operations, so they scale with it."""
+    a = np.ones((3, 19, 3))
+    t0 = time.thread_time_ns()
+    for _ in range(20000):
+        a + a
+    return (time.thread_time_ns() - t0) / 20000 / 1e3
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=300)
@@ -168,13 +179,7 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(7)
     period_ms = PERIOD_NS / 1e6
-    # How loaded the machine is: the cost of one tiny numpy operation (about 0.5 us on an idle core here); the
-    # stage costs are mostly such operations, so they scale with it.
-    a = np.ones((3, 19, 3))
-    t0 = time.thread_time_ns()
-    for _ in range(20000):
-        a + a
-    print(f"reference: one numpy add of (3, 19, 3) arrays costs {(time.thread_time_ns() - t0) / 20000 / 1e3:.2f} us")
+    print(f"reference: one numpy add of (3, 19, 3) arrays costs {numpy_add_reference_us():.2f} us")
     after = "every sensor locked (--live)" if args.live else "a 1 s warm-up"
     print(f"fusion cost per tick, ms (p50 / p99); {args.ticks} ticks after {after}")
     header = "S   P  " + "  ".join(f"{name:>15s}" for name in [*STAGES, "to output"]) + "  p99/period  push/frame p50"

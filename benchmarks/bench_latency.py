@@ -51,7 +51,7 @@ import zmq  # noqa: E402
 import zmq.asyncio  # noqa: E402
 
 sys.path.insert(0, str(REPO / "benchmarks"))
-from bench_fusion import LOOP_FRAMES, _ring, pack_ring_frames  # noqa: E402
+from bench_fusion import LOOP_FRAMES, _ring, numpy_add_reference_us, pack_ring_frames  # noqa: E402
 
 from mocap_hub.cli import READY_PREFIX  # noqa: E402
 from shared import protocol  # noqa: E402
@@ -321,6 +321,8 @@ async def main_async(args: argparse.Namespace) -> int:
     client_counts = [c for c in args.clients if c <= 10] if args.quick else args.clients
     compression = None if args.no_deflate else "deflate"
     print(f"clients {'refuse' if args.no_deflate else 'offer'} permessage-deflate", flush=True)
+    # the machine's speed, which shifts these figures by half within a session (before the runs and after them)
+    print(f"reference: one numpy add of (3, 19, 3) arrays costs {numpy_add_reference_us():.2f} us", flush=True)
     for n_sensors in args.sensors:
         for clients in client_counts:
             # A hub of its own per run: the sensors of the run before would linger, lost, and the new ones
@@ -345,6 +347,7 @@ async def main_async(args: argparse.Namespace) -> int:
         finally:
             hub.stop()
 
+    print(f"reference after the runs: one numpy add of (3, 19, 3) arrays costs {numpy_add_reference_us():.2f} us")
     print("\nsummary (targets from issue 8)")
     for row in rows:
         target_p99 = 10.0 if row["clients"] > 10 else 5.0
