@@ -123,12 +123,12 @@ class Recorder:
         self._file: IO[bytes] = open(self.path, "xb")  # noqa: SIM115 - closed by the writer thread
         self._writer = Writer(self._file, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"mocap-hub {__version__}")
-        self._writer.add_metadata("mocap-hub", {
+        self._writer.add_metadata("mocap-hub", with_metadata_crc({
             "version": __version__,
             "started_wall_ns": str(self.started_wall_ns),
             "started_monotonic_ns": str(time.monotonic_ns()),
             **(metadata or {}),
-        })
+        }))
         # The header and metadata on disk at once: a hub killed in its first second leaves an MCAP file without
         # messages, not an empty file.
         self._file.flush()
@@ -333,7 +333,17 @@ class RecordingReader:
                                               record.data, sensor_id, type_)
                     read += 1
                 elif isinstance(record, Metadata):
-                    self.metadata[record.name] = dict(record.metadata)
+                    entries = dict(record.metadata)
+                    if METADATA_CRC_KEY in entries and entries[METADATA_CRC_KEY] != _metadata_crc(entries):
+                        # (MCAP gives metadata no CRC of its own: a flipped bit in the recorded settings would
+                        # replay with other settings, unseen)
+                        damage.append(f"metadata {record.name!r}: its {METADATA_CRC_KEY} does not match")
+                        if not self._warned:
+                            log.warning("%s: the metadata record %r is damaged (its CRC does not match); ignored, "
+                                        "a replay takes the default settings", self.path, record.name)
+                        continue
+                    entries.pop(METADATA_CRC_KEY, None)
+                    self.metadata[record.name] = entries
                 elif isinstance(record, MessageIndex) and counting_index:
                     in_skipped_chunk += len(record.records)
         self.skipped_records = len(damage)
@@ -355,6 +365,22 @@ class RecordingReader:
         if parts:
             self.truncated = f"{self.path}: " + ", ".join(parts)
             log.info("recording is not whole: %s", self.truncated)
+
+
+#: the metadata entry the hub's recordings carry their metadata's CRC-32 in (MCAP's metadata records have none);
+#: a recording without it (written before it) is read as it is
+METADATA_CRC_KEY = "crc32"
+
+
+def _metadata_crc(entries: dict[str, str]) -> str:
+    """The CRC-32 (8 hex digits) of a metadata map without its METADATA_CRC_KEY entry, over its sorted entries."""
+    canonical = json.dumps(sorted((k, v) for k, v in entries.items() if k != METADATA_CRC_KEY), separators=(",", ":"))
+    return f"{zlib.crc32(canonical.encode()):08x}"
+
+
+def with_metadata_crc(entries: dict[str, str]) -> dict[str, str]:
+    """entries with their CRC added (METADATA_CRC_KEY), as the hub writes a recording's metadata."""
+    return {**entries, METADATA_CRC_KEY: _metadata_crc(entries)}
 
 
 #: the largest record the reader takes (a larger length is damage, not a record to allocate)

@@ -113,6 +113,27 @@ def test_a_flipped_bit_that_still_decompresses_is_caught_by_the_chunk_crc(tmp_pa
     assert reader.truncated is not None and "CRC" in reader.truncated and "40 messages lost" in reader.truncated
 
 
+def test_a_flipped_digit_in_the_recorded_settings_is_caught_by_the_metadata_crc(tmp_path: Path) -> None:
+    """MCAP gives metadata no CRC: the hub adds one, so a recording whose settings changed on disk (30 Hz read as
+    38, still valid JSON) is not replayed with them. The messages are unharmed; the damage is counted and said."""
+    recorder = Recorder(tmp_path / "rec.mcap", metadata={"config": json.dumps({"output_rate_hz": 30.0})})
+    recorder.write_packet(1_000, b"k1", b"FRAME", b"payload")
+    recorder.close()
+    intact = RecordingReader(recorder.path)
+    assert [m.data for m in intact.messages()] == [b"payload"]
+    assert json.loads(intact.metadata["mocap-hub"]["config"]) == {"output_rate_hz": 30.0}
+    assert "crc32" not in intact.metadata["mocap-hub"] and intact.truncated is None
+    data = bytearray(recorder.path.read_bytes())
+    at = data.index(b'"output_rate_hz": 30.0') + len(b'"output_rate_hz": 3')
+    data[at : at + 1] = b"8"
+    damaged = tmp_path / "settings-flipped.mcap"
+    damaged.write_bytes(bytes(data))
+    reader = RecordingReader(damaged)
+    assert [m.data for m in reader.messages()] == [b"payload"]
+    assert "mocap-hub" not in reader.metadata
+    assert reader.skipped_records == 1 and reader.truncated is not None and "metadata" in reader.truncated
+
+
 def test_a_damaged_chunk_is_skipped_and_reading_goes_on(session: tuple[Path, HubService], tmp_path: Path) -> None:
     path, _ = session
     whole = [_key(m) for m in RecordingReader(path).messages()]
