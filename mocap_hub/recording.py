@@ -62,7 +62,8 @@ from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
 from mocap_hub import __version__
-from shared.errors import CalibrationError, ConfigError, ReaderError
+from shared import protocol
+from shared.errors import CalibrationError, ConfigError, ProtocolError, ReaderError
 
 log = logging.getLogger(__name__)
 
@@ -289,7 +290,7 @@ class RecordingReader:
         # summary, so the messages of a channel whose chunk was damaged can still be placed.
         declared, message_count = _summary(data, end)
         channels: dict[int, tuple[str, str, bytes]] = {}
-        read = undeclared = in_skipped_chunk = 0
+        read = undeclared = in_skipped_chunk = placed = 0
         counting_index = False  # message index records that follow a skipped chunk count its messages
         damage: list[str] = []
         tail = None
@@ -325,8 +326,14 @@ class RecordingReader:
                     if channel is None and record.channel_id in declared:
                         channel = channels[record.channel_id] = _channel_kind(declared[record.channel_id])
                     if channel is None:
-                        undeclared += 1
-                        continue
+                        # Its declaration lost with a damaged chunk (and no summary): placed by what it holds,
+                        # if that says it unambiguously; the channel then keeps that placing.
+                        channel = _channel_from_contents(record.data)
+                        if channel is None:
+                            undeclared += 1
+                            continue
+                        channels[record.channel_id] = channel
+                        placed += 1
                     kind, sensor_id, type_ = channel
                     if kind:  # (a channel of a topic this reader does not know is left out, not damage)
                         yield RecordedMessage(kind, record.log_time, record.publish_time, record.sequence,
@@ -360,6 +367,9 @@ class RecordingReader:
         if lost:
             parts.append(f"{'at least ' if message_count is None or tail else ''}{lost} messages lost"
                          + (f" ({undeclared} of them on channels the file never declares)" if undeclared else ""))
+        if placed:
+            parts.append(f"{placed} channel{'s' if placed > 1 else ''} the file never declares placed by "
+                         "their messages' contents")
         if tail is not None:
             parts.append(f"damaged or truncated at about byte {position}, after {read} messages ({tail})")
         if parts:
@@ -404,6 +414,38 @@ _FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
 #: damage and goes up, rather than reading every chunk as damaged
 _BAD_BYTES = (struct.error, ValueError, EOFError, IndexError, OverflowError, McapError, zstandard.ZstdError,
               RuntimeError)  # fmt: skip
+
+
+#: the packets nodes send the hub (what a recording's raw channels hold)
+_NODE_MESSAGES = (protocol.MessageType.FRAME, protocol.MessageType.HELLO, protocol.MessageType.HEARTBEAT,
+                  protocol.MessageType.CLOCK_PONG, protocol.MessageType.BYE)
+
+
+def _channel_from_contents(data: bytes) -> tuple[str, str, bytes] | None:
+    """_channel_kind of the channel a message of an undeclared channel is on, from the message: a hub's fused
+    JSON ("type": "skeleton") or event JSON ("event"), or a node packet that decodes as exactly one of the node's
+    message types, with the sensor id it names (the recorder's topic names the peer, which is that sensor for
+    every packet the hub took). None when the message does not say."""
+    if data[:1] == b"{":
+        try:
+            decoded = json.loads(data)
+        except (ValueError, RecursionError):
+            return None
+        if isinstance(decoded, dict) and decoded.get("type") == "skeleton":
+            return "fused", "", b""
+        if isinstance(decoded, dict) and isinstance(decoded.get("event"), str):
+            return "event", "", b""
+        return None
+    found = []
+    for kind in _NODE_MESSAGES:
+        try:
+            message = protocol.decode([kind.value, data])
+        except ProtocolError:
+            continue
+        sensor_id = getattr(message, "sensor_id", "")
+        if isinstance(sensor_id, str) and sensor_id:
+            found.append(("packet", sensor_id, kind.value))
+    return found[0] if len(found) == 1 else None
 
 
 def _channel_kind(channel: Channel) -> tuple[str, str, bytes]:
@@ -1016,8 +1058,7 @@ def export_jsonl(path: str | Path, out: str | Path) -> int:
     so that the earliest is 0 (logged; docs/outputs.md). Undecodable packets and frames the format refuses (a
     repeated capture time) are skipped, counted in a warning.
     """
-    from shared import protocol
-    from shared.errors import CorruptLineError, ProtocolError
+    from shared.errors import CorruptLineError
     from shared.kinematics import default_bone_lengths
     from shared.packets import rebuild_body
     from shared.readers.jsonl import BodyRecord, FrameRecord, JsonlWriter, SensorRecord

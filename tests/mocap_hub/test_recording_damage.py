@@ -154,6 +154,30 @@ def test_a_damaged_chunk_is_skipped_and_reading_goes_on(session: tuple[Path, Hub
         assert reader.truncated is not None and "damaged stretch skipped" in reader.truncated
 
 
+def test_channels_whose_declarations_were_damaged_are_placed_by_their_messages(
+    session: tuple[Path, HubService], tmp_path: Path
+) -> None:
+    """A hub killed mid-recording leaves no summary; if the first chunk, which declares the channels, is damaged
+    too, the later chunks' messages are on channels the file never declares. Each such channel is placed by its
+    messages (a node packet decoding as one type and naming its sensor, the fused JSON, an event): every later
+    message is read, with its sensor and type, none invented."""
+    path, _ = session
+    whole = [_key(m) for m in RecordingReader(path).messages()]
+    data = path.read_bytes()
+    chunks = _chunks(data)
+    start, end = chunks[0]
+    broken = bytearray(data[: chunks[-1][1]])  # cut after the last chunk: no summary, no footer
+    broken[(start + end) // 2] ^= 0x10
+    damaged = tmp_path / "declarations.mcap"
+    damaged.write_bytes(bytes(broken))
+    reader = RecordingReader(damaged)
+    got = [_key(m) for m in reader.messages()]
+    later = [_key(m) for m in RecordingReader(path).messages()][len(whole) - len(got):]
+    assert len(got) > len(whole) // 2 and got == later  # everything after the damaged chunk, as recorded
+    assert {k[0] for k in got} >= {"packet", "fused"}
+    assert reader.truncated is not None and "placed by their messages' contents" in reader.truncated
+
+
 def test_a_damaged_compression_name_loses_only_its_chunk(session: tuple[Path, HubService], tmp_path: Path) -> None:
     path, _ = session
     whole = [_key(m) for m in RecordingReader(path).messages()]
