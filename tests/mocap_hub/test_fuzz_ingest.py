@@ -186,8 +186,11 @@ class Hub:
 
 @contextlib.asynccontextmanager
 async def real_hub(tmp_path: Path) -> AsyncIterator[Hub]:
+    # ray_bias_mm 0: the honest nodes send exact skeletons, not a tracker's. With the hub's 20 mm taken out of them
+    # their two views disagree by up to twice that, and a tick that missed one of them (its frame late behind the
+    # flood, on a machine whose CPU other work takes) moved the fused joints 5-7 mm (3 runs of 3 beside a CPU hog).
     config = HubConfig(zmq_endpoint="tcp://127.0.0.1:0", http_port=0, output_rate_hz=RATE_HZ,
-                       recordings_dir=str(tmp_path), potential_references=("k1",))
+                       recordings_dir=str(tmp_path), potential_references=("k1",), ray_bias_mm=0.0)
     service = HubService(config)
     started = asyncio.Event()
     app = create_app(config, service=service, on_started=lambda _hub: started.set())
