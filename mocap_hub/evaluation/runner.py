@@ -820,19 +820,10 @@ def skeleton_fit(data: _ReplayInput, anchor: str, sensor_id: str) -> FloatArray 
     a, b = a[keep], b[keep]
     if len(a) < 50:
         return None
-    from scipy.spatial.transform import Rotation
-
-    def fit(p: FloatArray, q: FloatArray) -> FloatArray:
-        rotation, _ = Rotation.align_vectors(p - p.mean(axis=0), q - q.mean(axis=0))
-        m = np.eye(4)
-        m[:3, :3] = rotation.as_matrix()
-        m[:3, 3] = p.mean(axis=0) - m[:3, :3] @ q.mean(axis=0)
-        return m
-
-    first = fit(a, b)
+    first = metrics.rigid_fit(b, a)
     residual = np.linalg.norm(_transform(b, first) - a, axis=1)
     inliers = residual <= np.percentile(residual, 80)
-    return fit(a[inliers], b[inliers])
+    return metrics.rigid_fit(b[inliers], a[inliers])
 
 
 def run_replay(
