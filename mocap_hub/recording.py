@@ -117,12 +117,14 @@ class Recorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._queued = 0  # messages handed to the writer
-        self._written = 0  # messages in chunks flushed to disk (the writer thread's count)
+        self._written = 0  # once the writer has failed: the messages in the chunks wholly on disk
         self.started_wall_ns = time.time_ns()
         self._flush_period_s = flush_period_s
         self._queue: queue.SimpleQueue[tuple[str, int, int, int, bytes] | None] = queue.SimpleQueue()
         self._file: IO[bytes] = open(self.path, "xb")  # noqa: SIM115 - closed by the writer thread
-        self._writer = Writer(self._file, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
+        self._chunks = _ChunkLedger(self._file)
+        self._writer = Writer(self._chunks, chunk_size=CHUNK_SIZE_BYTES,  # type: ignore[arg-type]
+                              compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"mocap-hub {__version__}")
         self._writer.add_metadata("mocap-hub", with_metadata_crc({
             "version": __version__,
@@ -199,8 +201,6 @@ class Recorder:
         next_flush = time.monotonic() + self._flush_period_s
         period_ns = round(self._flush_period_s * 1e9)
         chunk_start_ns: int | None = None
-        pending = 0  # messages added since the last chunk went to the file
-        position = self._file.tell()
         try:
             while True:
                 try:
@@ -212,31 +212,57 @@ class Recorder:
                 recorded_span_due = False
                 if item:
                     topic, log_time_ns, publish_time_ns, sequence, data = item
+                    self._chunks.added += 1  # (before: a chunk the writer closes here holds this message)
                     self._writer.add_message(self._channel(topic), log_time_ns, data, publish_time_ns, sequence)
-                    pending += 1
-                    now_at = self._file.tell()
-                    if now_at != position:  # the writer closed a full chunk (this message its last)
-                        position = now_at
-                        self._written += pending
-                        pending = 0
                     chunk_start_ns = log_time_ns if chunk_start_ns is None else chunk_start_ns
                     recorded_span_due = log_time_ns - chunk_start_ns >= period_ns
                 if recorded_span_due or time.monotonic() >= next_flush:
                     chunk_start_ns = None
                     self._writer.flush()  # closes the open chunk: a crash now loses at most one period
-                    self._file.flush()  # (out of Python's buffer too: a full disk shows here, on this chunk)
-                    position = self._file.tell()
-                    self._written += pending
-                    pending = 0
                     self.flushed.set()
                     next_flush = time.monotonic() + self._flush_period_s
             self._writer.finish()
-            self._written += pending
         except BaseException as exc:  # disk full, permissions: stop recording, keep the hub running
+            # A failed write can leave a chunk on disk whose message index did not follow (the reader reads it)
+            # or half a chunk (it does not): the count is what the file holds, from the size the disk took.
+            with contextlib.suppress(OSError):
+                self._written = self._chunks.messages_within(os.fstat(self._file.fileno()).st_size)
             self._error = exc
-            log.error("recording %s failed: %s; it is readable up to its last flushed chunk", self.path, exc)
+            log.error("recording %s failed: %s; it is readable up to its last whole chunk (%d messages)",
+                      self.path, exc, self._written)
         finally:
-            self._file.close()
+            with contextlib.suppress(OSError):  # (a close that flushes into the full disk again)
+                self._file.close()
+
+
+class _ChunkLedger:
+    """The stream the MCAP writer writes to: the file, noting where each chunk record ends and how many
+    messages the recording holds up to it, so a failed write can say which messages reached the disk. Each
+    write the writer makes holds whole records, and a chunk record is written on its own."""
+
+    def __init__(self, file: IO[bytes]) -> None:
+        self._file = file
+        #: messages handed to the writer so far (the recorder counts them)
+        self.added = 0
+        self._ends: list[tuple[int, int]] = []  # (file offset the chunk record ends at, messages up to it)
+
+    def write(self, data: bytes) -> int:
+        if data[:1] == CHUNK_OPCODE:
+            self._ends.append((self._file.tell() + len(data), self.added))
+        return self._file.write(data)
+
+    def tell(self) -> int:
+        return self._file.tell()
+
+    def flush(self) -> None:
+        self._file.flush()  # (out of Python's buffer too: a full disk shows here, on this chunk)
+
+    def messages_within(self, size: int) -> int:
+        """Messages in the chunks wholly inside the file's first `size` bytes."""
+        return max((messages for end, messages in self._ends if end <= size), default=0)
+
+
+CHUNK_OPCODE = bytes([Opcode.CHUNK])
 
 
 class RecordingReader:

@@ -362,31 +362,46 @@ def test_a_recording_killed_at_its_start_is_readable(tmp_path: Path) -> None:
 
 
 _FILLS_THE_DISK = """
-import os, resource, sys
+import random, resource, sys
 from mocap_hub.recording import Recorder, RecordingReader
-resource.setrlimit(resource.RLIMIT_FSIZE, (2 << 20, 2 << 20))  # a 2 MiB disk: a write past it fails (EFBIG)
-recorder = Recorder(sys.argv[1], flush_period_s=60.0)  # only full chunks (512 KiB) reach the file
+limit = int(sys.argv[2])
+if limit:  # a small disk: a write past it fails (EFBIG)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+# Messages 1 s apart close a chunk each in the recorded-time flush; 1 ns apart only full chunks (512 KiB) do.
+recorder = Recorder(sys.argv[1], flush_period_s=10.0)
+step_ns, data = int(sys.argv[3]), random.Random(1)
 for k in range(600):  # 4.8 MB, incompressible
-    recorder.write_packet(k, b"k1", b"FRAME", os.urandom(8000))
+    recorder.write_packet(k * step_ns, b"k1", b"FRAME", data.randbytes(8000))
 recorder.close()
 readable = sum(1 for _ in RecordingReader(sys.argv[1]).messages())
-print(recorder.messages, readable, type(recorder.error).__name__)
+print(recorder.messages, readable, type(recorder.error).__name__, *(end for end, _ in recorder._chunks._ends))
 """
 
 
-def test_a_recording_the_disk_stopped_counts_what_it_holds(tmp_path: Path) -> None:
-    """Messages in full chunks the writer closed itself count as recorded (they once did not, until the next
-    periodic flush: 0 claimed of 173 readable), and none after the failure."""
+def _fill_the_disk(path: Path, limit: int, step_ns: int) -> tuple[int, int, str, list[int]]:
+    """(messages the recorder claims, messages the file holds, its error's type, where its chunks end)."""
     import subprocess
     import sys
 
-    path = tmp_path / "full.mcap"
-    result = subprocess.run([sys.executable, "-c", _FILLS_THE_DISK, str(path)], capture_output=True, text=True,
-                            timeout=120, cwd=Path(__file__).resolve().parents[2])
+    result = subprocess.run([sys.executable, "-c", _FILLS_THE_DISK, str(path), str(limit), str(step_ns)], capture_output=True,
+                            text=True, timeout=120, cwd=Path(__file__).resolve().parents[2])
     assert result.returncode == 0, result.stderr
-    claimed, readable, error = result.stdout.split()
-    assert error == "OSError" and 0 < int(readable) < 600
-    assert int(claimed) == int(readable)
+    claimed, readable, error, *ends = result.stdout.split()
+    return int(claimed), int(readable), error, [int(end) for end in ends]
+
+
+@pytest.mark.parametrize("step_ns", [1, 1_000_000_000], ids=["full chunks", "flushed chunks"])
+def test_a_recording_the_disk_stopped_counts_what_it_holds(tmp_path: Path, step_ns: int) -> None:
+    """However the disk cuts the file, the recorder claims exactly the messages the file holds: messages in full
+    chunks the writer closed itself (it once claimed none of them until the next periodic flush: 0 of 173), a chunk
+    whose message index did not fit (the reader reads it; it once was not counted: 709 claimed of 840), and none
+    of a chunk cut short (it once claimed 132 of 66)."""
+    claimed, readable, error, ends = _fill_the_disk(tmp_path / "whole.mcap", 0, step_ns)
+    assert (claimed, readable, error) == (600, 600, "NoneType") and len(ends) >= 8
+    for limit in (2 << 20, ends[1] + 20, ends[1] - 20, ends[0] + 1):
+        claimed, readable, error, _ = _fill_the_disk(tmp_path / f"full{limit}.mcap", limit, step_ns)
+        assert error == "OSError" and 0 < readable < 600, (limit, readable, error)
+        assert claimed == readable, limit
 
 
 def test_a_replay_refuses_the_sensors_the_live_hub_refused(tmp_path: Path) -> None:
