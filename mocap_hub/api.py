@@ -62,7 +62,7 @@ class Health(BaseModel):
 class CalibrationOut(BaseModel):
     sensor_id: str
     state: str = Field(description="uncalibrated | converging | locked | lost")
-    world_from_sensor: list[list[float | None]] = Field(description="4x4, maps sensor-frame points to the world; null when uncalibrated")
+    world_from_sensor: list[list[float | None]] = Field(description="4x4, maps sensor-frame points to the world; null while it has no pose (uncalibrated, or lost after a move)")
     residual_mm: float | None
     joints_used: int | None
     frames_used: int | None

@@ -1059,7 +1059,11 @@ class RuntimeCalibrator:
         self._reset_edges_of(k, since_ns)
         self._s.loaded[k] = False
         if not self._s.fixed[k]:
+            # LOST, and without a pose: the old one is wrong, and a sensor placed by it has its views merged and
+            # flip-repaired where they are not; without one, its views are taken as an uncalibrated sensor's
+            # until the graph places it again
             self._s.state[k] = _STATES.index(CalibrationState.LOST)
+            self._s.pose[k] = np.nan
 
     # --- window solves -------------------------------------------------------------------------------------------
     def _solve_due(self, t: int) -> bool:

@@ -631,6 +631,7 @@ class FusionEngine:
         )  # fmt: skip
         persons = list(self._tracker.persons)
         n_persons = len(persons)
+        displaced = self._tracker.displaced  # (views that left their person with their sensor's pose)
         t2 = clock()
         stage[1] = t2 - t1
 
@@ -880,6 +881,9 @@ class FusionEngine:
                     grid_weight = np.zeros((n_cells, N_UNIFORM_JOINTS))
                     grid_weight[cell_sp] = weight
                 grid_weight = grid_weight.reshape(n_sensors, n_persons, N_UNIFORM_JOINTS)
+                if len(displaced):
+                    self._add_displaced(t, sensor_ids, displaced, s_of, local, status, alpha, beta, grid_local,
+                                        grid_weight)  # fmt: skip
                 self._calibrator.update(t, sensor_ids, grid_local, grid_weight, reference)
                 if tick_no % _REPORT_EVERY_TICKS == 0:
                     self._reject_colliding_poses(t)
@@ -1060,6 +1064,33 @@ class FusionEngine:
         self._first_alphas.clear()
         self._first_joints.clear()
         return self._selector.reference
+
+    def _add_displaced(
+        self,
+        t: int,
+        sensor_ids: Sequence[str],
+        displaced: npt.NDArray[np.intp],
+        s_of: npt.NDArray[np.intp],
+        local: FloatArray,
+        status: npt.NDArray[np.int8],
+        alpha: FloatArray,
+        beta: FloatArray,
+        grid_local: FloatArray,
+        grid_weight: FloatArray,
+    ) -> None:
+        """Give the calibration the views displaced from their person (persons.PersonTracker.displaced: a body
+        that jumped out of its person's gate with its sensor's pose), each in its person's cell, weighted as a
+        calibrated sensor's view: the merge leaves them out, and the calibrator's edge check sees the moved
+        sensor's residuals jump and re-places it from the frames since (arc3: the pose watch took 1.1 s to
+        notice a sensor moved 0.5 m; meanwhile its edges had no common frames to break on)."""
+        views = np.flatnonzero(displaced >= 0)
+        s_v, p_v = s_of[views], displaced[views]
+        free = ~(grid_weight[s_v, p_v] > 0).any(axis=1)  # (a cell a matched view of the sensor took keeps it)
+        if self._blocked_until:
+            free &= np.array([self._blocked_until.get(sensor_ids[k], -1) <= t for k in s_v.tolist()], dtype=bool)
+        views, s_v, p_v = views[free], s_v[free], p_v[free]
+        grid_local[s_v, p_v] = local[views]
+        grid_weight[s_v, p_v] = tracked_variance_weight(alpha[views], beta[views], status[views])
 
     def _calibration_weights(
         self,
@@ -1378,6 +1409,7 @@ class FusionEngine:
             "reference_sensor": self._selector.reference,
             "reference_switches": self._selector.switches,
             "rejected_calibrations": self.rejected_calibrations,
+            "moves_detected": self._calibrator.moves_detected,
             "persons": len(self._tracker.persons),
             "sensors": {
                 sid: {

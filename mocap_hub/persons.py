@@ -8,6 +8,11 @@ the fused persons:
   gate, and a bonus for keeping last tick's pairing (trackers keep their body ids while they track someone);
 - an uncalibrated sensor's bodies (before calibration: no common frame) by size: the total tracked bone length,
   again by Hungarian assignment, also with the pairing bonus; a single body with a single person just pairs;
+- a calibrated sensor's body that was there at the last association, paired with a person, and now lands outside
+  every gate while that person is still there is displaced, not someone new: a tracker keeps a body's id while it
+  tracks the same person, so what moved is the sensor's pose (a sensor bumped). It starts no person (a ghost
+  beside the real one until the pose watch noticed, about a second) and joins none; `displaced` names its
+  person, for the calibration, which then sees the moved sensor's edges break;
 - unmatched bodies of sensors allowed to create persons (the reference, and locked sensors) become new persons,
   one per cluster of nearby unmatched bodies; a body whose own skeleton is turned sideways (the caller's
   facing_deg) waits up to BIRTH_WAIT_S for a better view first. A new person takes the id of a person who left
@@ -74,6 +79,7 @@ BIRTH_WAIT_S = 1.0
 #: up to this many (body, person) pairs a tick, the first match is worked out in Python floats (cheaper than numpy
 #: calls on so few)
 _MATCH_IN_PYTHON = 64
+_NONE_DISPLACED = np.full(0, -1, dtype=np.intp)  # (PersonTracker.displaced when no body is)
 #: up to this many bodies a tick, the persons' running mean sizes are updated one body at a time in Python floats
 _SIZES_IN_PYTHON = 16
 
@@ -231,6 +237,9 @@ class PersonTracker:
         self._next_id = 0
         self._pairing: dict[tuple[str, int], int] = {}  # (sensor_id, body_id) -> person_id
         self._ghosts: set[int] = set()  # person ids only a reset sensor saw (forget_sensor), dropped next tick
+        #: (N,) for each body of the last association, the index in `persons` of the person it was displaced
+        #: from (see the module's docstring), -1 for every other body; empty when none was
+        self.displaced: IntArray = _NONE_DISPLACED
         self._keys: tuple[list[str], bytes, list[tuple[str, int]]] = ([], b"", [])
         # the key list the last update paired every body of, and the person ids it wrote (None once anything
         # else changed the pairings)
@@ -283,8 +292,10 @@ class PersonTracker:
         # (the time of the association before this one: a body waiting to start a person waits at every one)
         self._previous_association_ns, self._last_association_ns = self._last_association_ns, t_ns
         n = len(body_sensor)
+        self.displaced = _NONE_DISPLACED
         if n == 0:
             return np.full(0, -1, dtype=np.intp)
+        last_keys = self._keys[2]  # the last association's bodies (body_keys replaces them)
         keys = self.body_keys(sensor_ids, body_sensor, body_ids)
         # last tick's person id of each body: what the last update wrote when it was for these very keys
         written = self._written
@@ -311,8 +322,11 @@ class PersonTracker:
             assigned = np.full(n, -1, dtype=np.intp)
             self._match(t_ns, len(sensor_ids), body_sensor, previous, roots_world_m, size_m, calibrated, None, assigned)
 
-        # Unmatched bodies of creating sensors start persons: greedy clusters within the gate.
+        # Unmatched bodies of creating sensors start persons: greedy clusters within the gate. Not those displaced
+        # from their person.
         unmatched = assigned < 0
+        if unmatched.any():
+            unmatched &= ~self._find_displaced(keys, last_keys, previous, unmatched, roots_world_m)
         fresh = (
             np.flatnonzero(unmatched & may_create[body_sensor] & np.isfinite(roots_world_m).all(axis=1))
             if unmatched.any()
@@ -351,6 +365,30 @@ class PersonTracker:
             self._written = None
         self._update_sizes(assigned, size_m)
         return assigned
+
+    def _find_displaced(
+        self,
+        keys: list[tuple[str, int]],
+        last_keys: list[tuple[str, int]],
+        previous: IntArray,
+        unmatched: npt.NDArray[np.bool_],
+        roots_world_m: FloatArray,
+    ) -> npt.NDArray[np.bool_]:
+        """(N,) the unmatched bodies displaced from their person (the module's docstring): placed in the world
+        (a calibrated sensor's), there at the last association, and last paired with a person who is still
+        here. Sets self.displaced when any is."""
+        index_of = {p.person_id: i for i, p in enumerate(self.persons)}
+        there = set(last_keys)
+        found = np.zeros(len(keys), dtype=bool)
+        placed = np.isfinite(roots_world_m).all(axis=1)
+        for b in np.flatnonzero(unmatched & placed & (previous >= 0)).tolist():  # (rarely any)
+            person = index_of.get(int(previous[b]), -1)
+            if person >= 0 and keys[b] in there:
+                if not found.any():
+                    self.displaced = np.full(len(keys), -1, dtype=np.intp)
+                found[b] = True
+                self.displaced[b] = person
+        return found
 
     def _ready_to_start(
         self, t_ns: int, keys: list[tuple[str, int]], fresh: IntArray, facing_deg: tuple[FloatArray, FloatArray]

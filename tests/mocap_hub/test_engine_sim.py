@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mocap_hub.calibration import CalibrationState
 from mocap_hub.engine import EngineConfig, FusionEngine
 from mocap_hub.evaluation import metrics
 from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_simulation, simulated_ray_bias_mm
@@ -234,6 +235,25 @@ def test_a_moved_world_anchor_is_re_estimated_and_relocks() -> None:
           f"final {moved['final_rotation_error_deg']} deg / {moved['final_translation_error_mm']} mm")
     assert moved["final_state"] == "locked"
     assert moved["relock_s"] is not None and moved["relock_s"] <= 3.0
+
+
+def test_a_bumped_reference_starts_no_ghost_and_its_calibration_sees_the_move() -> None:
+    """arc3's k2, the reference when it is moved 0.5 m and turned 15 deg at 10 s (sensor_moved, typical), places
+    the actor outside the gate of the person the others place. Its view once started a person of its own, a
+    ghost beside the actor from 10.13 to 11.17 s, until the pose watch reset the sensor; the calibration had no
+    common frames of k2 to notice anything by. Now the view is displaced from its person: no ghost, the
+    calibration still gets it, finds k2 moved and re-places it (the watch never has to)."""
+    room = SimulatedRoom("arc3", "sensor_moved", preset="typical", seed=1)
+    engine = FusionEngine(engine_config(ray_bias_mm=simulated_ray_bias_mm("arc3", "typical")))
+    run = run_offline(room, engine, 12.5, keep_ticks_from_s=2.0)
+    persons = np.array([len(tick.persons) for tick in run.ticks])
+    stats = engine.stats()
+    k2 = {c.sensor_id: c.state for c in engine.calibration()}["k2"]
+    print(f"\narc3 sensor_moved: persons per tick from 2 s {sorted(set(persons.tolist()))}; moves detected "
+          f"{stats['moves_detected']}, watch resets {stats['rejected_calibrations']}; k2 at 12.5 s {k2.value}")
+    assert (persons == 1).all()
+    assert stats["moves_detected"] == 1 and stats["rejected_calibrations"] == 0
+    assert k2 in (CalibrationState.CONVERGING, CalibrationState.LOCKED)
 
 
 @pytest.mark.xfail(strict=True, reason="arc3 harsh: the side sensors' end state is chance; seeds 1-4 each end with "

@@ -312,6 +312,41 @@ def test_forgetting_a_sensor_drops_the_persons_only_it_saw() -> None:
     np.testing.assert_array_equal(index, [0, 0, 0])
 
 
+def test_a_body_that_jumps_out_of_its_persons_gate_is_displaced_not_someone_new() -> None:
+    """A tracker keeps a body's id while it tracks the same person: a body paired with a person at the last
+    association that lands outside every gate (its sensor moved) starts no person of its own and joins none,
+    and `displaced` names its person. A body with an id not seen at the last association starts a person there;
+    once its person is gone, a displaced body may too."""
+    tracker = PersonTracker(lost_after_s=0.5)
+    everyone = np.ones(3, bool)
+    sensors, sizes = np.arange(3), np.full(3, 3.0)
+    roots = np.array([[0.0, 1.0, 2.5]] * 3)
+    index = tracker.associate(0, IDS, sensors, np.zeros(3, np.intp), roots, sizes, everyone, everyone)
+    np.testing.assert_array_equal(index, [0, 0, 0])
+    assert len(tracker.displaced) == 0  # (empty while no body is displaced)
+    # s2 is bumped: its body 0 lands 1.2 m away.
+    roots[2] = [1.2, 1.0, 2.5]
+    index = tracker.associate(TICK_NS, IDS, sensors, np.zeros(3, np.intp), roots, sizes, everyone, everyone)
+    assert len(tracker.persons) == 1
+    np.testing.assert_array_equal(index, [0, 0, -1])
+    np.testing.assert_array_equal(tracker.displaced, [-1, -1, 0])
+    # ... and stays displaced while it stays out
+    index = tracker.associate(2 * TICK_NS, IDS, sensors, np.zeros(3, np.intp), roots, sizes, everyone, everyone)
+    assert len(tracker.persons) == 1 and index[2] == -1 and tracker.displaced[2] == 0
+    # A body the sensor did not have at the last association is someone new.
+    index = tracker.associate(3 * TICK_NS, IDS, sensors, np.array([0, 0, 5]), roots, sizes, everyone, everyone)
+    assert len(tracker.persons) == 2 and index[2] == 1 and len(tracker.displaced) == 0
+    # Once its person has left (seen by no one for lost_after_s), a displaced body starts a person.
+    tracker = PersonTracker(lost_after_s=0.5)
+    tracker.associate(0, IDS, sensors, np.zeros(3, np.intp), roots[:1].repeat(3, 0), sizes, everyone, everyone)
+    one = (np.zeros(1, np.intp), np.zeros(1, np.intp), roots[2:], sizes[:1], everyone[:1], everyone[:1])
+    for k in range(1, 20):  # s0 alone from here, its body 1.2 m off
+        index = tracker.associate(k * TICK_NS, IDS, *one)
+        if k < 15:  # (0.47 s)
+            assert len(tracker.persons) == 1 and index[0] == -1 and tracker.displaced[0] == 0, k
+    assert len(tracker.persons) == 1 and index[0] == 0 and len(tracker.displaced) == 0
+
+
 def _start(tracker: PersonTracker, t_ns: int, alpha_deg: float, beta_deg: float, body_id: int = 3) -> int:
     """One body of the creating sensor s0 with its own facing angles; returns how many persons there are."""
     tracker.associate(t_ns, IDS, np.array([0]), np.array([body_id]), np.array([[0.0, 1.0, 2.5]]), np.array([3.0]),
