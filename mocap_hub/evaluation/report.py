@@ -63,6 +63,8 @@ def _rows_simulation(s: dict[str, Any]) -> list[tuple[str, str]]:
     clock = s["clock"]
     rows.append(("alignment time error", f"p50 {fmt(clock['p50_ms'], ' ms', 3)}, p99 {fmt(clock['p99_ms'], ' ms', 3)}, max {fmt(clock['max_ms'], ' ms', 3)}"))
     rows.append(("person id swaps", str(s["id_swaps"])))
+    if "extra_person_ticks" in s:  # (simulations only: a replay has no actor count)
+        rows.append(("ticks with more persons than actors", str(s["extra_person_ticks"])))
     rows.extend(_rows_without_truth(s))
     return rows
 

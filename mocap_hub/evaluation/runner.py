@@ -37,7 +37,7 @@ from shared.topology import ROOT, JointStatus
 
 FloatArray = npt.NDArray[np.float64]
 
-SCHEMA = (1, 0)
+SCHEMA = (1, 1)  # (1, 1): extra_person_ticks
 #: default run length per scenario, seconds of room time (settle time + enough to see the scenario through)
 DEFAULT_DURATION_S = {
     "static": 8.0,
@@ -677,6 +677,8 @@ def evaluate_run(run: OfflineRun, engine: _RecordingEngine, spec: SimulationSpec
         "paper_5_1": paper_5_1,
         "clock": _clock_section(run, t_s),
         "id_swaps": metrics.id_swaps(matches),
+        # (a ghost: a person only a sensor with a wrong pose places, beside the actor it sees)
+        "extra_person_ticks": sum(len(tick.persons) > n_actors for tick in run.ticks),
         "flips": stats.get("flips"),
         "reference_switches": stats.get("reference_switches"),
         "late_frames": stats.get("late_frames"),

@@ -252,6 +252,7 @@ def _accuracy_rows(runs: list[SuiteRun], results: dict[str, Evaluation]) -> list
             "360" if r["full_circle"] else f"+-{fmt(r['half_width_deg'], '', 0)}",
             str(s["mirrored_frame_rate"]["fused_frames"]),
             fmt(s["jitter_mps2"]["fused"]), fmt(s["bone_length_std_mm"], "", 2), str(s["id_swaps"]),
+            str(s["extra_person_ticks"]),
         ])  # fmt: skip
     return rows
 
@@ -385,10 +386,11 @@ def render_report(runs: list[SuiteRun], results: dict[str, Evaluation], kmt: Eva
         "MPJPE in mm (fused, reference sensor alone, best single sensor per frame), PCK at 10 cm of the fused result "
         "in %, the face-on ratio fused / reference, the reliability range (fused and reference alone: every 10 deg yaw "
         "bin at most 1.5 x the reference's face-on MPJPE and no mirrored frame), mirrored fused frames, jitter "
-        "(mean joint acceleration, m/s^2; the true motion's is about 8), bone-length std (mm), person id swaps.",
+        "(mean joint acceleration, m/s^2; the true motion's is about 8), bone-length std (mm), person id swaps, ticks "
+        "with more fused persons than actors (ghosts).",
         "",
         markdown_table(["run", "fused", "ref", "best", "PCK", "face-on", "range fused", "range ref", "mirrored",
-                        "jitter", "bone std", "id swaps"], _accuracy_rows(runs, results)),
+                        "jitter", "bone std", "id swaps", "ghosts"], _accuracy_rows(runs, results)),
         "",
         "The paper's modelling test (5.3), the largest actor yaw at which tracking stays reliable, is the half "
         "width of these ranges: the paper reports 30 deg for one sensor and 80 deg for its fused rig.",

@@ -51,9 +51,9 @@ def test_json_has_the_documented_keys(short_run: dict[str, Any]) -> None:
     s = short_run
     for key in ("schema", "kind", "input", "ticks", "frames", "reference_sensor", "accuracy", "per_yaw_bin",
                 "reliability", "paper_5_3", "mirrored_frame_rate", "jitter_mps2", "bone_length_std_mm", "calibration",
-                "paper_5_1", "clock", "id_swaps", "without_truth", "cost_ms", "sensors"):  # fmt: skip
+                "paper_5_1", "clock", "id_swaps", "extra_person_ticks", "without_truth", "cost_ms", "sensors"):  # fmt: skip
         assert key in s, key
-    assert s["kind"] == "simulation" and s["ticks"] == 90
+    assert s["kind"] == "simulation" and s["ticks"] == 90 and s["extra_person_ticks"] == 0
     assert set(s["sensors"]) == {"k1", "k2", "k3"}
     for sensor in s["sensors"].values():
         matrix = np.array(sensor["world_from_sensor"], dtype=float)
