@@ -444,6 +444,7 @@ class RuntimeCalibrator:
         self._graph_solved_ns = np.iinfo(np.int64).min // 2
         #: how many times a sensor was found moved (a residual jump) and re-solved
         self.moves_detected = 0
+        self._moved: list[str] = []  # the sensors found moved since the last take_moved()
         self._grow(4)
 
     @property
@@ -1045,6 +1046,8 @@ class RuntimeCalibrator:
     def _sensor_moved(self, k: int, since_ns: int) -> None:
         self._graph_dirty = True
         self.moves_detected += 1
+        if len(self._moved) < 64:
+            self._moved.append(self._ids[k])
         if self._s.fixed[k] and not self._s.manual[k]:
             # the anchor moved: another sensor with a known pose holds the world where it is
             others = [
@@ -1479,6 +1482,11 @@ class RuntimeCalibrator:
     def world_from_sensor(self, sensor_ids: Sequence[str]) -> FloatArray:
         """(S, 4, 4) world_from_sensor per sensor, NaN for a sensor without a pose."""
         return self._s.pose[self._rows_of(sensor_ids)]  # fancy indexing: a copy
+
+    def take_moved(self) -> list[str]:
+        """The sensors found moved since the last call, in order (for the caller's log), and forget them."""
+        moved, self._moved = self._moved, []
+        return moved
 
     def state(self, sensor_id: str) -> CalibrationState:
         return _STATES[self._s.state[self._require(sensor_id)]]

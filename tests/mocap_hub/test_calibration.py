@@ -296,7 +296,7 @@ def test_a_moved_sensor_is_detected_and_relocks_within_three_seconds(motion: np.
         states.append(cal.state("b"))
         if relock_at is None and CalibrationState.LOST in states and cal.state("b") == CalibrationState.LOCKED:
             relock_at = (f - 150) / 30
-    assert cal.moves_detected == 1
+    assert cal.moves_detected == 1 and cal.take_moved() == ["b"] and cal.take_moved() == []
     assert CalibrationState.LOST in states
     assert relock_at is not None and relock_at <= 3.0, relock_at
     print(f"moved sensor re-locked {relock_at:.2f} s after the move")

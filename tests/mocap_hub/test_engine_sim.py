@@ -237,7 +237,9 @@ def test_a_moved_world_anchor_is_re_estimated_and_relocks() -> None:
     assert moved["relock_s"] is not None and moved["relock_s"] <= 3.0
 
 
-def test_a_bumped_reference_starts_no_ghost_and_its_calibration_sees_the_move() -> None:
+def test_a_bumped_reference_starts_no_ghost_and_its_calibration_sees_the_move(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     """arc3's k2, the reference when it is moved 0.5 m and turned 15 deg at 10 s (sensor_moved, typical), places
     the actor outside the gate of the person the others place. Its view once started a person of its own, a
     ghost beside the actor from 10.13 to 11.17 s, until the pose watch reset the sensor; the calibration had no
@@ -245,6 +247,7 @@ def test_a_bumped_reference_starts_no_ghost_and_its_calibration_sees_the_move() 
     calibration still gets it, finds k2 moved and re-places it (the watch never has to)."""
     room = SimulatedRoom("arc3", "sensor_moved", preset="typical", seed=1)
     engine = FusionEngine(engine_config(ray_bias_mm=simulated_ray_bias_mm("arc3", "typical")))
+    caplog.set_level("INFO", logger="mocap_hub.engine")
     run = run_offline(room, engine, 12.5, keep_ticks_from_s=2.0)
     persons = np.array([len(tick.persons) for tick in run.ticks])
     stats = engine.stats()
@@ -254,6 +257,8 @@ def test_a_bumped_reference_starts_no_ghost_and_its_calibration_sees_the_move() 
     assert (persons == 1).all()
     assert stats["moves_detected"] == 1 and stats["rejected_calibrations"] == 0
     assert k2 in (CalibrationState.CONVERGING, CalibrationState.LOCKED)
+    assert [r.getMessage() for r in caplog.records if "moved" in r.getMessage()] == [
+        "calibration: k2 moved (its pairs with the others broke); it is placed again from its views since"]
 
 
 @pytest.mark.xfail(strict=True, reason="arc3 harsh: the side sensors' end state is chance; seeds 1-4 each end with "
