@@ -132,10 +132,11 @@ _WATCH_EVERY_TICKS = 3
 _WATCH_RATE = _WATCH_EVERY_TICKS / 30.0
 _WATCH_TICKS = 30 // _WATCH_EVERY_TICKS
 _WATCH_RESIDUAL_M = 0.2
-#: ... unless the other watched sensors disagree nearly as much (noisier trackers than SENSORS.md's typical: under
-#: the harsh preset every honest side view sits at 0.18-0.26 m and was reset again and again): then the limit is
-#: this many times their median, up to _WATCH_RESIDUAL_CAP_M (below the 0.3 m that each joint's distance is
-#: capped at in _update_agreement, which is the most an average can reach: a pose wrong enough still fails it)
+#: ... unless the other watched sensors sit nearly as far off (trackers noisier than SENSORS.md's typical): then the
+#: limit is this many times their median, up to _WATCH_RESIDUAL_CAP_M (below the 0.3 m that each joint's offset is
+#: capped at, which is the most an average can reach: a pose wrong enough still fails it). Set when the watch
+#: averaged joint distances, whose noise put honest harsh side views at 0.18-0.26 m; its offsets average the noise
+#: out, so this rarely matters now.
 _WATCH_RELATIVE = 1.5
 _WATCH_RESIDUAL_CAP_M = 0.27
 _WATCH_MATCHED = 0.4
@@ -334,6 +335,7 @@ class FusionEngine:
         self._first_joints: dict[str, FloatArray] = {}
         self._blocked_until: dict[str, int] = {}
         self._watch_state = np.zeros((0, 3))
+        self._watch_offset = np.zeros((0, N_UNIFORM_JOINTS, 3))
         self._report_cache: dict[str, SensorCalibration] | None = None
         #: (report, its sorted (sensor, state) pairs) for _maybe_save
         self._report_summary: tuple[dict[str, SensorCalibration], tuple[tuple[str, str], ...]] | None = None
@@ -448,6 +450,7 @@ class FusionEngine:
         # Per-slot state: the aligner moved its last sensor into the freed slot.
         self._agreement = ((), np.ones((0, 0)))
         self._watch_state = np.zeros((0, 3))
+        self._watch_offset = np.zeros((0, N_UNIFORM_JOINTS, 3))
         self._report_cache = None
 
     def mark_lost(self, sensor_id: str) -> None:
@@ -897,7 +900,8 @@ class FusionEngine:
             if results is not None:
                 residual = self._update_agreement(persons, grid_world, fused, available)
                 if tick_no % _WATCH_EVERY_TICKS == 0:
-                    self._watch_poses(t, sensor_ids, calibrated, ref_index, s_of, person_index, residual)
+                    self._watch_poses(t, sensor_ids, calibrated, ref_index, s_of, person_index, residual,
+                                      grid_world, fused, grid_status)  # fmt: skip
             self._maybe_save(t, report)
             # the report the next tick reads, if due by then, worked out now rather than on its way to the output
             # (nothing changes the calibration in between but a call, which drops the report)
@@ -1237,11 +1241,14 @@ class FusionEngine:
         s_of: npt.NDArray[np.intp],
         person_index: npt.NDArray[np.intp],
         residual: FloatArray,
+        grid_world: FloatArray,
+        fused: FloatArray,
+        grid_status: npt.NDArray[np.int8],
     ) -> None:
-        """A posed sensor whose views keep disagreeing with the fused persons (mean joint distance over
-        WATCH_RESIDUAL_M) or keep matching no person that another sensor sees too (a share under WATCH_MATCHED)
-        for about a second has a wrong pose (typically from views of the back, or it moved): reset it, and when
-        its views disagreed and it was not locked, keep it out of the calibration a while."""
+        """A posed sensor whose views keep sitting off the fused persons (_watch_offsets over WATCH_RESIDUAL_M)
+        or keep matching no person that another sensor sees too (a share under WATCH_MATCHED) for about a second
+        has a wrong pose (typically from views of the back, or it moved): reset it, and when its views disagreed
+        and it was not locked, keep it out of the calibration a while."""
         n_sensors = len(sensor_ids)
         bodies = np.bincount(s_of, minlength=n_sensors)
         # A view counts as matched when its person is seen by another sensor too, once any person is: a moved
@@ -1254,10 +1261,9 @@ class FusionEngine:
         matched = np.bincount(s_of[view_ok], minlength=n_sensors)
         with np.errstate(invalid="ignore", divide="ignore"):
             share = np.where(bodies > 0, matched / np.maximum(bodies, 1), np.nan)
-        # (fmin ignores NaN like nanmin, without its warning for an unseen sensor or the catch_warnings around it)
-        distance = np.fmin.reduce(residual, axis=0) if residual.size else np.full(n_sensors, np.nan)
         if self._watch_state.shape[0] != n_sensors:
-            self._watch_state = np.zeros((n_sensors, 3))  # ticks watched, distance average, matched share average
+            self._watch_state = np.zeros((n_sensors, 3))  # ticks watched, offset (_watch_offsets), matched share
+            self._watch_offset = np.full((n_sensors, N_UNIFORM_JOINTS, 3), np.nan)
         state = self._watch_state
         # The anchor too once it is not the reference: a moved anchor's views stop matching the persons the
         # other sensors place, and nothing else would ever re-estimate it (the calibrator re-anchors on a reset).
@@ -1265,15 +1271,17 @@ class FusionEngine:
         if ref_index >= 0:
             watched[ref_index] = False
         # The averages of the watched sensors move toward this tick's (starting from it), the others restart.
-        sample = np.stack([np.where(np.isfinite(distance), distance, 0.3), share], axis=1)
-        average = np.where((state[:, 0] == 0)[:, None], sample, state[:, 1:])
-        average += _WATCH_RATE * (sample - average)
-        state = np.where(watched[:, None], np.concatenate([state[:, :1] + 1, average], axis=1), 0.0)
+        restart = state[:, 0] == 0
+        offset = self._watch_offsets(residual, grid_world, fused, grid_status, restart)
+        share_average = np.where(restart, share, state[:, 2])
+        share_average += _WATCH_RATE * (share - share_average)
+        state = np.where(watched[:, None], np.stack([state[:, 0] + 1, offset, share_average], axis=1), 0.0)
         self._watch_state = state
         settled = state[:, 0] >= _WATCH_TICKS
         over = settled & (state[:, 1] > _WATCH_RESIDUAL_M)
         for s in np.flatnonzero(over).tolist():  # (rarely any)
             others = state[settled & (np.arange(n_sensors) != s), 1]
+            others = others[np.isfinite(others)]
             if len(others):
                 limit = min(_WATCH_RESIDUAL_CAP_M, max(_WATCH_RESIDUAL_M, _WATCH_RELATIVE * float(np.median(others))))
                 over[s] = state[s, 1] > limit
@@ -1296,6 +1304,47 @@ class FusionEngine:
                 self._blocked_until[sensor_ids[s]] = t + _COLLISION_BLOCK_NS
             self.rejected_calibrations += 1
             state[s] = 0.0
+
+    def _watch_offsets(
+        self,
+        residual: FloatArray,
+        grid_world: FloatArray,
+        fused: FloatArray,
+        grid_status: npt.NDArray[np.int8],
+        restart: npt.NDArray[np.bool_],
+    ) -> FloatArray:
+        """(S,) how far each sensor's views sit from the fused persons on average over time: per joint, the
+        exponential average (_WATCH_RATE; restarting where `restart`) of the offset of the sensor's tracked joint
+        from the fused one (of the person its view is nearest, each offset capped at 0.3 m), then the mean length
+        of those averages over the joints. A wrong pose offsets every view the same way, so its averages keep
+        their length; the trackers' noise averages out. (The mean joint distance, averaged, once stood in for it:
+        it keeps the noise, and under the harsh preset an honest side view's 0.18-0.26 m had the watch reset
+        arc3's side sensors again and again, 38 resets over seeds 1-4 of arc3 and ring4 turning, 5 of 8 side
+        sensors ending uncalibrated; now 7 resets, all 8 placed.) NaN for a sensor without any average yet."""
+        n_sensors = grid_world.shape[1] if grid_world.ndim == 4 else len(restart)
+        if self._watch_offset.shape[0] != len(restart):
+            self._watch_offset = np.full((len(restart), N_UNIFORM_JOINTS, 3), np.nan)
+        old = self._watch_offset
+        if residual.size:
+            nearest = np.argmin(np.where(np.isfinite(residual), residual, np.inf), axis=0)  # (S,) person index
+            columns = np.arange(n_sensors)
+            offset = grid_world[nearest, columns] - fused[nearest]  # (S, 20, 3), NaN where the view has none
+            offset = np.where((grid_status[nearest, columns] == _TRACKED_STATUS)[..., None], offset, np.nan)
+            length = np.sqrt(np.sum(offset * offset, axis=-1, keepdims=True))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                offset *= np.minimum(1.0, 0.3 / length)
+        else:
+            offset = np.full_like(old, np.nan)
+        # where this tick has no offset the average stays (none yet after a restart)
+        fresh = restart[:, None, None] | np.isnan(old)
+        average = np.where(fresh, offset, old + _WATCH_RATE * (offset - old))
+        average = np.where(np.isnan(offset), np.where(restart[:, None, None], np.nan, old), average)
+        self._watch_offset = average
+        length = np.sqrt(np.sum(average * average, axis=-1))  # (S, 20)
+        known = np.isfinite(length)
+        count = known.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(count > 0, np.where(known, length, 0.0).sum(axis=1) / count, np.nan)
 
     def _sensor_views(
         self,

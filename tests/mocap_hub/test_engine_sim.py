@@ -261,25 +261,19 @@ def test_a_bumped_reference_starts_no_ghost_and_its_calibration_sees_the_move(
         "calibration: k2 moved (its pairs with the others broke); it is placed again from its views since"]
 
 
-@pytest.mark.xfail(strict=True, reason="arc3 harsh: the side sensors' end state is chance; seeds 1-4 each end with "
-                   "one or both uncalibrated (seed 1 now: k1 uncalibrated, k2 converging 3.9 deg / 164 mm), the pose "
-                   "watch resetting the side sensors again and again at 0.20-0.23 m (seed 1: 9 resets; honest harsh "
-                   "views sit at 0.18-0.26 m)")
-def test_noisier_trackers_keep_their_calibration() -> None:
-    """Under the harsh preset (typical's noise and bias doubled) an honest side view disagrees with the fused
-    skeleton by 0.18-0.26 m: the pose watch's fixed 0.2 m reset arc3's side sensors again and again (seed 1, k3 the
-    reference: nine resets, neither k1 nor k2 placed at the end of the 26 s turn). Its limit follows the other watched sensors now (1.5 x
-    their median, at most 0.27 m), so both were placed; a moved sensor still stands out. Under harsh the end
-    state is chance: k1 locked at 24.9 s of the 26 with the person started on the first tick, stayed converging
-    with the person started one tick later (mocap_hub.persons.BIRTH_FACING_DEG), and ended uncalibrated once the
-    feet prior (mocap_hub.flip.FeetPrior) turned the person the right way round at 11.8 s (fused MPJPE 319 ->
-    217 mm). Seeds 2-4 end with a side sensor uncalibrated either way."""
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_noisier_trackers_keep_their_calibration(seed: int) -> None:
+    """Under the harsh preset (typical's noise and bias doubled) an honest side view sits 0.18-0.26 m from the
+    fused skeleton on average, joint by joint: the pose watch, which once judged that mean distance, reset arc3's
+    side sensors again and again (seeds 1-4: 4-10 resets each, one or both side sensors uncalibrated at the end of
+    the 26 s turn). It judges the time-averaged offset of each joint now (FusionEngine._watch_offsets), where the
+    noise averages out and a wrong pose does not: no resets, both side sensors placed in every seed."""
     from mocap_hub.evaluation.runner import SimulationSpec, engine_config, run_simulation
 
-    evaluation = run_simulation(SimulationSpec(rig="arc3", scenario="turntable", preset="harsh", seed=1),
+    evaluation = run_simulation(SimulationSpec(rig="arc3", scenario="turntable", preset="harsh", seed=seed),
                                 engine_config(ray_bias_mm=40.0))
     others = {k: c for k, c in evaluation.summary["calibration"].items() if not c["anchor"]}
-    print("\narc3 harsh:", {k: (c["final_state"], c["final_rotation_error_deg"], c["final_translation_error_mm"])
-                           for k, c in others.items()})
+    print(f"\narc3 harsh seed {seed}:", {k: (c["final_state"], c["final_rotation_error_deg"],
+                                           c["final_translation_error_mm"]) for k, c in others.items()})
     assert len(others) == 2 and all(c["final_state"] in ("locked", "converging") for c in others.values())
     assert all(c["final_rotation_error_deg"] < 5.0 and c["final_translation_error_mm"] < 200.0 for c in others.values())
