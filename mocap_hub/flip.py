@@ -524,6 +524,14 @@ BACKWARDS_COS = -0.5
 #: seed 2). A prediction that really has its labels swapped stays backwards until it is swapped, so the hold
 #: only delays the correction (12 ticks at 30 Hz).
 BACKWARDS_HOLD_S = 0.39
+#: ... but a person first seen less than YOUNG_S ago is swapped after YOUNG_HOLD_S: their labels are those of the
+#: view that started them, which is often a mirrored view of the back (an actor walking away from the one sensor
+#: that sees them), not labels many views have agreed on. arc3 and pair30 walk, seeds 1-3: mirrored output frames
+#: 32 / 21 / 32 and 31 / 22 / 50 -> 25 / 13 / 24 and 17 / 14 / 27 (fused MPJPE from the settled ticks -0.3 to
+#: +0.5 mm); hold 0 cut a few more (22 / 10 / 18, 15 / 10 / 26) at up to +0.6 mm; walk_figure8, two_people and
+#: the ring4 walks unchanged
+YOUNG_S = 2.0
+YOUNG_HOLD_S = 0.1
 _MAX_TICK_S = 0.1
 
 
@@ -543,9 +551,13 @@ class MotionPrior:
         window_s: float = MOTION_WINDOW_S,
         min_displacement_m: float = WALKING_DISPLACEMENT_M,
         hold_s: float = BACKWARDS_HOLD_S,
+        young_s: float = YOUNG_S,
+        young_hold_s: float = YOUNG_HOLD_S,
     ) -> None:
         self.window_ns = int(window_s * 1e9)
         self.hold_ns = int(hold_s * 1e9)
+        self.young_ns = int(young_s * 1e9)
+        self.young_hold_ns = int(young_hold_s * 1e9)
         self.min_displacement_m = float(min_displacement_m)
         self._history: dict[Hashable, list[tuple[int, list[float]]]] = {}
         self.corrections = 0
@@ -555,6 +567,7 @@ class MotionPrior:
         self._t_ns: int | None = None
         self._tick_ns = 0
         self._backwards_ns: dict[Hashable, int] = {}
+        self._born_ns: dict[Hashable, int] = {}  # when each person was first passed to walking_direction
 
     def walking_direction(self, keys: Sequence[Hashable], t_ns: int, root_m: npt.ArrayLike) -> FloatArray:
         """(P, 3) horizontal unit walking direction of each person (NaN when not walking), remembering roots.
@@ -571,6 +584,7 @@ class MotionPrior:
         oldest: list[list[float]] = []
         any_oldest = False
         for p, key in enumerate(keys):  # per person (a handful), not per joint
+            self._born_ns.setdefault(key, t_ns)
             history = self._history.setdefault(key, [])
             row = rows[p]
             if math.isfinite(row[0]) and math.isfinite(row[1]) and math.isfinite(row[2]):
@@ -602,10 +616,12 @@ class MotionPrior:
         keys: Sequence[Hashable] = self._keys if len(self._keys) == len(now) else range(len(now))
         held = self._backwards_ns
         result = np.zeros(len(now), dtype=bool)
+        t_ns = self._t_ns if self._t_ns is not None else 0
         for p, key in enumerate(keys):  # per person (a handful)
             if now[p]:
                 held[key] = held.get(key, 0) + self._tick_ns
-                result[p] = held[key] >= self.hold_ns
+                young = t_ns - self._born_ns.get(key, t_ns) < self.young_ns
+                result[p] = held[key] >= (self.young_hold_ns if young else self.hold_ns)
             elif known[p]:
                 held.pop(key, None)
         self.corrections += int(np.count_nonzero(result))
@@ -618,6 +634,8 @@ class MotionPrior:
             del self._history[key]
         for key in [k for k in self._backwards_ns if k not in alive]:
             del self._backwards_ns[key]
+        for key in [k for k in self._born_ns if k not in alive]:
+            del self._born_ns[key]
 
 
 #: FeetPrior's joints, gathered at once: the shoulders and hips (right, left) for the forward of the labels,

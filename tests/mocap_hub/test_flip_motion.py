@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocap_hub.flip import BACKWARDS_HOLD_S, MotionPrior, forward_direction
+from mocap_hub.flip import BACKWARDS_HOLD_S, YOUNG_HOLD_S, YOUNG_S, MotionPrior, forward_direction
 from shared.topology import UNIFORM
 
 FRAME_NS = 33_333_333
@@ -40,8 +40,8 @@ def test_walking_forwards_is_not_backwards() -> None:
 
 def test_a_mirrored_skeleton_walking_forwards_is_caught_once_held() -> None:
     """Caught once it has faced backwards for BACKWARDS_HOLD_S of ticks; ticks without a forward direction
-    (NaN) neither count nor break the hold."""
-    prior = MotionPrior()
+    (NaN) neither count nor break the hold. (A person seen for some time: young_s 0.)"""
+    prior = MotionPrior(young_s=0.0)
     mirrored = standing_skeleton()[UNIFORM.mirror]  # labels swapped: its forward points +Z
     forward = forward_direction(mirrored[None])
     unknown = np.full((1, 3), np.nan)
@@ -62,7 +62,7 @@ def test_a_mirrored_skeleton_walking_forwards_is_caught_once_held() -> None:
 
 def test_a_torso_turned_for_a_moment_is_not_backwards() -> None:
     """Facing against the walk for less than the hold, then a tick facing forwards: never caught."""
-    prior = MotionPrior()
+    prior = MotionPrior(young_s=0.0)
     ahead = forward_direction(standing_skeleton()[None])
     behind = -ahead
     velocity = np.array([0.0, 0.0, -1.2])
@@ -78,8 +78,32 @@ def test_a_torso_turned_for_a_moment_is_not_backwards() -> None:
     assert prior.corrections == 0
 
 
+def _ticks_until_caught(prior: MotionPrior, start: int, forward: np.ndarray) -> int:
+    """Walk person "p" from tick `start` on; the ticks asked (while walking) until it is caught, facing forward."""
+    asked = 0
+    for k in range(start, start + 120):
+        walking = prior.walking_direction(["p"], k * FRAME_NS, np.array([[0.0, 1.0, 2.5 - 1.2 * k / 30.0]]))
+        if not np.isnan(walking).all():
+            asked += 1
+            if prior.backwards(forward, walking)[0]:
+                return asked
+    raise AssertionError("never caught")
+
+
+def test_a_young_person_walking_backwards_is_caught_sooner() -> None:
+    """Within YOUNG_S of being first seen, a person's labels are the first view's: one walking backwards is
+    swapped after YOUNG_HOLD_S of ticks, a person seen for longer after BACKWARDS_HOLD_S."""
+    mirrored = forward_direction(standing_skeleton()[UNIFORM.mirror][None])
+    young = _ticks_until_caught(MotionPrior(), 0, mirrored)
+    assert (young - 1) * FRAME_NS < YOUNG_HOLD_S * 1e9 <= young * FRAME_NS
+    prior = MotionPrior()
+    prior.walking_direction(["p"], 0, np.array([[0.0, 1.0, 2.5]]))  # first seen at 0, standing until YOUNG_S
+    older = _ticks_until_caught(prior, int(YOUNG_S * 30) + 1, mirrored)
+    assert (older - 1) * FRAME_NS < BACKWARDS_HOLD_S * 1e9 <= older * FRAME_NS
+
+
 def test_the_hold_is_per_person() -> None:
-    prior = MotionPrior(hold_s=0.0)
+    prior = MotionPrior(hold_s=0.0, young_hold_s=0.0)
     ahead = forward_direction(standing_skeleton()[None])[0]
     roots = np.array([[0.0, 1.0, 2.5], [2.0, 1.0, 2.5]])
     velocity = np.array([[0.0, 0.0, -1.2], [0.0, 0.0, -1.2]])
