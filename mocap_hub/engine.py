@@ -1263,7 +1263,6 @@ class FusionEngine:
             share = np.where(bodies > 0, matched / np.maximum(bodies, 1), np.nan)
         if self._watch_state.shape[0] != n_sensors:
             self._watch_state = np.zeros((n_sensors, 3))  # ticks watched, offset (_watch_offsets), matched share
-            self._watch_offset = np.full((n_sensors, N_UNIFORM_JOINTS, 3), np.nan)
         state = self._watch_state
         # The anchor too once it is not the reference: a moved anchor's views stop matching the persons the
         # other sensors place, and nothing else would ever re-estimate it (the calibrator re-anchors on a reset).
@@ -1319,11 +1318,12 @@ class FusionEngine:
         of those averages over the joints. A wrong pose offsets every view the same way, so its averages keep
         their length; the trackers' noise averages out. (The mean joint distance, averaged, once stood in for it:
         it keeps the noise, and under the harsh preset an honest side view's 0.18-0.26 m had the watch reset
-        arc3's side sensors again and again, 38 resets over seeds 1-4 of arc3 and ring4 turning, 5 of 8 side
-        sensors ending uncalibrated; now 7 resets, all 8 placed.) NaN for a sensor without any average yet."""
-        n_sensors = grid_world.shape[1] if grid_world.ndim == 4 else len(restart)
-        if self._watch_offset.shape[0] != len(restart):
-            self._watch_offset = np.full((len(restart), N_UNIFORM_JOINTS, 3), np.nan)
+        arc3's side sensors again and again: 38 resets over seeds 1-4 of arc3 and ring4 turning, 5 of the 20
+        non-reference sensors uncalibrated at the end; now 3 resets, none.) NaN for a sensor without any average
+        yet."""
+        n_sensors = len(restart)
+        if self._watch_offset.shape[0] != n_sensors:
+            self._watch_offset = np.full((n_sensors, N_UNIFORM_JOINTS, 3), np.nan)
         old = self._watch_offset
         if residual.size:
             nearest = np.argmin(np.where(np.isfinite(residual), residual, np.inf), axis=0)  # (S,) person index

@@ -247,7 +247,7 @@ class _ChunkLedger:
         self._ends: list[tuple[int, int]] = []  # (file offset the chunk record ends at, messages up to it)
 
     def write(self, data: bytes) -> int:
-        if data[:1] == CHUNK_OPCODE:
+        if data[:1] == _CHUNK_OPCODE:
             self._ends.append((self._file.tell() + len(data), self.added))
         return self._file.write(data)
 
@@ -262,7 +262,7 @@ class _ChunkLedger:
         return max((messages for end, messages in self._ends if end <= size), default=0)
 
 
-CHUNK_OPCODE = bytes([Opcode.CHUNK])
+_CHUNK_OPCODE = bytes([Opcode.CHUNK])
 
 
 class RecordingReader:
