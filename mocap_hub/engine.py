@@ -332,7 +332,7 @@ class FusionEngine:
         self._feet = FeetPrior()
         self._fused_status: dict[int, npt.NDArray[np.int8]] = {}  # person id -> (20,) its last output's statuses
         self._first_alphas: list[FloatArray] = []
-        self._first_joints: dict[str, FloatArray] = {}
+        self._first_joints: dict[tuple[str, int], FloatArray] = {}  # (sensor, body id) -> its last joints
         self._blocked_until: dict[str, int] = {}
         self._watch_state = np.zeros((0, 3))
         self._watch_offset = np.zeros((0, N_UNIFORM_JOINTS, 3))
@@ -1038,21 +1038,35 @@ class FusionEngine:
         """The first reference holds the world frame, so it must be a sensor the actor faces, and a view of the
         back claims to face its sensor too (mirrored, section 5). Over the first REFERENCE_SETTLE_TICKS ticks
         with bodies, each candidate scores median |alpha| (deg) + 100 x its untracked fraction + its median
-        joint jitter between ticks (mm): a tracker seeing a back infers more joints and jitters more. Lowest
-        wins. Returns the reference once chosen, else None."""
+        joint jitter between ticks (mm), of its best body each tick: a tracker seeing a back infers more joints
+        and jitters more. Lowest wins. Returns the reference once chosen, else None.
+
+        (It once scored each sensor's first body, as the tracker lists them. In ring4 occlusion a passer stands
+        between the actor and the front sensor k1, whose first body was the passer with their legs out of view
+        (62 % untracked), so the sensor behind won and the persons were born mirrored: fused MPJPE seeds
+        1-6 109.5 / 78.6 / 57.1 / 224.5 / 472.7 / 213.1 mm -> 71.6 / 46.8 / 77.7 / 46.2 / 77.9 / 48.1, k1 chosen in
+        each; arc3 occlusion seeds 2, 5, 6 took k2 instead of k1, 79.9 / 84.1 / 84.6 -> 89.0 / 84.2 / 84.5 mm;
+        one person in view: the same choice.)"""
         n_sensors = len(sensor_ids)
         alpha = np.full(n_sensors, np.nan)
         untracked = np.full(n_sensors, np.nan)
         jitter = np.full(n_sensors, np.nan)
-        first = np.unique(aligned.sensor_index, return_index=True)[1]  # one body per sensor suffices here
-        for k in first.tolist():
+        # Each sensor's best body this tick: with several people in view, its first body may be one that stands
+        # half out of its view or behind another, while its view of the actor it faces is good.
+        best = np.full(n_sensors, np.inf)
+        for k in range(aligned.n):  # (the first ticks with bodies only)
             s = int(aligned.sensor_index[k])
-            alpha[s] = abs(aligned.alpha_deg[k])
-            untracked[s] = float(np.mean(aligned.status[k] != JointStatus.TRACKED))
-            previous = self._first_joints.get(sensor_ids[s])
+            key = (sensor_ids[s], int(aligned.body_id[k]))
+            body_alpha = abs(float(aligned.alpha_deg[k]))
+            body_untracked = float(np.mean(aligned.status[k] != JointStatus.TRACKED))
+            previous = self._first_joints.get(key)
+            body_jitter = math.nan
             if previous is not None:
-                jitter[s] = float(np.nanmedian(np.linalg.norm(aligned.joints_m[k] - previous, axis=-1))) * 1e3
-            self._first_joints[sensor_ids[s]] = aligned.joints_m[k].copy()
+                body_jitter = float(np.nanmedian(np.linalg.norm(aligned.joints_m[k] - previous, axis=-1))) * 1e3
+            self._first_joints[key] = aligned.joints_m[k].copy()
+            score = body_alpha + 100.0 * body_untracked + (body_jitter if math.isfinite(body_jitter) else 100.0)
+            if score < best[s]:  # (False for NaN)
+                best[s], alpha[s], untracked[s], jitter[s] = score, body_alpha, body_untracked, body_jitter
         sample = np.stack([alpha, untracked, jitter])
         if self._first_alphas and self._first_alphas[-1].shape != sample.shape:
             # A sensor joined or left while the first reference is being chosen (live nodes join one by one):

@@ -237,6 +237,20 @@ def test_a_moved_world_anchor_is_re_estimated_and_relocks() -> None:
     assert moved["relock_s"] is not None and moved["relock_s"] <= 3.0
 
 
+@pytest.mark.parametrize("seed", [2, 4])
+def test_ring4_a_passer_in_front_of_the_actor_leaves_the_front_sensor_the_reference(seed: int) -> None:
+    """ring4 occlusion: a passer side-steps between the actor and the front sensor k1, close enough that k1 sees
+    their legs out of view. The first reference is chosen by each sensor's best body; by its first (the passer,
+    62 % untracked in seed 2) the sensor behind, k3, won, and the actor was born mirrored (seed 4: 332 mirrored
+    frames, fused MPJPE 224 mm; now 8 and 46)."""
+    room = SimulatedRoom("ring4", "occlusion", preset="typical", seed=seed)
+    engine = FusionEngine(engine_config(ray_bias_mm=simulated_ray_bias_mm("ring4", "typical")))
+    run = run_offline(room, engine, 3.0)
+    print(f"\nring4 occlusion seed {seed}: first reference {engine.world_anchor}")
+    assert engine.world_anchor == "k1"
+    assert run.ticks[-1].persons
+
+
 def test_a_bumped_reference_starts_no_ghost_and_its_calibration_sees_the_move(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
