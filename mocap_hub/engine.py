@@ -341,7 +341,6 @@ class FusionEngine:
         self._report_summary: tuple[dict[str, SensorCalibration], tuple[tuple[str, str], ...]] | None = None
         self._report_tick = 0
         self.rejected_calibrations = 0
-        self._moves_logged = 0  # the calibrator's moves_detected when last logged
         self._quality: dict[tuple[str, int], tuple[FloatArray, float, float, int]] = {}
         self._smoothers: dict[int, OneEuroFilter] = {}
         # each person's (S,) agreement over sensor slots: the person ids and their rows, one (P, S) array, so the
@@ -889,11 +888,9 @@ class FusionEngine:
                     self._add_displaced(t, sensor_ids, displaced, s_of, local, status, alpha, beta, grid_local,
                                         grid_weight)  # fmt: skip
                 self._calibrator.update(t, sensor_ids, grid_local, grid_weight, reference)
-                if self._calibrator.moves_detected != self._moves_logged:
-                    self._moves_logged = self._calibrator.moves_detected
-                    for sensor_id in self._calibrator.take_moved():
-                        log.info("calibration: %s moved (its pairs with the others broke); it is placed again from "
-                                 "its views since", sensor_id)  # fmt: skip
+                for sensor_id in self._calibrator.take_moved():
+                    log.info("calibration: %s moved (its pairs with the others broke); it is placed again from its "
+                             "views since", sensor_id)  # fmt: skip
                 if tick_no % _REPORT_EVERY_TICKS == 0:
                     self._reject_colliding_poses(t)
             t_calibrated = clock()
