@@ -654,3 +654,78 @@ def impose_bone_lengths(
         placed = out[..., BONE_PARENT[level], :] + step[..., level, :]
         out[..., BONE_CHILD[level], :] = np.where(np.isfinite(placed), placed, joints_m[..., BONE_CHILD[level], :])
     return out
+
+
+#: How long a joint no view has is held where the person's prediction puts it, and how long it then takes to
+#: settle into its rest pose (settle_unseen_joints), seconds. A hand behind the back or a knee behind a chair for
+#: a moment is best where it just was; an ankle under the field of view for seconds is not: held, it drifts with
+#: its bones wherever the joints above it pull them (arc3 occlusion, the passer's ankles: 0.64 m off).
+UNSEEN_HOLD_S = 0.5
+UNSEEN_SETTLE_S = 1.0
+
+# Each joint's rest pose from its parent (settle_unseen_joints): 0 stays where it is, 1 hangs straight down from
+# its parent, 2 carries on its parent bone (a straight limb), 3 points forwards, a little down (a foot). A joint
+# that was seen settles only on the legs and the head (_SETTLE_RULE): the arms are held, since a hand out of view
+# is more often where it went than hanging (arc3 occlusion, the passer's hands: 91 mm held, 102 mm settled); a
+# joint never seen (NaN) takes the full rule (_REST_RULE). The trunk, the shoulders and the hips never move: views
+# lose them together with the whole body.
+_REST_HOLD, _REST_DOWN, _REST_ON, _REST_FORWARD = 0, 1, 2, 3
+_REST_RULE = np.zeros(N_UNIFORM_JOINTS, dtype=np.intp)
+_SETTLE_RULE = np.zeros(N_UNIFORM_JOINTS, dtype=np.intp)
+for _names, _rule, _settles in (
+    (("KneeLeft", "KneeRight"), _REST_DOWN, True),
+    (("ElbowLeft", "ElbowRight"), _REST_DOWN, False),
+    (("Head", "AnkleLeft", "AnkleRight"), _REST_ON, True),
+    (("WristLeft", "WristRight", "HandLeft", "HandRight"), _REST_ON, False),
+    (("FootLeft", "FootRight"), _REST_FORWARD, True),
+):
+    for _name in _names:
+        _REST_RULE[UNIFORM.index(_name)] = _rule
+        _SETTLE_RULE[UNIFORM.index(_name)] = _rule if _settles else _REST_HOLD
+_BONE_REST_RULE = _REST_RULE[BONE_CHILD]
+_BONE_SETTLE_RULE = _SETTLE_RULE[BONE_CHILD]
+_FOOT_DOWN = 0.3  # the foot's drop per unit forward, a foot at rest (ankle about 8 cm up, the foot's joint 3)
+
+
+def unseen_weights(unseen_s: FloatArray) -> FloatArray:
+    """(...) how far each unseen joint has settled into its rest pose, 0 to 1, after unseen_s seconds without a
+    view (UNSEEN_HOLD_S held, then UNSEEN_SETTLE_S to settle; inf: never seen, 1)."""
+    return np.clip((unseen_s - UNSEEN_HOLD_S) * (1.0 / UNSEEN_SETTLE_S), 0.0, 1.0)
+
+
+def settle_unseen_joints(joints_m: FloatArray, weight: FloatArray, bone_length_m: FloatArray) -> FloatArray:
+    """Skeletons (P, 20, 3) with each joint moved the fraction weight (P, 20) of the way to its rest pose from its
+    parent (_REST_RULE), parents first, so that a limb no view has for a while hangs from the joints that are seen
+    instead of drifting; a joint not known at all (NaN: never seen) goes to its rest pose. bone_length_m: (P, 19).
+    The trunk's joints, and any joint whose parent is unknown, stay as they are. Y is up."""
+    out = np.array(joints_m, dtype=np.float64)
+    weight = np.where(np.isnan(out[..., 0]), 1.0, weight)
+    hips = out[:, _HIP_R] - out[:, _HIP_L]
+    shoulders = out[:, _SHOULDER_R] - out[:, _SHOULDER_L]
+    right = np.where(np.isfinite(hips), hips, shoulders)
+    # forward = up x right for up = +Y, horizontal, then tipped down a little (a foot rests toe down)
+    forward = np.stack([right[:, 2], np.full(len(out), 0.0), -right[:, 0]], axis=-1)
+    forward /= np.hypot(forward[:, 0], forward[:, 2])[:, None]
+    forward[:, 1] = -_FOOT_DOWN
+    forward /= np.sqrt(1.0 + _FOOT_DOWN * _FOOT_DOWN)
+    down = np.array([0.0, -1.0, 0.0])
+    for level in BONE_LEVELS:
+        child = BONE_CHILD[level]
+        held = out[:, child]
+        rule = np.where(np.isnan(held[..., 0]), _BONE_REST_RULE[level], _BONE_SETTLE_RULE[level])  # (P, n)
+        w = weight[:, child] * (rule > 0)
+        if not (w > 0).any():
+            continue
+        parent = out[:, BONE_PARENT[level]]
+        grand = BONE_PARENT[np.maximum(PARENT_BONE[level], 0)]
+        on = parent - out[:, grand]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            on = on / np.sqrt(np.sum(on * on, axis=-1, keepdims=True))
+        direction = np.where((rule == _REST_DOWN)[..., None], down, on)
+        direction = np.where((rule == _REST_FORWARD)[..., None], forward[:, None], direction)
+        direction = np.where(np.isfinite(direction), direction, down)  # a parent bone unknown: hang down
+        rest = parent + bone_length_m[:, level, None] * direction
+        moved = np.where(np.isnan(held), rest, held + w[..., None] * (rest - held))
+        moved = np.where(np.isfinite(rest) & (w > 0)[..., None], moved, held)
+        out[:, child] = moved
+    return out

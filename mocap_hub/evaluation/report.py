@@ -38,7 +38,9 @@ def _rows_simulation(s: dict[str, Any]) -> list[tuple[str, str]]:
     ]  # fmt: skip
     for name in ("fused", "reference_alone", "best_single"):
         a = acc[name]
-        rows.append((f"MPJPE {name}", f"{fmt(a['mpjpe_mm'], ' mm')}  PCK@10cm {fmt(a['pck_10cm'] * 100 if a['pck_10cm'] is not None else None, ' %')}"))
+        missing = a.get("missing_joints")
+        rows.append((f"MPJPE {name}", f"{fmt(a['mpjpe_mm'], ' mm')}  PCK@10cm {fmt(a['pck_10cm'] * 100 if a['pck_10cm'] is not None else None, ' %')}"
+                                      f"  joints missing {fmt(missing * 100 if missing is not None else None, ' %', 2)}"))
     groups = acc["fused"]["per_group_mm"]
     rows.append(("MPJPE fused per group", ", ".join(f"{k} {fmt(v)}" for k, v in groups.items()) + " mm"))
     rows.append(("face-on fused / reference", f"{fmt(rel['face_on_fused_mm'], ' mm')} / {fmt(rel['face_on_reference_mm'], ' mm')} "

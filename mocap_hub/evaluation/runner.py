@@ -37,7 +37,7 @@ from shared.topology import ROOT, JointStatus
 
 FloatArray = npt.NDArray[np.float64]
 
-SCHEMA = (1, 1)  # (1, 1): extra_person_ticks
+SCHEMA = (1, 2)  # (1, 1): extra_person_ticks; (1, 2): accuracy.*.missing_joints
 #: default run length per scenario, seconds of room time (settle time + enough to see the scenario through)
 DEFAULT_DURATION_S = {
     "static": 8.0,
@@ -453,12 +453,15 @@ def _fused_rows(run: OfflineRun, room_from: FloatArray) -> tuple[FloatArray, lis
 
 
 def _accuracy(errors: FloatArray) -> dict[str, Any]:
-    """errors: (R, 20) metres."""
+    """errors: (R, 20) metres (NaN: no joint; the error figures leave those out, missing_joints counts them among
+    the rows with a skeleton)."""
+    covered = np.isfinite(errors).any(axis=1)
     return {
         "mpjpe_mm": _num(metrics.mpjpe_mm(errors), 2),
         "pck_10cm": _num(metrics.pck(errors), 4),
         "per_group_mm": {k: _num(v, 2) for k, v in metrics.mpjpe_per_group_mm(errors).items()},
         "coverage": _num(float(np.isfinite(errors).any(axis=1).mean()) if len(errors) else math.nan, 4),
+        "missing_joints": _num(float(np.isnan(errors[covered]).mean()) if covered.any() else math.nan, 5),
     }
 
 

@@ -10,7 +10,8 @@ import pytest
 from skeletons import standing_skeleton
 
 from mocap_hub.calibration import CalibrationState
-from mocap_hub.engine import STAGES, EngineConfig, FusedTick, FusionEngine, impose_bone_lengths
+from mocap_hub.engine import STAGES, EngineConfig, FusedPerson, FusedTick, FusionEngine, impose_bone_lengths
+from mocap_hub.merge import UNSEEN_HOLD_S, UNSEEN_SETTLE_S
 from mocap_node.sim import load_rig
 from shared import protocol
 from shared.kinematics import bone_lengths, default_bone_lengths
@@ -319,6 +320,53 @@ def test_a_joint_no_sensor_has_is_held_from_the_prediction(rng: np.random.Genera
     assert np.isfinite(person.joints_m).all()
     assert person.status[foot] == JointStatus.UNKNOWN and person.confidence[foot] == 0.0
     assert np.linalg.norm(person.joints_m[foot] - truth[foot]) < 0.05
+    np.testing.assert_allclose(bone_lengths(person.joints_m), person.bone_length_m, atol=1e-9)
+
+
+def test_a_leg_no_sensor_has_for_a_while_settles_under_the_hip(rng: np.random.Generator) -> None:
+    """A lower leg every sensor loses (below every field of view) is held where it was for UNSEEN_HOLD_S, then
+    settles into its rest pose under the knee instead of staying where it was last seen: here the right leg was
+    seen swung out sideways, and it hangs within UNSEEN_HOLD_S + UNSEEN_SETTLE_S. Its joints stay
+    UNKNOWN with zero confidence; the left leg, still tracked, does not move."""
+    engine = FusionEngine(EngineConfig(render_delay_s=0.01))
+    room = Room(engine, rng)
+    knee, ankle, foot = (UNIFORM.index(n) for n in ("KneeRight", "AnkleRight", "FootRight"))
+    out = np.array([0.3, 0.0, 0.0])
+
+    def step(k: int, lower_leg_seen: bool) -> FusedPerson | None:
+        t = k * PERIOD_NS
+        reported = room.truth(t)
+        status = np.full((1, 20), JointStatus.TRACKED, dtype=np.int8)
+        if lower_leg_seen:
+            reported[[ankle, foot]] += out  # swung out to the side while the sensors see it
+        else:
+            status[0, [ankle, foot]] = JointStatus.UNKNOWN
+        for sensor_id, pose in room.poses.items():
+            inverse = np.linalg.inv(pose)
+            local = reported @ inverse[:3, :3].T + inverse[:3, 3] + rng.normal(0, 0.002, (20, 3))
+            engine.push_frame(protocol.Frame(sensor_id, k, t, pack_bodies([3], local[None], status)), t + 2_000_000)
+        persons = engine.tick(t + 2_000_000).persons
+        return persons[0] if persons else None
+
+    for k in range(30):
+        seen = step(k, lower_leg_seen=True)
+    assert seen is not None
+    held = seen.joints_m[ankle].copy()
+    ticks_held = int(UNSEEN_HOLD_S * 30) - 2
+    ticks_settled = int((UNSEEN_HOLD_S + UNSEEN_SETTLE_S) * 30) + 2
+    for k in range(30, 30 + ticks_settled):
+        person = step(k, lower_leg_seen=False)
+        assert person is not None
+        if k == 30 + ticks_held:
+            assert np.linalg.norm(person.joints_m[ankle] - held) < 0.02  # still held
+    shin = person.joints_m[ankle] - person.joints_m[knee]
+    assert np.degrees(np.arccos(-shin[1] / np.linalg.norm(shin))) < 6.0  # hanging (the bone projection tips it)
+    assert np.linalg.norm(person.joints_m[ankle] - held) > 0.2
+    assert person.joints_m[foot, 1] < person.joints_m[ankle, 1]  # the foot rests toe down
+    assert person.status[ankle] == person.status[foot] == JointStatus.UNKNOWN
+    assert person.confidence[ankle] == person.confidence[foot] == 0.0
+    left_ankle = UNIFORM.index("AnkleLeft")
+    assert np.linalg.norm(person.joints_m[left_ankle] - room.truth((29 + ticks_settled) * PERIOD_NS)[left_ankle]) < 0.03
     np.testing.assert_allclose(bone_lengths(person.joints_m), person.bone_length_m, atol=1e-9)
 
 

@@ -62,7 +62,8 @@ def test_json_has_the_documented_keys(short_run: dict[str, Any]) -> None:
     anchor = s["sensors"][s["reference_sensor"]]
     np.testing.assert_allclose(np.array(anchor["world_from_sensor"], dtype=float)[3], [0, 0, 0, 1])
     for name in ("fused", "reference_alone", "best_single"):
-        assert set(s["accuracy"][name]) == {"mpjpe_mm", "pck_10cm", "per_group_mm", "coverage"}
+        assert set(s["accuracy"][name]) == {"mpjpe_mm", "pck_10cm", "per_group_mm", "coverage", "missing_joints"}
+        assert 0.0 <= s["accuracy"][name]["missing_joints"] <= 1.0
         assert len(s["per_yaw_bin"][name]["lo_deg"]) == 36
     # the ideal preset, face-on: the sensors alone are near-perfect, and so is the fused result
     assert s["accuracy"]["reference_alone"]["mpjpe_mm"] < 25.0

@@ -14,6 +14,8 @@ from mocap_hub.merge import (
     merge_table,
     merge_weighted,
     project_bone_lengths,
+    settle_unseen_joints,
+    unseen_weights,
     variance_weight,
 )
 from shared.kinematics import bone_lengths
@@ -217,3 +219,48 @@ def test_bone_projection_of_no_skeletons_and_of_a_zero_length_bone() -> None:
     out = project_bone_lengths(collapsed, target)
     assert np.isfinite(out).all()
     np.testing.assert_allclose(np.delete(out[0], HAND_L, axis=0), np.delete(truth, HAND_L, axis=0), atol=0.03)
+
+
+def test_unseen_joints_are_held_then_settle() -> None:
+    """A joint without a view is held for UNSEEN_HOLD_S, then settles over UNSEEN_SETTLE_S; one never seen
+    (inf) is at rest at once."""
+    np.testing.assert_allclose(unseen_weights(np.array([0.0, 0.5, 1.0, 1.5, 10.0, np.inf])),
+                               [0.0, 0.0, 0.5, 1.0, 1.0, 1.0])  # fmt: skip
+
+
+def test_a_leg_settles_under_its_hip_and_a_never_seen_arm_is_placed() -> None:
+    """Settled, a knee hangs under its hip and the ankle carries on the thigh, at their bone lengths, and the
+    foot points forward, toe down; half settled, the knee is half way. A hand that was seen stays where it was
+    held (arms do not settle); a hand never seen (NaN) is placed on its forearm. The trunk never moves."""
+    truth = standing_skeleton()  # facing -Z
+    lengths = bone_lengths(truth)[None]
+    hip, knee, ankle, foot = (UNIFORM.index(n) for n in ("HipRight", "KneeRight", "AnkleRight", "FootRight"))
+    wrist = UNIFORM.index("WristLeft")
+    held = truth.copy()[None]
+    held[0, [knee, ankle, foot]] += np.array([0.0, 0.2, -0.3])  # the leg last seen raised forward
+    held[0, HAND_L] += np.array([0.0, 0.25, 0.0])
+    weight = np.zeros((1, 20))
+    weight[0, [knee, ankle, foot, HAND_L]] = 1.0
+    out = settle_unseen_joints(held, weight, lengths)[0]
+    thigh, shin = np.linalg.norm(truth[knee] - truth[hip]), np.linalg.norm(truth[ankle] - truth[knee])
+    np.testing.assert_allclose(out[knee], truth[hip] + [0.0, -thigh, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out[ankle], out[knee] + [0.0, -shin, 0.0], atol=1e-12)
+    toe = out[foot] - out[ankle]
+    assert toe[2] < -0.05 and toe[1] < 0.0 and abs(toe[0]) < 1e-9
+    np.testing.assert_allclose(out[HAND_L], held[0, HAND_L])
+    untouched = [j for j in range(20) if j not in (knee, ankle, foot)]
+    np.testing.assert_allclose(out[untouched], held[0, untouched])
+
+    weight[0] = 0.0
+    weight[0, knee] = 0.5
+    half = settle_unseen_joints(held, weight, lengths)[0]
+    np.testing.assert_allclose(half[knee], 0.5 * (held[0, knee] + out[knee]), atol=1e-12)
+
+    never = truth.copy()[None]
+    never[0, HAND_L] = np.nan
+    placed = settle_unseen_joints(never, np.zeros((1, 20)), lengths)[0]
+    forearm = truth[wrist] - truth[UNIFORM.index("ElbowLeft")]
+    hand_length = np.linalg.norm(truth[HAND_L] - truth[wrist])
+    np.testing.assert_allclose(placed[HAND_L], truth[wrist] + hand_length * forearm / np.linalg.norm(forearm),
+                               atol=1e-12)  # fmt: skip
+    assert np.isfinite(placed).all()
