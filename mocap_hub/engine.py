@@ -649,6 +649,7 @@ class FusionEngine:
             predicted = np.array([p.fused_joints_m for p in persons]) + np.array(step)[:, None, :]
         else:
             predicted = np.zeros((0, N_UNIFORM_JOINTS, 3))
+        prediction_swapped = np.zeros(n_persons, dtype=bool)  # (P,) swapped by a prior below
         if n_persons and cfg.flip_repair:
             # Views are judged against this prediction, which cannot correct itself when every view was swapped
             # the same wrong way (the actor started with their back to the sensors). People walk forwards: a
@@ -663,6 +664,7 @@ class FusionEngine:
                 backwards = self._motion.backwards(forward_direction(predicted), walking)
                 predicted = np.where(backwards[:, None, None], predicted[:, UNIFORM.mirror], predicted)
                 statuses = np.where(backwards[:, None], statuses[:, UNIFORM.mirror], statuses)
+                prediction_swapped = backwards
             self._motion.forget(person_keys)
             # And feet point forwards: a prediction whose feet point against the forward of its labels has them
             # swapped (a person first seen from behind, turned to the sensors). Its feet no sensor tracked are
@@ -670,6 +672,7 @@ class FusionEngine:
             turned = self._feet.backwards(person_keys, t, predicted, statuses == _TRACKED_STATUS)
             if turned.any():
                 predicted = np.where(turned[:, None, None], predicted[:, UNIFORM.mirror], predicted)
+                prediction_swapped = prediction_swapped ^ turned
 
         # Each person's facing angles to every sensor, from the prediction: upper (alpha) and lower (beta) body in
         # one pass, rows 0..P-1 and P..2P-1 (for flip repair's witnesses and for the ranking).
@@ -698,7 +701,8 @@ class FusionEngine:
                 keys = every_key if every_view else [every_key[i] for i in idx.tolist()]
                 witness = None if facing is None else facing[person_idx, s_of if every_view else s_of[idx]]
                 mirrored[idx] = self._flip.decide(keys, world_idx, target, consensus_forward=hint, person=person_idx,
-                                                  facing_deg=witness)  # fmt: skip
+                                                  facing_deg=witness,
+                                                  prediction_swapped=prediction_swapped[person_idx])  # fmt: skip
             if mirrored.any():
                 local = np.where(mirrored[:, None, None], local[:, UNIFORM.mirror], local)
                 world = np.where(mirrored[:, None, None], world[:, UNIFORM.mirror], world)

@@ -188,6 +188,7 @@ class FlipRepair:
         consensus_forward: npt.ArrayLike | None = None,
         person: npt.ArrayLike | None = None,
         facing_deg: npt.ArrayLike | None = None,
+        prediction_swapped: npt.ArrayLike | None = None,
     ) -> BoolArray:
         """Which of N sensor bodies are mirrored this tick (and remember it).
 
@@ -196,12 +197,15 @@ class FlipRepair:
         consensus_forward: (N, 3) the person's forward direction from the other views (NaN where unknown), used
         where there is no fused skeleton; person: (N,) which person each body belongs to (default: bodies with
         the same fused skeleton); facing_deg: (N,) the facing angle of each body's sensor to the fused person
-        (degrees, 0 face-on, NaN unknown; default: every view may witness in the jitter test, WITNESS_DEG).
-        Returns (N,) bool.
+        (degrees, 0 face-on, NaN unknown; default: every view may witness in the jitter test, WITNESS_DEG);
+        prediction_swapped: (N,) whether a prior (MotionPrior, FeetPrior) swapped the labels of the fused
+        skeleton each body is judged against this tick (default: any may have). Returns (N,) bool.
 
-        A person's views all changing state at once, when some were mirrored and some not, means the fused
-        skeleton they are judged against swapped its labels, not that every tracker changed its mind in the same
-        tick: the views keep their states (counted in `kept_person_states`). Only a person whose views were all
+        A person's views all changing state at once, when some were mirrored and some not, against a fused
+        skeleton a prior swapped, means the swap was wrong, not that every tracker changed its mind in the same
+        tick: the views keep their states (counted in `kept_person_states`). Against a fused skeleton no prior
+        swapped, they are followed: two trackers do change their minds in one tick when the actor turns between
+        them (one stops reporting a mirrored front as the other starts). Only a person whose views were all
         in one state may turn over as a whole: every tracker reporting a front is how a person walking away
         from all sensors looks, which is what MotionPrior corrects.
         """
@@ -256,7 +260,7 @@ class FlipRepair:
             if changed:
                 if decided_list is not None:
                     gain = np.array(gain_list)
-                decided = self._keep_mixed_states(keys, group, before, decided, have_fit, gain)
+                decided = self._keep_mixed_states(keys, group, before, decided, have_fit, gain, prediction_swapped)
             # The points of joints - fused that a left/right swap leaves alone: the central joints and the
             # midpoints of the left/right pairs (a central joint is its own partner: half of twice it is itself).
             label_free = 0.5 * (free_a + free_b)
@@ -428,6 +432,7 @@ class FlipRepair:
         decided: BoolArray,
         have_fit: BoolArray,
         gain: FloatArray,
+        prediction_swapped: npt.ArrayLike | None = None,
     ) -> BoolArray:
         """decided, with the persons whose views (two or more, some mirrored before and some not) all changed
         state put back: known views keep their state, new views are judged against the fused skeleton with its
@@ -441,6 +446,10 @@ class FlipRepair:
         changed = np.bincount(group[known & change], minlength=n_groups)
         were_mirrored = np.bincount(group[known & before], minlength=n_groups)
         turned = (count >= 2) & (changed == count) & (were_mirrored > 0) & (were_mirrored < count)
+        if prediction_swapped is not None:
+            swapped = np.zeros(n_groups, dtype=bool)
+            swapped[group[np.asarray(prediction_swapped, dtype=bool)]] = True
+            turned &= swapped
         if not turned.any():
             return decided
         self.kept_person_states += int(np.count_nonzero(turned))

@@ -92,6 +92,29 @@ def test_a_person_whose_views_disagree_does_not_turn_over_with_its_fused_skeleto
     assert turned.tolist() == [True, True] and repair.kept_person_states == 2
 
 
+def test_two_trackers_changing_their_minds_in_one_tick_are_followed(rng: np.random.Generator) -> None:
+    """Keeping the states applies to a fused skeleton a prior swapped this tick. When the prediction was not
+    swapped, views that all change state at once are trackers changing their minds in the same tick (an actor
+    turning between two sensors 30 deg apart: one stops reporting a mirrored front as the other starts), and
+    they are followed; kept, both views would be wrong and the person fused mirrored (pair30 occlusion seed 2:
+    101 mirrored frames, 13 followed)."""
+    fused = standing_skeleton(yaw_deg=10.0)
+    first = fused + rng.normal(0, 0.02, (20, 3))
+    second = fused + rng.normal(0, 0.02, (20, 3))
+    keys = [("a", 0), ("b", 0)]
+    repair = FlipRepair()
+    assert repair.decide(keys, np.stack([first[UNIFORM.mirror], second]), np.stack([fused] * 2)).tolist() == [True, False]
+    changed = np.stack([first, second[UNIFORM.mirror]])  # a's tracker stops mirroring as b's starts
+    for swapped, expected in ((True, [True, False]), (False, [False, True])):
+        again = FlipRepair()
+        again.decide(keys, np.stack([first[UNIFORM.mirror], second]), np.stack([fused] * 2))
+        target = fused[UNIFORM.mirror] if swapped else fused
+        views = np.stack([first[UNIFORM.mirror], second]) if swapped else changed
+        decided = again.decide(keys, views, np.stack([target] * 2), prediction_swapped=np.array([swapped] * 2))
+        assert decided.tolist() == expected
+        assert again.kept_person_states == int(swapped)
+
+
 def _front_and_back_views(rng: np.random.Generator, truth: np.ndarray) -> np.ndarray:
     """(2, 20, 3) a tracker seeing the front (sigma 20 mm) and one seeing the back, which reports a front:
     noisier (sigma 50 mm, SENSORS.md) and with left and right swapped."""
