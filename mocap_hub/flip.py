@@ -541,6 +541,13 @@ BACKWARDS_HOLD_S = 0.39
 #: the ring4 walks unchanged
 YOUNG_S = 2.0
 YOUNG_HOLD_S = 0.1
+#: ... and walks once its root moved this far over the window, not WALKING_DISPLACEMENT_M: at an actor's
+#: 0.45 m/s the direction is known 0.4 s after birth instead of 0.55 s. Over 87 typical runs, mirrored output
+#: frames fell in 10 (arc3 walk seeds 1, 3, 4: 25 / 24 / 33 -> 21 / 17 / 19; ring4 occlusion seed 3, the
+#: passer born from a view of its back: 84 -> 16, 77.6 -> 49.0 mm) and rose in one (pair30 two_people seed 3,
+#: 0 -> 11); 0.12 m went further (arc3 walk 19 / 13 / 18) but took torsos turned while the fused root still
+#: settles for walking backwards (arc3 and pair30 two_people seed 2: 0 -> 73 and 67 mirrored frames)
+YOUNG_DISPLACEMENT_M = 0.18
 _MAX_TICK_S = 0.1
 
 
@@ -562,12 +569,14 @@ class MotionPrior:
         hold_s: float = BACKWARDS_HOLD_S,
         young_s: float = YOUNG_S,
         young_hold_s: float = YOUNG_HOLD_S,
+        young_displacement_m: float = YOUNG_DISPLACEMENT_M,
     ) -> None:
         self.window_ns = int(window_s * 1e9)
         self.hold_ns = int(hold_s * 1e9)
         self.young_ns = int(young_s * 1e9)
         self.young_hold_ns = int(young_hold_s * 1e9)
         self.min_displacement_m = float(min_displacement_m)
+        self.young_displacement_m = float(young_displacement_m)
         self._history: dict[Hashable, list[tuple[int, list[float]]]] = {}
         self.corrections = 0
         # the persons of the last walking_direction call, the time since the call before (capped), and how long
@@ -610,8 +619,11 @@ class MotionPrior:
         step = roots - np.array(oldest)
         step[:, 1] = 0.0
         distance = np.hypot(step[:, 0], step[:, 2])[:, None]
+        born = self._born_ns
+        least = [[self.young_displacement_m if t_ns - born[key] < self.young_ns else self.min_displacement_m]
+                 for key in keys]
         # (divided by NaN where not walking, NaN included: NaN)
-        return step / np.where(distance >= self.min_displacement_m, distance, np.nan)
+        return step / np.where(distance >= np.array(least), distance, np.nan)
 
     def backwards(self, forward: npt.ArrayLike, walking: npt.ArrayLike) -> BoolArray:
         """(P,) which persons face against their walking direction and have for hold_s (BACKWARDS_HOLD_S).

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocap_hub.flip import BACKWARDS_HOLD_S, YOUNG_HOLD_S, YOUNG_S, MotionPrior, forward_direction
+from mocap_hub.flip import (
+    BACKWARDS_HOLD_S,
+    WALKING_DISPLACEMENT_M,
+    YOUNG_DISPLACEMENT_M,
+    YOUNG_HOLD_S,
+    YOUNG_S,
+    MotionPrior,
+    forward_direction,
+)
 from shared.topology import UNIFORM
 
 FRAME_NS = 33_333_333
@@ -100,6 +108,18 @@ def test_a_young_person_walking_backwards_is_caught_sooner() -> None:
     prior.walking_direction(["p"], 0, np.array([[0.0, 1.0, 2.5]]))  # first seen at 0, standing until YOUNG_S
     older = _ticks_until_caught(prior, int(YOUNG_S * 30) + 1, mirrored)
     assert (older - 1) * FRAME_NS < BACKWARDS_HOLD_S * 1e9 <= older * FRAME_NS
+
+
+def test_a_young_person_is_walking_from_a_shorter_step() -> None:
+    """A person first seen less than YOUNG_S ago walks once their root has moved YOUNG_DISPLACEMENT_M over the
+    window, a person seen for longer only past WALKING_DISPLACEMENT_M: at 0.35 m/s (0.21 m in the 0.6 s window)
+    the young one walks and the older one does not."""
+    speed = 0.35
+    assert YOUNG_DISPLACEMENT_M < 0.6 * speed < WALKING_DISPLACEMENT_M
+    young = _walk(MotionPrior(), np.array([0.0, 0.0, -speed]))
+    np.testing.assert_allclose(young[0], [0.0, 0.0, -1.0], atol=1e-9)
+    older = _walk(MotionPrior(young_s=0.0), np.array([0.0, 0.0, -speed]))
+    assert np.isnan(older).all()
 
 
 def test_the_hold_is_per_person() -> None:
