@@ -54,9 +54,9 @@ from mocap_hub.merge import (
     impose_bone_lengths,
     merge_table,
     merge_weighted,
+    settle_steps,
     settle_unseen_joints,
     tracked_variance_weight,
-    unseen_weights,
 )
 from mocap_hub.persons import MIRROR_BONE, Person, PersonTracker
 from mocap_hub.ranking import ReferenceSelector, lead_sensors, locality_mask, locality_order, ranks
@@ -348,6 +348,7 @@ class FusionEngine:
         # person id -> (20,) hub time (ns) since when each of its joints has had no view (NaN: it has one); only
         # persons with such a joint (_settle_unseen)
         self._unseen_since: dict[int, FloatArray] = {}
+        self._settle_t_ns: int | None = None  # the tick time of the last _settle_unseen
         # each person's (S,) agreement over sensor slots: the person ids and their rows, one (P, S) array, so the
         # grid is the array itself while the persons stay the same
         self._agreement: tuple[tuple[int, ...], FloatArray] = ((), np.ones((0, 0)))
@@ -799,12 +800,16 @@ class FusionEngine:
             # A joint no sensor has this tick (out of every view, or its only views not calibrated yet) is held
             # where the person's prediction puts it, status UNKNOWN and confidence 0, so the output stays whole.
             fused = np.where(np.isfinite(fused), fused, predicted)
-            # ... and one no view has had for a while settles into its rest pose from its parent.
+            # ... and a limb no view has had for a while settles into its rest pose from its parent.
             unseen = ~np.isfinite(results.joints_m[..., 0])
             if unseen.any() or self._unseen_since:
                 fused = self._settle_unseen(t, persons, unseen, fused)
+            else:
+                self._settle_t_ns = t
             if cfg.rebuild_fused:
                 fused = impose_bone_lengths(fused, np.array([p.bone_length_m for p in persons]))
+        elif self._unseen_since:
+            self._unseen_since.clear()  # nobody left
         t6 = clock()
         stage[5] = t6 - t4
 
@@ -1372,24 +1377,28 @@ class FusionEngine:
 
     def _settle_unseen(self, t: int, persons: Sequence[Person], unseen: npt.NDArray[np.bool_],
                        fused: FloatArray) -> FloatArray:
-        """fused (P, 20, 3) with each joint no view has had for UNSEEN_HOLD_S (unseen: (P, 20), this tick) moving
-        into its rest pose from its parent (merge.settle_unseen_joints); the persons' unseen-since times updated
-        (a person with every joint seen is dropped from them)."""
-        since = np.full(unseen.shape, np.nan)
+        """fused (P, 20, 3) with each limb no view has had for UNSEEN_HOLD_S (unseen: (P, 20), this tick) moving
+        into its rest pose from its parent (merge.settle_steps, merge.settle_unseen_joints); the persons'
+        unseen-since times updated (a person with every joint seen is dropped from them). A person back in view
+        after more than UNSEEN_HOLD_S + UNSEEN_SETTLE_S with a limb still unseen has that limb at rest at once."""
+        since = np.full(unseen.shape, float(t))
         for k, person in enumerate(persons):
             if not unseen[k].any():
                 self._unseen_since.pop(person.person_id, None)
                 continue
             before = self._unseen_since.get(person.person_id)
             row = np.where(unseen[k], t if before is None else np.where(np.isnan(before), t, before), np.nan)
-            self._unseen_since[person.person_id] = since[k] = row
+            self._unseen_since[person.person_id] = row
+            since[k] = np.where(unseen[k], row, t)
         live = {p.person_id for p in persons}
         for gone in [pid for pid in self._unseen_since if pid not in live]:
             del self._unseen_since[gone]
-        weight = unseen_weights(np.where(unseen, (t - since) * 1e-9, 0.0))
-        if not ((weight > 0).any() or np.isnan(fused).any()):
+        tick_s = min(max((t - self._settle_t_ns) * 1e-9, 0.0), 0.5) if self._settle_t_ns is not None else 0.0
+        self._settle_t_ns = t
+        step = settle_steps(unseen, (t - since) * 1e-9, tick_s)
+        if not ((step > 0).any() or np.isnan(fused).any()):
             return fused
-        return settle_unseen_joints(fused, weight, np.array([p.bone_length_m for p in persons]))
+        return settle_unseen_joints(fused, step, np.array([p.bone_length_m for p in persons]))
 
     def _sensor_views(
         self,

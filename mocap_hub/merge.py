@@ -659,9 +659,11 @@ def impose_bone_lengths(
 #: How long a joint no view has is held where the person's prediction puts it, and how long it then takes to
 #: settle into its rest pose (settle_unseen_joints), seconds. A hand behind the back or a knee behind a chair for
 #: a moment is best where it just was; an ankle under the field of view for seconds is not: held, it drifts with
-#: its bones wherever the joints above it pull them (arc3 occlusion, the passer's ankles: 0.64 m off).
+#: its bones wherever the joints above it pull them (arc3 occlusion, the passer's ankles: 0.64 m off). Settling
+#: over 0.5 s and 1 s gave the same walks (within 0.1 mm); 0.5 s was 0.1-2.4 mm better on arc3 occlusion seeds
+#: 1-8; holding 0.25 s cost 1.3 mm on arc3 walk.
 UNSEEN_HOLD_S = 0.5
-UNSEEN_SETTLE_S = 1.0
+UNSEEN_SETTLE_S = 0.5
 
 # Each joint's rest pose from its parent (settle_unseen_joints): 0 stays where it is, 1 hangs straight down from
 # its parent, 2 carries on its parent bone (a straight limb), 3 points forwards, a little down (a foot). A joint
@@ -689,12 +691,38 @@ _FOOT_DOWN = 0.3  # the foot's drop per unit forward, a foot at rest (ankle abou
 
 def unseen_weights(unseen_s: FloatArray) -> FloatArray:
     """(...) how far each unseen joint has settled into its rest pose, 0 to 1, after unseen_s seconds without a
-    view (UNSEEN_HOLD_S held, then UNSEEN_SETTLE_S to settle; inf: never seen, 1)."""
+    view (UNSEEN_HOLD_S held, then UNSEEN_SETTLE_S to settle; inf: never seen, 1; -inf: seen, 0)."""
     return np.clip((unseen_s - UNSEEN_HOLD_S) * (1.0 / UNSEEN_SETTLE_S), 0.0, 1.0)
 
 
+# _SUBTREE[j, k]: joint k is j or lies beyond it, away from the root (a knee's: itself, the ankle and the foot)
+_SUBTREE = np.eye(N_UNIFORM_JOINTS, dtype=bool)
+for _joint in range(N_UNIFORM_JOINTS):
+    _up = UNIFORM.parents[_joint]
+    while _up >= 0:
+        _SUBTREE[_up, _joint] = True
+        _up = UNIFORM.parents[_up]
+
+
+def settle_steps(unseen: BoolArray, unseen_s: FloatArray, tick_s: float) -> FloatArray:
+    """(P, 20) the share of the way left to its rest pose that each joint moves this tick (settle_unseen_joints'
+    weight), so that a joint is where unseen_weights puts it between its held position and its rest pose, at any
+    tick rate: the held position each tick is the last tick's output, already moved part of the way.
+
+    unseen: (P, 20) the joints no view has this tick; unseen_s: (P, 20) for how long each has had none (seconds;
+    read only where unseen); tick_s: the time since the last tick. A joint settles only once the whole limb beyond
+    it is unseen, timed from when the last of it was lost: a knee behind a chair stays where it was while its
+    ankle is seen (settled, its shin would pull the seen ankle off its measurement)."""
+    ages = np.where(unseen, unseen_s, -np.inf)
+    limb_s = np.where(_SUBTREE[None], ages[:, None, :], np.inf).min(axis=2)  # -inf where any of the limb is seen
+    now = unseen_weights(limb_s)
+    before = unseen_weights(limb_s - tick_s)
+    left = 1.0 - before
+    return np.divide(now - before, left, out=np.ones_like(now), where=left > 0)
+
+
 def settle_unseen_joints(joints_m: FloatArray, weight: FloatArray, bone_length_m: FloatArray) -> FloatArray:
-    """Skeletons (P, 20, 3) with each joint moved the fraction weight (P, 20) of the way to its rest pose from its
+    """Skeletons (P, 20, 3) with each joint moved the share weight (P, 20) of the way to its rest pose from its
     parent (_REST_RULE), parents first, so that a limb no view has for a while hangs from the joints that are seen
     instead of drifting; a joint not known at all (NaN: never seen) goes to its rest pose. bone_length_m: (P, 19).
     The trunk's joints, and any joint whose parent is unknown, stay as they are. Y is up."""
@@ -702,11 +730,14 @@ def settle_unseen_joints(joints_m: FloatArray, weight: FloatArray, bone_length_m
     weight = np.where(np.isnan(out[..., 0]), 1.0, weight)
     hips = out[:, _HIP_R] - out[:, _HIP_L]
     shoulders = out[:, _SHOULDER_R] - out[:, _SHOULDER_L]
-    right = np.where(np.isfinite(hips), hips, shoulders)
-    # forward = up x right for up = +Y, horizontal, then tipped down a little (a foot rests toe down)
-    forward = np.stack([right[:, 2], np.full(len(out), 0.0), -right[:, 0]], axis=-1)
-    forward /= np.hypot(forward[:, 0], forward[:, 2])[:, None]
-    forward[:, 1] = -_FOOT_DOWN
+    # the hips' left-to-right, or the shoulders' where the hips give none (unknown, or no horizontal extent)
+    use_hips = np.hypot(hips[:, 0], hips[:, 2]) > 1e-9
+    right = np.where(use_hips[:, None], hips, shoulders)
+    # forward = up x right for up = +Y, horizontal, then tipped down a little (a foot rests toe down); NaN where
+    # neither gives one (the feet then hang, as an unknown parent bone does)
+    forward = np.stack([right[:, 2], np.full(len(out), -_FOOT_DOWN), -right[:, 0]], axis=-1)
+    across = np.hypot(right[:, 0], right[:, 2])[:, None]
+    forward[:, [0, 2]] = np.divide(forward[:, [0, 2]], across, out=np.full((len(out), 2), np.nan), where=across > 1e-9)
     forward /= np.sqrt(1.0 + _FOOT_DOWN * _FOOT_DOWN)
     down = np.array([0.0, -1.0, 0.0])
     for level in BONE_LEVELS:
@@ -723,7 +754,8 @@ def settle_unseen_joints(joints_m: FloatArray, weight: FloatArray, bone_length_m
             on = on / np.sqrt(np.sum(on * on, axis=-1, keepdims=True))
         direction = np.where((rule == _REST_DOWN)[..., None], down, on)
         direction = np.where((rule == _REST_FORWARD)[..., None], forward[:, None], direction)
-        direction = np.where(np.isfinite(direction), direction, down)  # a parent bone unknown: hang down
+        known = np.isfinite(direction).all(axis=-1, keepdims=True)
+        direction = np.where(known, direction, down)  # a parent bone or a forward unknown: hang down
         rest = parent + bone_length_m[:, level, None] * direction
         moved = np.where(np.isnan(held), rest, held + w[..., None] * (rest - held))
         moved = np.where(np.isfinite(rest) & (w > 0)[..., None], moved, held)

@@ -7,6 +7,8 @@ import pytest
 from skeletons import standing_skeleton
 
 from mocap_hub.merge import (
+    UNSEEN_HOLD_S,
+    UNSEEN_SETTLE_S,
     agreement_update,
     facing_weight,
     impose_bone_lengths,
@@ -14,6 +16,7 @@ from mocap_hub.merge import (
     merge_table,
     merge_weighted,
     project_bone_lengths,
+    settle_steps,
     settle_unseen_joints,
     unseen_weights,
     variance_weight,
@@ -224,8 +227,9 @@ def test_bone_projection_of_no_skeletons_and_of_a_zero_length_bone() -> None:
 def test_unseen_joints_are_held_then_settle() -> None:
     """A joint without a view is held for UNSEEN_HOLD_S, then settles over UNSEEN_SETTLE_S; one never seen
     (inf) is at rest at once."""
-    np.testing.assert_allclose(unseen_weights(np.array([0.0, 0.5, 1.0, 1.5, 10.0, np.inf])),
-                               [0.0, 0.0, 0.5, 1.0, 1.0, 1.0])  # fmt: skip
+    hold, settle = UNSEEN_HOLD_S, UNSEEN_SETTLE_S
+    ages = np.array([-np.inf, 0.0, hold, hold + 0.5 * settle, hold + settle, 10.0, np.inf])
+    np.testing.assert_allclose(unseen_weights(ages), [0.0, 0.0, 0.0, 0.5, 1.0, 1.0, 1.0])
 
 
 def test_a_leg_settles_under_its_hip_and_a_never_seen_arm_is_placed() -> None:
@@ -264,3 +268,55 @@ def test_a_leg_settles_under_its_hip_and_a_never_seen_arm_is_placed() -> None:
     np.testing.assert_allclose(placed[HAND_L], truth[wrist] + hand_length * forearm / np.linalg.norm(forearm),
                                atol=1e-12)  # fmt: skip
     assert np.isfinite(placed).all()
+
+
+@pytest.mark.parametrize("rate_hz", [30.0, 120.0])
+def test_a_settling_joint_is_where_its_weight_says_at_any_tick_rate(rate_hz: float) -> None:
+    """Each tick moves a joint from the last tick's output (already part of the way): the steps compound to
+    unseen_weights of its time unseen, so the knee is half way at UNSEEN_HOLD_S + UNSEEN_SETTLE_S / 2 at 30 Hz
+    and at 120 Hz alike, and at rest by the end."""
+    truth = standing_skeleton()
+    lengths = bone_lengths(truth)[None]
+    knee, ankle, foot = (UNIFORM.index(n) for n in ("KneeRight", "AnkleRight", "FootRight"))
+    held = truth.copy()[None]
+    held[0, [knee, ankle, foot]] += np.array([0.0, 0.2, -0.3])
+    rest = settle_unseen_joints(held, np.where(np.arange(20) == knee, 1.0, 0.0)[None], lengths)[0, knee]
+    unseen = np.zeros((1, 20), dtype=bool)
+    unseen[0, [knee, ankle, foot]] = True
+    out = held
+    tick_s = 1.0 / rate_hz
+    for k in range(1, int((UNSEEN_HOLD_S + UNSEEN_SETTLE_S) * rate_hz) + 2):
+        out = settle_unseen_joints(out, settle_steps(unseen, np.full((1, 20), k * tick_s), tick_s), lengths)
+        share = float(unseen_weights(np.array(k * tick_s)))
+        np.testing.assert_allclose(out[0, knee], held[0, knee] + share * (rest - held[0, knee]), atol=1e-9)
+    np.testing.assert_allclose(out[0, knee], rest, atol=1e-12)
+
+
+def test_a_joint_settles_only_once_its_whole_limb_is_unseen() -> None:
+    """A knee behind a chair, its ankle and foot seen, does not move; once the ankle and foot are lost too, the
+    knee is timed from then, not from its own loss."""
+    knee, ankle, foot = (UNIFORM.index(n) for n in ("KneeRight", "AnkleRight", "FootRight"))
+    unseen = np.zeros((1, 20), dtype=bool)
+    unseen[0, knee] = True
+    long_ago = np.full((1, 20), 5.0)
+    assert (settle_steps(unseen, long_ago, 1 / 30)[0, knee]) == 0.0
+    unseen[0, [ankle, foot]] = True
+    ages = long_ago.copy()
+    ages[0, [ankle, foot]] = UNSEEN_HOLD_S + 0.5 * UNSEEN_SETTLE_S
+    steps = settle_steps(unseen, ages, 1 / 30)
+    assert 0.0 < steps[0, knee] < 0.2 and steps[0, knee] == steps[0, ankle]
+    assert steps[0, HAND_L] == 0.0  # seen
+
+
+def test_a_never_seen_foot_of_a_skeleton_without_a_forward_hangs() -> None:
+    """Hips that coincide and no shoulders give no forward direction: a never-seen foot then hangs from its ankle
+    (no division warning: the suite runs with warnings as errors)."""
+    truth = standing_skeleton()
+    lengths = bone_lengths(truth)[None]
+    joints = truth.copy()[None]
+    ankle, foot = UNIFORM.index("AnkleRight"), UNIFORM.index("FootRight")
+    joints[0, UNIFORM.index("HipLeft")] = joints[0, UNIFORM.index("HipRight")]
+    joints[0, [UNIFORM.index("ShoulderLeft"), UNIFORM.index("ShoulderRight"), foot]] = np.nan
+    out = settle_unseen_joints(joints, np.zeros((1, 20)), lengths)[0]
+    foot_length = np.linalg.norm(truth[foot] - truth[ankle])
+    np.testing.assert_allclose(out[foot], out[ankle] + [0.0, -foot_length, 0.0], atol=1e-12)
