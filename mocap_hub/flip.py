@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import operator
+from collections import deque
 from collections.abc import Hashable, Sequence
 from itertools import repeat
 
@@ -675,6 +676,17 @@ FEET_BACKWARDS_COS = -0.5
 #: right, mean +0.8 (0-5 % of ticks below -0.5), but +0.44 (22 %) with the back to every sensor; harsh, labels
 #: right +0.36, swapped -0.37.
 FEET_HOLD_S = 0.5
+#: ... or, on the whole, over FEET_WINDOW_S: the mean cosine of the ticks in it below FEET_WINDOW_COS, the feet
+#: seen in FEET_WINDOW_SEEN of at least FEET_WINDOW_TICKS ticks. Far from the hold's -0.5, and over more than
+#: twice the 0.6 s a right person's noisy feet point backwards: a person with swapped labels and noisy feet
+#: breaks the unbroken hold every few ticks (pair30 turntable seed 4: cosine -0.7 to -1.0 for 2.9 s, a tick in
+#: ten above -0.5; 86 mirrored output frames, 100.5 mm -> 37 and 77.9 mm). 87 typical runs, and arc3 and ring4
+#: harsh seeds 1-3, otherwise unchanged but arc3 harsh seed 1 (81 -> 78 frames); a mean below -0.65 went further
+#: (pair30 walk_figure8 seed 4, 137 -> 86) but turned ring4 harsh seed 1 the wrong way (225 -> 304).
+FEET_WINDOW_S = 1.2
+FEET_WINDOW_COS = -0.75
+FEET_WINDOW_SEEN = 0.75
+FEET_WINDOW_TICKS = 20
 #: feet shorter than this (m, horizontal, both summed) point nowhere
 _FEET_MIN_M = 0.02
 
@@ -690,9 +702,11 @@ class FeetPrior:
     feet (ankle to foot, horizontal, both feet summed) is independent of the labels; a person faces backwards
     once it has, with its feet seen, for FEET_HOLD_S without a break. Keys identify persons across ticks."""
 
-    def __init__(self, hold_s: float = FEET_HOLD_S) -> None:
+    def __init__(self, hold_s: float = FEET_HOLD_S, window_s: float = FEET_WINDOW_S) -> None:
         self.hold_ns = int(hold_s * 1e9)
+        self.window_ns = int(window_s * 1e9)
         self._since: dict[Hashable, int] = {}
+        self._recent: dict[Hashable, deque[tuple[int, float]]] = {}  # per person: (t_ns, cosine or NaN) a tick
         self.corrections = 0
 
     def backwards(
@@ -707,10 +721,13 @@ class FeetPrior:
                 else np.asarray(tracked, dtype=bool).take(_FEET_PRIOR_JOINTS, axis=1)).tolist()  # fmt: skip
         result = np.zeros(len(keys), dtype=bool)
         since = self._since
-        if since and not since.keys() <= set(keys):
+        recent_of = self._recent
+        if (since and not since.keys() <= set(keys)) or len(recent_of) > len(keys):
             # a person gone (or renamed) loses its hold: one coming back must hold again from the start
             for key in since.keys() - set(keys):
                 del since[key]
+            for key in recent_of.keys() - set(keys):
+                del recent_of[key]
         for p, key in enumerate(keys):  # per person (a handful)
             (srx, _, srz), (slx, _, slz), (hrx, _, hrz), (hlx, _, hlz), *feet = points[p]
             rx, rz = (srx - slx) + (hrx - hlx), (srz - slz) + (hrz - hlz)  # right, from the labels
@@ -722,8 +739,14 @@ class FeetPrior:
                     fz += tz - az
             # forward = up x right = (right_z, 0, -right_x): cos of its angle with the feet
             norms = math.hypot(rx, rz) * math.hypot(fx, fz)
-            against = (math.hypot(fx, fz) >= _FEET_MIN_M and math.isfinite(norms) and norms > 0.0
-                       and (rz * fx - rx * fz) / norms < FEET_BACKWARDS_COS)  # fmt: skip
+            known = math.hypot(fx, fz) >= _FEET_MIN_M and math.isfinite(norms) and norms > 0.0
+            cos = (rz * fx - rx * fz) / norms if known else math.nan
+            against = known and cos < FEET_BACKWARDS_COS
+            if self._window_against(key, t_ns, cos):
+                result[p] = True
+                since.pop(key, None)
+                self.corrections += 1
+                continue
             if against:
                 start = since.setdefault(key, t_ns)
                 if t_ns - start >= self.hold_ns:
@@ -733,3 +756,21 @@ class FeetPrior:
             else:  # feet unseen, or not against: the hold starts again (it must be unbroken)
                 since.pop(key, None)
         return result
+
+    def _window_against(self, key: Hashable, t_ns: int, cos: float) -> bool:
+        """Whether the person's feet pointed against its forward over the last window_s on the whole (their
+        cosine's mean below FEET_WINDOW_COS, seen in FEET_WINDOW_SEEN of at least FEET_WINDOW_TICKS ticks),
+        though not unbroken; its record starts again when it does."""
+        recent = self._recent.get(key)
+        if recent is None:
+            recent = self._recent[key] = deque()
+        recent.append((t_ns, cos))
+        while t_ns - recent[0][0] > self.window_ns:
+            recent.popleft()
+        if len(recent) < FEET_WINDOW_TICKS or t_ns - recent[0][0] < 0.9 * self.window_ns:
+            return False
+        seen = [c for _, c in recent if c == c]  # (NaN: feet unseen that tick)
+        if len(seen) < FEET_WINDOW_SEEN * len(recent) or sum(seen) >= FEET_WINDOW_COS * len(seen):
+            return False
+        recent.clear()
+        return True

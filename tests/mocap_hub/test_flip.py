@@ -8,6 +8,7 @@ from skeletons import standing_skeleton
 
 from mocap_hub.flip import (
     FEET_HOLD_S,
+    FEET_WINDOW_S,
     FeetPrior,
     FlipRepair,
     consensus_forward,
@@ -216,6 +217,20 @@ def test_feet_unseen_or_a_break_in_the_hold_turn_no_one() -> None:
     # against, then one tick of agreement, then against again: the hold starts over
     broken = [swapped] * (hold_ticks - 1) + [standing_skeleton()] + [swapped] * (hold_ticks - 1)
     assert not any(_feet_turns(FeetPrior(), broken))
+
+
+def test_feet_against_on_the_whole_turn_a_person_whose_hold_keeps_breaking() -> None:
+    """Noisy feet break the unbroken hold every tenth tick: a person whose feet point against its labels over
+    FEET_WINDOW_S on the whole (mean cosine -0.8) is turned once the window is full. A right person whose noisy
+    feet point backwards for 14 ticks at a time, just under the hold, as often as forwards (mean 0) is not."""
+    hold_ticks = int(np.ceil(FEET_HOLD_S * 1e9 / TICK_NS))
+    swapped, right = standing_skeleton()[UNIFORM.mirror], standing_skeleton()
+    noisy = ([swapped] * 9 + [right]) * 6
+    assert hold_ticks > 9  # the runs of 9 never reach the hold
+    turns = _feet_turns(FeetPrior(), noisy)
+    first = turns.index(True)
+    assert 0.9 * FEET_WINDOW_S <= first * TICK_NS / 1e9 <= FEET_WINDOW_S + 2 * TICK_NS / 1e9
+    assert not any(_feet_turns(FeetPrior(), ([swapped] * 14 + [right] * 14) * 4))
 
 
 def test_a_person_who_leaves_mid_hold_holds_again_from_the_start_when_back() -> None:
