@@ -9,7 +9,8 @@ replayed with fresh sequence numbers and times, 30 Hz, hub-clock synced, then `t
 Per stage (mocap_hub.engine.STAGES: CPU time of the thread inside tick, which the load of a shared machine inflates far less than wall time): p50 and p99 in ms; the total's p99 also as a
 fraction of the 33.3 ms frame period; "to output", the tick's CPU up to its output (without the learning that
 FusionEngine.finish_tick runs after the fan-out: the part of the tick that is latency); and the cost of push_frame
-per frame (outside the tick: decode-side work).
+per frame (outside the tick: decode-side work), and of FusionEngine.prepare per tick (outside the tick too: the hub's
+ingest calls it after each batch of frames, and it rebuilds the frames the tick would otherwise rebuild first).
 Targets (issue 7): total p99 <= 0.5 ms for 3 sensors, 1.5 ms for 32, on the 2-core machine.
 
 --live: the work of the live hub as bench_latency feeds it: no poses by hand (the runtime calibration places and
@@ -110,6 +111,7 @@ def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator, l
             engine.clock_sample(sensor_id, t, t + 400_000, t + 410_000, t + 810_000)
     packed = pack_ring_frames(poses, n_people, rng)
     push_ns: list[int] = []
+    prepare_ns: list[int] = []  # per tick
     warm = 30
     for k in range(warm + ticks):
         t = 10 * PERIOD_NS + k * PERIOD_NS
@@ -118,10 +120,14 @@ def bench(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator, l
             t0 = time.thread_time_ns()
             engine.push_frame(frame, t + 1_000_000)
             push_ns.append(time.thread_time_ns() - t0)
+        t0 = time.thread_time_ns()
+        engine.prepare()  # as the hub's ingest does after a batch of frames
+        prepare_ns.append(time.thread_time_ns() - t0)
         engine.tick(t + PERIOD_NS // 2)
     costs = engine.stage_costs_ns()[-ticks:] / 1e6
     return {"stages": costs, "output_ms": engine.output_costs_ns()[-ticks:] / 1e6,
-            "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
+            "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6,
+            "prepare_ms": np.array(prepare_ns[-ticks:]) / 1e6}
 
 
 def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generator,
@@ -138,6 +144,8 @@ def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generat
     packed = pack_ring_frames(poses, n_people, rng)
     phase_ns = [s * PERIOD_NS // n_sensors for s in range(n_sensors)]  # staggered like free-running sensors
     push_ns: list[int] = []
+    prepare_ns: list[int] = []  # per tick, every prepare before it
+    prepare_tick_ns = 0
     locked_at: int | None = None
     k = 0
     while locked_at is None or k - locked_at < ticks:
@@ -150,13 +158,19 @@ def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generat
             t0 = time.thread_time_ns()
             engine.push_frame(frame, t_capture + 500_000)
             push_ns.append(time.thread_time_ns() - t0)
+            t0 = time.thread_time_ns()
+            engine.prepare()  # the hub's ingest, frames staggered: about one batch a frame
+            prepare_tick_ns += time.thread_time_ns() - t0
+        prepare_ns.append(prepare_tick_ns)
+        prepare_tick_ns = 0
         engine.tick(t + 1_000_000)
         k += 1
         if locked_at is None and all(c.state == CalibrationState.LOCKED for c in engine.calibration()):
             locked_at = k
     costs = engine.stage_costs_ns()[-ticks:] / 1e6
     return {"stages": costs, "output_ms": engine.output_costs_ns()[-ticks:] / 1e6,
-            "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6}
+            "push_ms": np.array(push_ns[-ticks * n_sensors :]) / 1e6,
+            "prepare_ms": np.array(prepare_ns[-ticks:]) / 1e6}
 
 
 def numpy_add_reference_us() -> float:
@@ -182,7 +196,8 @@ def main() -> None:
     print(f"reference: one numpy add of (3, 19, 3) arrays costs {numpy_add_reference_us():.2f} us")
     after = "every sensor locked (--live)" if args.live else "a 1 s warm-up"
     print(f"fusion cost per tick, ms (p50 / p99); {args.ticks} ticks after {after}")
-    header = "S   P  " + "  ".join(f"{name:>15s}" for name in [*STAGES, "to output"]) + "  p99/period  push/frame p50"
+    header = ("S   P  " + "  ".join(f"{name:>15s}" for name in [*STAGES, "to output"])
+              + "  p99/period  push/frame p50  prepare/tick p50")
     print(header)
     for n_sensors in (int(v) for v in args.sensors.split(",")):
         for n_people in (int(v) for v in args.people.split(",")):
@@ -196,7 +211,9 @@ def main() -> None:
             cells += f"  {np.percentile(output, 50):6.3f} /{np.percentile(output, 99):7.3f}"
             total_p99 = np.percentile(stages[:, STAGES.index("total")], 99)
             push = np.percentile(result["push_ms"], 50)
-            print(f"{n_sensors:<3d} {n_people:<2d} {cells}  {100 * total_p99 / period_ms:8.1f} %  {push:8.3f}")
+            prepare = np.percentile(result["prepare_ms"], 50)
+            print(f"{n_sensors:<3d} {n_people:<2d} {cells}  {100 * total_p99 / period_ms:8.1f} %  {push:8.3f}"
+                  f"  {prepare:15.3f}")
     print("targets: total p99 <= 0.5 ms at 3 sensors, <= 1.5 ms at 32 (issue 7)")
 
 

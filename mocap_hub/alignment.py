@@ -591,6 +591,24 @@ class FrameAligner:
             self.late_frames += 1
         return not late
 
+    def build_newest(self, bone_length_of: BoneLengthLookup, at_least: int = 1) -> int:
+        """Rebuild (forward kinematics) each sensor's newest frame now, if it is not yet, all at once: what the
+        next tick would otherwise do first (a frame is rebuilt once, by whichever comes first, with the lengths
+        bone_length_of gives then). The hub calls it as frames come in, so that the tick, which is latency,
+        finds them built. Only once at_least (>= 1) frames wait: each call costs some tens of microseconds besides
+        its frames, and a few calls a tick take most of the work out of it. Returns how many frames were
+        rebuilt."""
+        n_sensors = len(self.sensor_ids)
+        if not n_sensors:
+            return 0
+        newest = (np.array(self._next[:n_sensors]) - 2) % self.capacity + 1
+        sensors = np.arange(n_sensors)
+        stale = self._meta[sensors, _STALE, newest] != 0
+        if np.count_nonzero(stale) < at_least:
+            return 0
+        self._build(sensors[stale], newest[stale], max(self._used_bodies, 1), bone_length_of)
+        return int(np.count_nonzero(stale))
+
     def _build(self, sensor: IntArray, slot: IntArray, n_bodies: int, bone_length_of: BoneLengthLookup) -> None:
         """Rebuild (forward kinematics) the frames (sensor, slot), (F,) each, all at once."""
         self._meta[sensor, _STALE, slot] = 0

@@ -127,6 +127,10 @@ _QUALITY_SETTLE_TICKS = 8
 #: two sensors whose calibrated positions are closer than this cannot both be right (see _reject_colliding_poses)
 _COLLISION_M = 0.6
 _COLLISION_BLOCK_NS = 3_000_000_000
+#: prepare() rebuilds frames once a PREPARE_SHARE-th of the sensors have a new one waiting: with frames handled
+#: in small batches (32 sensors x 30 Hz: a handful of frames a batch), one rebuild a batch cost the ingest more
+#: than it took out of the tick
+PREPARE_SHARE = 4
 _NO_STATUS = np.zeros(N_UNIFORM_JOINTS, dtype=np.int8)  # (UNKNOWN)
 _TRACKED_STATUS = np.int8(JointStatus.TRACKED)
 #: the pose watchdog (see _watch_poses): averaging rate per tick, ticks before judging, limits
@@ -501,6 +505,14 @@ class FusionEngine:
         self._aligner.push(frame, t_hub)
         self._latency_ns[self._latency_count % _LATENCY_HISTORY] = int(t_hub_recv_ns) - t_hub
         self._latency_count += 1
+
+    def prepare(self) -> None:
+        """Do now what the next tick would do first for the frames pushed since the last one: the last tick's
+        learning (finish_tick), then each sensor's newest frame rebuilt (FrameAligner.build_newest), with the
+        lengths the tick would use. The hub's ingest calls it after each batch of frames, between ticks, so the
+        tick finds its frames built; the results are the tick's own either way."""
+        self.finish_tick()
+        self._aligner.build_newest(self._bone_lengths_of, max(1, len(self._aligner.sensor_ids) // PREPARE_SHARE))
 
     def _require(self, sensor_id: str) -> _Sensor:
         sensor = self._sensors.get(sensor_id)

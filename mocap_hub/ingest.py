@@ -530,13 +530,23 @@ class Ingest:
             senders = [None] * len(chunk)
             if self._warn_due("internal"):
                 log.exception("ingest's batched decode failed; decoding one by one")
+        frames_in = False
         for (frames, t_hub_recv_ns, peer_key), message, sender in zip(chunk, decoded, senders, strict=True):
             try:
                 if sender is not None and type(message) is protocol.Frame:
                     self._receive_frame(sender, frames, t_hub_recv_ns, message)
+                    frames_in = True
                 else:
                     self._receive(frames, t_hub_recv_ns, peer_key, message)
             except Exception:  # a bug in handling one message must not stop the drain chain or kill run()
+                self._count_internal()
+        # The engine's work for the next tick that these frames allow (FusionEngine.prepare: their rebuild), done
+        # now rather than in the tick, which is latency; an engine without it does it in the tick.
+        prepare = getattr(self.engine, "prepare", None) if frames_in else None
+        if prepare is not None:
+            try:
+                prepare()
+            except Exception:
                 self._count_internal()
 
     def _receive_frame(self, sensor: SensorState, frames: list[bytes], t_hub_recv_ns: int,

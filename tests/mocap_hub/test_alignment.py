@@ -186,6 +186,30 @@ def test_a_body_is_interpolated_between_the_bracketing_frames() -> None:
     assert (out.seq_before[0], out.seq_after[0]) == (0, 1)
 
 
+def test_frames_built_as_they_come_align_as_the_tick_would_build_them() -> None:
+    """build_newest rebuilds each sensor's newest frame once (then there is nothing left to build), with the
+    lengths it is given then; the tick's alignment after it is the one an aligner that left the rebuild to the
+    tick gives, every array equal."""
+    def lengths(sensor_index: np.ndarray, body_id: np.ndarray) -> np.ndarray:
+        return np.tile(BONES * (1.0 + 0.01 * body_id[:, None]), 1)
+
+    early, late = FrameAligner(deadline_ns=PERIOD_NS), FrameAligner(deadline_ns=PERIOD_NS)
+    built = []
+    for aligner in (early, late):
+        aligner.add_sensor("a")
+        aligner.add_sensor("b")
+    for k in range(4):
+        for aligner in (early, late):
+            aligner.push(_frame("a", k, k * PERIOD_NS, {7: 0.1 * k, 8: 1.0}), k * PERIOD_NS)
+            aligner.push(_frame("b", k, k * PERIOD_NS + 5_000_000, {3: -0.1 * k}), k * PERIOD_NS + 5_000_000)
+        built.append(early.build_newest(lengths))
+        assert early.build_newest(lengths) == 0  # built once
+        got, want = early.align(k * PERIOD_NS + PERIOD_NS // 3, lengths), late.align(k * PERIOD_NS + PERIOD_NS // 3, lengths)
+        for name in ("joints_m", "status", "sensor_index", "body_id", "weight_after", "bone_length_m"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    assert built == [2, 2, 2, 2]
+
+
 def test_hold_within_the_deadline_nothing_beyond_and_late_frames_counted() -> None:
     aligner = FrameAligner(deadline_ns=PERIOD_NS)
     aligner.add_sensor("a")

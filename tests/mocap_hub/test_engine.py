@@ -370,6 +370,31 @@ def test_a_leg_no_sensor_has_for_a_while_settles_under_the_hip(rng: np.random.Ge
     np.testing.assert_allclose(bone_lengths(person.joints_m), person.bone_length_m, atol=1e-9)
 
 
+def test_frames_prepared_as_they_come_give_the_same_ticks() -> None:
+    """FusionEngine.prepare after every frame (as the hub's ingest calls it, between ticks) leaves the ticks as
+    they were: the same fused skeletons and statuses, tick by tick, while the learning it runs early and the
+    frames it rebuilds are what the next tick would have done first."""
+    plain = FusionEngine(EngineConfig(render_delay_s=0.01))
+    prepared = FusionEngine(EngineConfig(render_delay_s=0.01))
+    rooms = Room(plain, np.random.default_rng(5)), Room(prepared, np.random.default_rng(5))
+    push = prepared.push_frame
+
+    def push_and_prepare(frame: protocol.Frame, t_hub_recv_ns: int) -> None:
+        push(frame, t_hub_recv_ns)
+        prepared.prepare()
+
+    prepared.push_frame = push_and_prepare  # type: ignore[method-assign]
+    compared = 0
+    for k in range(45):
+        a, b = rooms[0].step(k), rooms[1].step(k)
+        assert len(a.persons) == len(b.persons)
+        for pa, pb in zip(a.persons, b.persons, strict=True):
+            np.testing.assert_array_equal(pa.joints_m, pb.joints_m)
+            np.testing.assert_array_equal(pa.status, pb.status)
+            compared += 1
+    assert compared > 30
+
+
 def test_a_calibration_file_that_does_not_load_is_kept_aside_not_saved_over(
     rng: np.random.Generator, tmp_path: Path
 ) -> None:

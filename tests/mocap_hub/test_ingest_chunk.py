@@ -135,3 +135,38 @@ def test_receive_chunk_acts_as_receive_one_by_one() -> None:
     assert pushed > 150 and {"reordered", "malformed", "identity", "claim", "engine", "field"} <= rejects
     assert {"unknown_peer", "multipart"} <= set(one.rejects)
     assert any(e[1] == "returned" for e in want["events"]) and "c" in one.sensors
+
+
+class PreparingEngine(RecordingEngine):
+    """RecordingEngine with FusionEngine.prepare, which may be told to fail."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.fail = False
+
+    def prepare(self) -> None:
+        self.calls.append(("prepare",))
+        if self.fail:
+            raise RuntimeError("prepare broke")
+
+
+def test_a_chunk_with_frames_prepares_the_engine_after_them_and_a_failure_is_counted() -> None:
+    """After a chunk's frames are pushed, the engine prepares the next tick once (its rebuild of them); a chunk
+    without frames does not ask. A prepare that fails is counted as internal and the next chunk goes on."""
+    messages = _messages(np.random.default_rng(1234))
+    engine = PreparingEngine()
+    ingest = Ingest(engine, now_ns=lambda: 0)
+    hellos = [m for m in messages if m[0][1] == b"HELLO"][:2]
+    ingest._receive_chunk([(list(f), t, k) for f, t, k in hellos])
+    assert ("prepare",) not in engine.calls
+    frames = [m for m in messages if m[0][1] == b"FRAME" and m[0][0] in (b"a", b"b") and m[2] in ("key-a", "key-b")]
+    ingest._receive_chunk([(list(f), t, k) for f, t, k in frames[:3]])
+    kinds = [call[0] for call in engine.calls]
+    assert kinds.count("prepare") == 1 and kinds[-1] == "prepare" and "push_frame" in kinds
+    engine.fail = True
+    ingest._receive_chunk([(list(f), t, k) for f, t, k in frames[3:6]])
+    assert ingest.rejects["internal"] == 1
+    engine.fail = False
+    pushed = sum(call[0] == "push_frame" for call in engine.calls)
+    ingest._receive_chunk([(list(f), t, k) for f, t, k in frames[6:9]])
+    assert sum(call[0] == "push_frame" for call in engine.calls) > pushed
