@@ -18,7 +18,7 @@ another, some 30 us each: --client-processes N spreads them over N child process
 
 CPU: the hub process's user + system time (/proc/PID/stat) over the window, as % of one core and per tick, in
 every run (the target is for 32 sensors x 30 Hz with one client), split by the hub's own thread-CPU accounts (/api/status cpu_s) into the engine's tick and
-the rest (ingest, which includes the engine's push_frame; serialise + fan-out; event loop, sends and HTTP). Frame loss: at 32 sensors x 60 Hz, frames the hub counted (plus sequence-gap drops) against
+the rest (ingest, which includes the engine's push_frame and prepare, the frames' rebuild; serialise + fan-out; event loop, sends and HTTP). Frame loss: at 32 sensors x 60 Hz, frames the hub counted (plus sequence-gap drops) against
 frames sent.
 
 Targets (issue 8): p50 <= 2 ms and p99 <= 5 ms up to 32 sensors and 10 clients, p99 <= 10 ms with 100 clients;
@@ -366,7 +366,7 @@ async def main_async(args: argparse.Namespace) -> int:
     if row32 is not None and "cpu_engine_tick_percent" in row32:
         print(f"    of which the engine's tick {row32['cpu_engine_tick_percent']:.1f} %, outside it "
               f"{row32['cpu_outside_engine_percent']:.1f} % (ingest: receive, decode, bookkeeping and the engine's "
-              f"push_frame {row32['cpu_ingest_percent']:.1f} %; serialise + fan-out "
+              f"push_frame and prepare {row32['cpu_ingest_percent']:.1f} %; serialise + fan-out "
               f"{row32['cpu_fanout_percent']:.1f} %; the rest: event loop, WebSocket sends, HTTP)")
         print(f"    engine tick + ingest + fan-out scaled to every tick and frame (a starved hub skips ticks): "
               f"{row32['cpu_full_rate_percent']:.1f} %")
