@@ -547,7 +547,9 @@ YOUNG_HOLD_S = 0.1
 #: frames fell in 10 (arc3 walk seeds 1, 3, 4: 25 / 24 / 33 -> 21 / 17 / 19; ring4 occlusion seed 3, the
 #: passer born from a view of its back: 84 -> 16, 77.6 -> 49.0 mm) and rose in one (pair30 two_people seed 3,
 #: 0 -> 11); 0.12 m went further (arc3 walk 19 / 13 / 18) but took torsos turned while the fused root still
-#: settles for walking backwards (arc3 and pair30 two_people seed 2: 0 -> 73 and 67 mirrored frames)
+#: settles for walking backwards (arc3 and pair30 two_people seed 2: 0 -> 73 and 67 mirrored frames). A young
+#: person's hold must be unbroken: a tick without a walking direction starts it again (pair30 two_people seed 3,
+#: a direction that came and went with a turned torso: 11 -> 0 mirrored frames, no other of 89 runs changed)
 YOUNG_DISPLACEMENT_M = 0.18
 _MAX_TICK_S = 0.1
 
@@ -640,11 +642,13 @@ class MotionPrior:
         result = np.zeros(len(now), dtype=bool)
         t_ns = self._t_ns if self._t_ns is not None else 0
         for p, key in enumerate(keys):  # per person (a handful)
+            young = t_ns - self._born_ns.get(key, t_ns) < self.young_ns
             if now[p]:
                 held[key] = held.get(key, 0) + self._tick_ns
-                young = t_ns - self._born_ns.get(key, t_ns) < self.young_ns
                 result[p] = held[key] >= (self.young_hold_ns if young else self.hold_ns)
-            elif known[p]:
+            elif known[p] or young:
+                # (a young person's short hold must be unbroken: its walking direction, from a shorter step,
+                # comes and goes while the root still settles)
                 held.pop(key, None)
         self.corrections += int(np.count_nonzero(result))
         return result

@@ -122,6 +122,27 @@ def test_a_young_person_is_walking_from_a_shorter_step() -> None:
     assert np.isnan(older).all()
 
 
+def test_a_young_persons_short_hold_is_broken_by_a_tick_without_a_walking_direction() -> None:
+    """From the shorter young step a walking direction comes and goes while the root settles: a tick without one
+    breaks a young person's hold (pair30 two_people seed 3: a torso turned against a flickering direction was
+    swapped, 11 mirrored frames), where an older person's hold only pauses."""
+    backwards = forward_direction(standing_skeleton()[UNIFORM.mirror][None])
+    walking = np.array([[0.0, 0.0, -1.0]])
+    unknown = np.full((1, 3), np.nan)
+    pattern = [walking, walking, unknown, walking, walking, unknown] * 3
+
+    def caught(prior: MotionPrior) -> bool:
+        hits = []
+        for k, w in enumerate(pattern):
+            prior.walking_direction(["p"], k * FRAME_NS, np.array([[0.0, 1.0, 2.5 - 0.02 * k]]))
+            hits.append(bool(prior.backwards(backwards, w)[0]))
+        return any(hits)
+
+    assert 2 * FRAME_NS < YOUNG_HOLD_S * 1e9  # two ticks in a row never reach the young hold
+    assert not caught(MotionPrior())
+    assert caught(MotionPrior(young_s=0.0, hold_s=YOUNG_HOLD_S))
+
+
 def test_the_hold_is_per_person() -> None:
     prior = MotionPrior(hold_s=0.0, young_hold_s=0.0)
     ahead = forward_direction(standing_skeleton()[None])[0]
