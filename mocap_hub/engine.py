@@ -811,9 +811,10 @@ class FusionEngine:
             fused_status = results.status
             # A joint no sensor has this tick (out of every view, or its only views not calibrated yet) is held
             # where the person's prediction puts it, status UNKNOWN and confidence 0, so the output stays whole.
-            fused = np.where(np.isfinite(fused), fused, predicted)
+            merged = np.isfinite(fused)
+            fused = np.where(merged, fused, predicted)
             # ... and a limb no view has had for a while settles into its rest pose from its parent.
-            unseen = ~np.isfinite(results.joints_m[..., 0])
+            unseen = ~merged[..., 0]
             if unseen.any() or self._unseen_since:
                 fused = self._settle_unseen(t, persons, unseen, fused)
             else:

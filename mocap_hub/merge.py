@@ -695,13 +695,11 @@ def unseen_weights(unseen_s: FloatArray) -> FloatArray:
     return np.clip((unseen_s - UNSEEN_HOLD_S) * (1.0 / UNSEEN_SETTLE_S), 0.0, 1.0)
 
 
-# _SUBTREE[j, k]: joint k is j or lies beyond it, away from the root (a knee's: itself, the ankle and the foot)
+# _SUBTREE[j, k]: joint k is j or lies beyond it, away from the root (a knee's: itself, the ankle and the foot):
+# the joints whose root paths (_PATH) hold the bone ending at j; everything lies beyond the root
 _SUBTREE = np.eye(N_UNIFORM_JOINTS, dtype=bool)
-for _joint in range(N_UNIFORM_JOINTS):
-    _up = UNIFORM.parents[_joint]
-    while _up >= 0:
-        _SUBTREE[_up, _joint] = True
-        _up = UNIFORM.parents[_up]
+_SUBTREE[BONE_CHILD] |= (_PATH > 0).T
+_SUBTREE[ROOT] = True
 
 
 def settle_steps(unseen: BoolArray, unseen_s: FloatArray, tick_s: float) -> FloatArray:
