@@ -9,8 +9,9 @@ replayed with fresh sequence numbers and times, 30 Hz, hub-clock synced, then `t
 Per stage (mocap_hub.engine.STAGES: CPU time of the thread inside tick, which the load of a shared machine inflates far less than wall time): p50 and p99 in ms; the total's p99 also as a
 fraction of the 33.3 ms frame period; "to output", the tick's CPU up to its output (without the learning that
 FusionEngine.finish_tick runs after the fan-out: the part of the tick that is latency); and the cost of push_frame
-per frame (outside the tick: decode-side work), and of FusionEngine.prepare per tick (outside the tick too: the hub's
-ingest calls it after each batch of frames, and it rebuilds the frames the tick would otherwise rebuild first).
+per frame (outside the tick: decode-side work), and of FusionEngine.prepare and build_ahead per tick (outside the
+tick too: the hub's ingest calls prepare after each batch of frames, its tick loop build_ahead BUILD_AHEAD_NS before
+each tick, which rebuilds the frames the tick would otherwise rebuild first; --live only).
 Targets (issue 7): total p99 <= 0.5 ms for 3 sensors, 1.5 ms for 32, on the 2-core machine.
 
 --live: the work of the live hub as bench_latency feeds it: no poses by hand (the runtime calibration places and
@@ -39,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mocap_hub.calibration import CalibrationState
 from mocap_hub.config import HubConfig
 from mocap_hub.engine import STAGES, EngineConfig, FusionEngine
+from mocap_hub.service import BUILD_AHEAD_NS
 from shared import protocol
 from shared.packets import pack_bodies
 from shared.topology import JointStatus
@@ -152,18 +154,32 @@ def bench_live(n_sensors: int, n_people: int, ticks: int, rng: np.random.Generat
         if locked_at is None and k >= lock_timeout_ticks:
             raise SystemExit(f"{n_sensors} sensors x {n_people}: not every sensor locked in {k} ticks")
         t = 10 * PERIOD_NS + k * PERIOD_NS
+        t_tick = t + 1_000_000
+        built_ahead = False
         for s, sensor_id in enumerate(ids):
             t_capture = t - PERIOD_NS + phase_ns[s]
+            t_received = t_capture + 500_000
+            if not built_ahead and t_received >= t_tick - BUILD_AHEAD_NS:
+                # the hub's tick loop, BUILD_AHEAD_NS before the tick: what came since the last one, rebuilt
+                t0 = time.thread_time_ns()
+                engine.build_ahead()
+                prepare_tick_ns += time.thread_time_ns() - t0
+                built_ahead = True
             frame = protocol.Frame(sensor_id, k, t_capture, packed[s][k % LOOP_FRAMES])
             t0 = time.thread_time_ns()
-            engine.push_frame(frame, t_capture + 500_000)
+            engine.push_frame(frame, t_received)
             push_ns.append(time.thread_time_ns() - t0)
             t0 = time.thread_time_ns()
             engine.prepare()  # the hub's ingest, frames staggered: about one batch a frame
             prepare_tick_ns += time.thread_time_ns() - t0
+        if not built_ahead:
+            t0 = time.thread_time_ns()
+            engine.build_ahead()
+            prepare_tick_ns += time.thread_time_ns() - t0
         prepare_ns.append(prepare_tick_ns)
         prepare_tick_ns = 0
-        engine.tick(t + 1_000_000)
+        engine.tick(t_tick)
+        engine.hold_builds()  # until the next build ahead, as the hub's tick loop holds them
         k += 1
         if locked_at is None and all(c.state == CalibrationState.LOCKED for c in engine.calibration()):
             locked_at = k

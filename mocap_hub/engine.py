@@ -372,6 +372,7 @@ class FusionEngine:
         # up to its output (without the learning that finish_tick runs)
         self._stage_ns = np.zeros((_STAGE_HISTORY, len(STAGES) + 2), dtype=np.int64)
         self._learn: Callable[[], None] | None = None
+        self._builds_held = False  # see hold_builds
         self._ticks = 0
         self._frames = 0
         self._unknown_frames = 0
@@ -510,9 +511,25 @@ class FusionEngine:
         """Do now what the next tick would do first for the frames pushed since the last one: the last tick's
         learning (finish_tick), then each sensor's newest frame rebuilt (FrameAligner.build_newest), with the
         lengths the tick would use. The hub's ingest calls it after each batch of frames, between ticks, so the
-        tick finds its frames built; the results are the tick's own either way."""
+        tick finds its frames built; the results are the tick's own either way. While hold_builds() is in
+        force, only the learning runs: the frames wait for build_ahead()."""
         self.finish_tick()
-        self._aligner.build_newest(self._bone_lengths_of, max(1, len(self._aligner.sensor_ids) // PREPARE_SHARE))
+        if not self._builds_held:
+            self._aligner.build_newest(self._bone_lengths_of, max(1, len(self._aligner.sensor_ids) // PREPARE_SHARE))
+
+    def hold_builds(self) -> None:
+        """Until build_ahead(), prepare() leaves the frames unbuilt. The live hub holds them from each tick until
+        shortly before the next one and then builds them in one go: a rebuild's cost is mostly fixed (live, on
+        cold caches, some 0.2 ms for one frame and 0.35 ms for 16 at 32 sensors), so one rebuild a tick costs
+        less than one per batch of frames."""
+        self._builds_held = True
+
+    def build_ahead(self) -> int:
+        """The last tick's learning if still due, then every sensor's newest frame not yet built, rebuilt now,
+        whatever their number; prepare() builds again from here on. Returns how many frames were rebuilt."""
+        self._builds_held = False
+        self.finish_tick()
+        return self._aligner.build_newest(self._bone_lengths_of, 1)
 
     def _require(self, sensor_id: str) -> _Sensor:
         sensor = self._sensors.get(sensor_id)

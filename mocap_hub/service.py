@@ -35,6 +35,8 @@ from mocap_hub.ws import SkeletonBroadcaster, tick_json
 
 log = logging.getLogger(__name__)
 
+#: how long before each tick the frames that came since the last one are rebuilt (at most a quarter period)
+BUILD_AHEAD_NS = 4_000_000
 #: the engine settings that may change while the hub runs (PUT /api/config)
 LIVE_SETTINGS = ("output_rate_hz", "merge_mode", "calibration_method", "smoothing", "flip_repair")
 
@@ -255,10 +257,16 @@ class HubService:
                 # asyncio.sleep's own mechanism (a future and a timer), kept so that a rate change can end it
                 self._tick_sleep = wake = loop.create_future()
                 timer = loop.call_later(-late_ns / 1e9, _wake, wake)
+                # The frames that came since the last tick, rebuilt in one go shortly before this one (the engine
+                # holds them until then: FusionEngine.hold_builds); those that come after are the tick's.
+                ahead_ns = -late_ns - min(BUILD_AHEAD_NS, period_ns // 4)
+                builder = loop.call_later(ahead_ns / 1e9, self._build_ahead) if ahead_ns > 0 else None
                 try:
                     await wake
                 finally:
                     timer.cancel()
+                    if builder is not None:
+                        builder.cancel()
                     self._tick_sleep = None
                 if self._regrid:  # the rate changed: one new period after the last tick (now, if that has passed)
                     continue
@@ -273,6 +281,7 @@ class HubService:
             try:
                 self.ingest.drain_now()
                 self.tick_once(self._now_ns())
+                self.engine.hold_builds()
             except Exception as exc:  # one bad tick must not stop ingest or the stream; counted, logged sparsely
                 self.tick_errors += 1
                 kind = f"{type(exc).__name__}: {exc}"[:200]
@@ -280,6 +289,19 @@ class HubService:
                     if len(self._tick_errors_logged) < 100:
                         self._tick_errors_logged.add(kind)
                     log.exception("tick failed (%d so far)", self.tick_errors)
+
+    def _build_ahead(self) -> None:
+        """Shortly before a tick: the frames waiting for a batch handled, and every sensor's newest frame rebuilt
+        (counted as the ingest's CPU, as its prepare is)."""
+        try:
+            self.ingest.handle_waiting()
+            cpu0_ns = time.thread_time_ns()
+            self.engine.build_ahead()
+            self.ingest.cpu_ns += time.thread_time_ns() - cpu0_ns
+        except Exception:  # the tick rebuilds what is left; counted with the ticks' failures, logged sparsely
+            self.tick_errors += 1
+            if self.tick_errors % 1000 == 1:
+                log.exception("rebuilding the frames ahead of a tick failed (%d tick errors so far)", self.tick_errors)
 
     def tick_once(self, t_tick_ns: int) -> Any:
         """Fuse at t_tick_ns and fan the result out."""

@@ -395,6 +395,42 @@ def test_frames_prepared_as_they_come_give_the_same_ticks() -> None:
     assert compared > 30
 
 
+def test_frames_held_for_one_rebuild_ahead_of_the_tick_give_the_same_ticks() -> None:
+    """As the live hub runs it: builds held from each tick (hold_builds), prepare after every frame then only
+    learns, and build_ahead before the next tick rebuilds every sensor's new frame at once. The ticks are the
+    plain engine's, array for array; build_ahead found each tick's new frames unbuilt, and once they are built
+    a second call finds none."""
+    plain = FusionEngine(EngineConfig(render_delay_s=0.01))
+    held = FusionEngine(EngineConfig(render_delay_s=0.01))
+    rooms = Room(plain, np.random.default_rng(5)), Room(held, np.random.default_rng(5))
+    push, tick = held.push_frame, held.tick
+    rebuilt: list[tuple[int, int]] = []
+
+    def push_and_prepare(frame: protocol.Frame, t_hub_recv_ns: int) -> None:
+        push(frame, t_hub_recv_ns)
+        held.prepare()
+
+    def build_ahead_then_tick(t_ns: int) -> FusedTick:
+        rebuilt.append((held.build_ahead(), held.build_ahead()))
+        fused = tick(t_ns)
+        held.hold_builds()
+        return fused
+
+    held.push_frame = push_and_prepare  # type: ignore[method-assign]
+    held.tick = build_ahead_then_tick  # type: ignore[method-assign]
+    held.hold_builds()
+    compared = 0
+    for k in range(45):
+        a, b = rooms[0].step(k), rooms[1].step(k)
+        assert len(a.persons) == len(b.persons)
+        for pa, pb in zip(a.persons, b.persons, strict=True):
+            np.testing.assert_array_equal(pa.joints_m, pb.joints_m)
+            np.testing.assert_array_equal(pa.status, pb.status)
+            compared += 1
+    assert compared > 30
+    assert rebuilt == [(len(rooms[1].poses), 0)] * 45
+
+
 def test_a_calibration_file_that_does_not_load_is_kept_aside_not_saved_over(
     rng: np.random.Generator, tmp_path: Path
 ) -> None:
