@@ -439,12 +439,12 @@ _ONE_SCALE = np.ones((1, 1))  # (the looked-up lengths' scale without a ray bias
 def _move_back_along_rays(joints: FloatArray, lengths: FloatArray, bias_m: float) -> None:
     """In place: every joint (N, 20, 3) bias_m further from the sensor along its ray, j (1 + d / |j|) (at most
     doubled, for a joint nearer than d), and each measured bone length (N, 19) by the change of its bone."""
-    before = joints[:, BONE_CHILD] - joints[:, BONE_PARENT]
-    distance = np.sqrt(np.einsum("nji,nji->nj", joints, joints))[..., None]
+    # (take and vecdot: a third less than fancy indexing and einsum on a frame's few rows)
+    before = joints.take(BONE_CHILD, axis=1) - joints.take(BONE_PARENT, axis=1)
+    distance = np.sqrt(np.vecdot(joints, joints))[..., None]
     joints *= 1.0 + bias_m / np.maximum(distance, bias_m)
-    after = joints[:, BONE_CHILD] - joints[:, BONE_PARENT]
-    ratio = np.sqrt(np.einsum("nbi,nbi->nb", after, after) / np.maximum(np.einsum("nbi,nbi->nb", before, before), 1e-18))
-    lengths *= ratio
+    after = joints.take(BONE_CHILD, axis=1) - joints.take(BONE_PARENT, axis=1)
+    lengths *= np.sqrt(np.vecdot(after, after) / np.maximum(np.vecdot(before, before), 1e-18))
 
 
 class FrameAligner:
@@ -633,7 +633,7 @@ class FrameAligner:
         lookup_scale = _ONE_SCALE
         if self.ray_bias_m:
             root = packet[:, _P_ROOT]
-            lookup_scale = 1.0 / (1.0 + self.ray_bias_m / np.maximum(np.sqrt(np.einsum("ni,ni->n", root, root)),
+            lookup_scale = 1.0 / (1.0 + self.ray_bias_m / np.maximum(np.sqrt(np.vecdot(root, root)),
                                                                        self.ray_bias_m))[:, None]
         if self.own_lengths:
             rebuilt = np.logical_and(valid, np.isfinite(lengths))
