@@ -50,6 +50,9 @@ class ClockConfig:
     max_latency_s: an arrival later than this after capture (by the model) is inconsistent.
     jump_pings, jump_arrivals: consecutive inconsistent samples of either kind that declare a jump.
     ping_fast_interval_s / ping_interval_s: the suggested ping period while settling / when synced.
+    drift_refit_s: once the ping fit holds drift_every_ping_below samples or more, its drift (a Theil-Sen slope,
+    O(N^2): 0.13 ms a pong at 60 samples, 64 pongs a second at 32 sensors) is refitted at most this often (every
+    other pong at 2 Hz: 0.13 -> 0.06 ms a pong); the offset still is at every ping, with the last drift.
     """
 
     window_s: float = 60.0
@@ -67,6 +70,8 @@ class ClockConfig:
     jump_arrivals: int = 5
     ping_fast_interval_s: float = 0.1
     ping_interval_s: float = 0.5
+    drift_refit_s: float = 1.0
+    drift_every_ping_below: int = 24
 
 
 @functools.lru_cache(maxsize=4)
@@ -155,6 +160,7 @@ class ClockModel:
         self._offset_rel_ns = 0.0  # theta at t_ref, relative to _theta_base
         self._drift = self._drift_prior
         self._drift_from_pings: tuple[float, float] | None = None  # (slope, standard error)
+        self._drift_fitted_ns = 0  # the newest ping's midpoint when _drift_from_pings was fitted
         self._drift_from_arrivals: tuple[float, float] | None = None
         self._has_model = False
         self._mapping: tuple[int, float, float] | None = None  # hub_from_node's constants, until the model changes
@@ -288,10 +294,14 @@ class ClockModel:
         chosen = np.sort(np.argsort(rtt, kind="stable")[:n_keep])
         x = (samples[chosen, 0] - newest).astype(np.float64)
         y = (samples[chosen, 1] - self._theta_base).astype(np.float64)
-        if len(chosen) >= 4 and x.max() - x.min() >= cfg.min_drift_span_s * _NS_PER_S:
+        if len(chosen) >= 4 and x.max() - x.min() >= cfg.min_drift_span_s * _NS_PER_S and (
+            self._drift_from_pings is None or len(chosen) < cfg.drift_every_ping_below
+            or newest - self._drift_fitted_ns >= cfg.drift_refit_s * _NS_PER_S
+        ):
             slope, _, slope_error = _theil_sen(x, y)
             # a floor on the error so a lucky, tight fit never fully overrides the arrivals
             self._drift_from_pings = (slope, max(slope_error, 1e-8))
+            self._drift_fitted_ns = newest
         drift = self._combined_drift()
         self._drift = drift
         self._offset_rel_ns = _median(y - drift * x)

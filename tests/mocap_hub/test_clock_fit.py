@@ -127,3 +127,35 @@ def test_the_ping_fit_gives_the_first_fits_numbers(seed: int) -> None:
             reference.t_ref_hub_ns, reference.offset_ns, reference.n_samples)
         assert fast.hub_from_node(t2) == reference.hub_from_node(t2)
     assert fast.jumps >= 2 and fast._drift_from_pings is not None
+
+
+def test_a_full_ping_fit_refits_its_drift_once_a_refit_period_and_its_offset_at_every_ping(
+    rng: np.random.Generator,
+) -> None:
+    """While the ping fit holds fewer than drift_every_ping_below samples its drift is refitted at every ping;
+    from there at most once per drift_refit_s of ping time; the offset follows every ping with the drift it has."""
+    config = ClockConfig()
+    model = ClockModel(config)
+    period_ns = 500_000_000
+    refits, offsets = [], []
+    fitted_ns = model._drift_fitted_ns
+    for k in range(100):
+        t1 = 10**12 + k * period_ns
+        rtt = int(rng.uniform(2e5, 9e5))
+        theta = 5_000_000 + round(40e-6 * k * period_ns) + int(rng.normal(0.0, 5e4))  # 40 ppm, 50 us noise
+        model.add_ping(t1, t1 + rtt // 2 + theta, t1 + rtt // 2 + theta + 10_000, t1 + rtt + 10_000)
+        if model._drift_fitted_ns != fitted_ns:
+            refits.append(k)
+            fitted_ns = model._drift_fitted_ns
+        offsets.append(model.offset_ns)
+    # the fit holds the lower-round-trip half of the pings: drift_every_ping_below samples from ping `full` on
+    full = 2 * config.drift_every_ping_below - 2  # (ping k is the (k + 1)-th)
+    first = refits[0]  # once the samples span min_drift_span_s
+    assert first <= 2 * config.min_drift_span_s * 1e9 / period_ns
+    assert refits[: full - first] == list(range(first, full))
+    late = [k for k in refits if k >= full]
+    assert len(late) >= 10
+    gaps_ns = np.diff(late) * period_ns
+    assert gaps_ns.min() >= config.drift_refit_s * 1e9 and gaps_ns.max() <= config.drift_refit_s * 1e9 + period_ns
+    assert len(set(offsets[-40:])) == 40  # the offset moves at every ping
+    assert model.drift_ppm == pytest.approx(40.0, abs=2.0)
