@@ -40,6 +40,7 @@ from mocap_hub.alignment import AlignedBodies, CaptureDejitter, FrameAligner
 from mocap_hub.calibration import CalibrationState, RuntimeCalibrator, SensorCalibration, level_from_tilt
 from mocap_hub.clock import ClockModel
 from mocap_hub.flip import (
+    MOTION_WINDOW_S,
     FeetPrior,
     FlipRepair,
     MotionPrior,
@@ -112,12 +113,17 @@ _USABLE_REFERENCE = (CalibrationState.LOCKED,)
 _POSED = (CalibrationState.LOCKED, CalibrationState.CONVERGING)
 #: ticks with bodies watched before the first reference is chosen
 _REFERENCE_SETTLE_TICKS = 15
+#: how much of each body's root history from before the first persons are born is kept (MotionPrior's window)
+_PREBIRTH_WINDOW_NS = int(MOTION_WINDOW_S * 1e9)
 #: an uncalibrated sensor's view feeds the calibration when its |alpha| is at least the limit (it admits to
 #: facing away, so it is not mirrored), or when below it, only when its jitter is within this ratio of the
 #: reference's (see _calibration_weights). The limit is side-on: a mirrored back view claims to face its sensor
 #: (|alpha| well below 90), so side views up to 90 deg add no mirrored data, and they are what calibrates a sensor
 #: the actor turns away from first (70 deg held arc3's k1 back to 9-10 s under the ideal preset)
 _UNCALIBRATED_JITTER_RATIO = 1.7
+#: ... and beside the reference's view of the back (swapped back by flip repair), one that jitters more than
+#: this ratio of it is of the back too (SENSORS.md, typical: 20 mm face-on, 30 at 45 deg, 50 mirrored)
+_UNCALIBRATED_FRONT_OF_BACK_RATIO = 0.7
 _UNCALIBRATED_MAX_ALPHA_DEG = 90.0
 _UNCALIBRATED_UNTRACKED_MARGIN = 0.1
 #: ... and, when it claims to face its sensor (|alpha| below this), an untracked share within the margin of the
@@ -339,6 +345,10 @@ class FusionEngine:
         self._fused_status: dict[int, npt.NDArray[np.int8]] = {}  # person id -> (20,) its last output's statuses
         self._first_alphas: list[FloatArray] = []
         self._first_joints: dict[tuple[str, int], FloatArray] = {}  # (sensor, body id) -> its last joints
+        # (sensor, body id) -> its roots (sensor frame) while the first reference is chosen, (t_ns, xyz) a tick;
+        # then the chosen reference's by body id, until its first persons' walking starts from them
+        self._first_roots: dict[tuple[str, int], list[tuple[int, FloatArray]]] = {}
+        self._prebirth_roots: dict[int, list[tuple[int, FloatArray]]] = {}
         self._blocked_until: dict[str, int] = {}
         self._watch_state = np.zeros((0, 3))
         self._watch_offset = np.zeros((0, N_UNIFORM_JOINTS, 3))
@@ -630,7 +640,7 @@ class FusionEngine:
         if reference not in self._sensors:
             reference = None
         if reference is None and aligned.n:
-            reference = self._choose_first_reference(sensor_ids, aligned)
+            reference = self._choose_first_reference(sensor_ids, aligned, t)
         ref_index = sensor_ids.index(reference) if reference is not None else -1
         # (a sum over the 16 entries is finite only when every entry is: one call cheaper than isfinite + all)
         calibrated = np.isfinite(world_from_sensor.reshape(n_sensors, 16).sum(axis=1))
@@ -685,6 +695,8 @@ class FusionEngine:
             # the same wrong way (the actor started with their back to the sensors). People walk forwards: a
             # prediction walking backwards is mirrored, so it is swapped before the views are judged against it.
             person_keys = [p.person_id for p in persons]
+            if self._prebirth_roots and ref_index >= 0:
+                self._seed_walking(persons, person_index, aligned, ref_index, world_from_sensor[ref_index])
             # the statuses of each person's last output, none for a person no view is assigned to this tick
             viewed = np.bincount(person_index[person_index >= 0], minlength=n_persons) > 0
             statuses = np.array([self._fused_status.get(key, _NO_STATUS) if seen else _NO_STATUS
@@ -918,14 +930,20 @@ class FusionEngine:
             t_bones = clock()
             if n_persons and reference is not None:
                 local_has = local[pick]
-                weight = self._calibration_weights(
+                weight, backs = self._calibration_weights(
                     t, sensor_ids, calibrated, ref_index, has, s_has, p_of, local_has, status[pick], alpha[pick],
-                    beta[pick], aligned.body_id[pick],
+                    beta[pick], aligned.body_id[pick], mirrored[pick],
                 )  # fmt: skip
+                calibration_local = local
+                if len(backs):  # views of the back beside the reference's swapped one: swapped alike
+                    calibration_local = local.copy()
+                    rows = backs if isinstance(pick, slice) else np.flatnonzero(pick)[backs]
+                    calibration_local[rows] = local[rows][:, UNIFORM.mirror]
                 # (S, P) cells, sensor-major for the calibrator.
                 cell_sp = s_has * n_persons + p_of
                 sp_order = np.argsort(cell_sp) if dense else cell_sp
-                grid_local = to_grid(local, np.nan, cell_sp, sp_order).reshape(n_sensors, n_persons, N_UNIFORM_JOINTS, 3)
+                grid_local = to_grid(calibration_local, np.nan, cell_sp, sp_order).reshape(
+                    n_sensors, n_persons, N_UNIFORM_JOINTS, 3)
                 if dense:
                     grid_weight = weight[sp_order]
                 else:
@@ -1079,7 +1097,24 @@ class FusionEngine:
             self._quality = {k: v for k, v in self._quality.items() if k in live}
         return out
 
-    def _choose_first_reference(self, sensor_ids: Sequence[str], aligned: AlignedBodies) -> str | None:
+    def _seed_walking(
+        self, persons: Sequence[Person], person_index: npt.NDArray[np.intp], aligned: AlignedBodies, ref_index: int,
+        world_from_reference: FloatArray,
+    ) -> None:
+        """The first persons are born once the first reference is chosen, REFERENCE_SETTLE_TICKS ticks after the
+        first bodies: each one's root history for MotionPrior starts with the reference's view of its body over
+        those ticks (into the world frame), so that a person born walking, its back to every sensor (its labels
+        swapped), has a walking direction at birth instead of 0.3-0.6 s later (arc3 walk: mirrored from birth at
+        0.43 s until 1.1 s). Once used, or when the reference sees no body, the roots are dropped."""
+        roots_of, self._prebirth_roots = self._prebirth_roots, {}
+        rotation, translation = world_from_reference[:3, :3], world_from_reference[:3, 3]
+        for k in np.flatnonzero((aligned.sensor_index == ref_index) & (person_index >= 0)).tolist():
+            history = roots_of.get(int(aligned.body_id[k]))
+            if history:
+                self._motion.seed(persons[int(person_index[k])].person_id,
+                                  [(t_ns, rotation @ root + translation) for t_ns, root in history])
+
+    def _choose_first_reference(self, sensor_ids: Sequence[str], aligned: AlignedBodies, t: int) -> str | None:
         """The first reference holds the world frame, so it must be a sensor the actor faces, and a view of the
         back claims to face its sensor too (mirrored, section 5). Over the first REFERENCE_SETTLE_TICKS ticks
         with bodies, each candidate scores median |alpha| (deg) + 100 x its untracked fraction + its median
@@ -1109,9 +1144,18 @@ class FusionEngine:
             if previous is not None:
                 body_jitter = float(np.nanmedian(np.linalg.norm(aligned.joints_m[k] - previous, axis=-1))) * 1e3
             self._first_joints[key] = aligned.joints_m[k].copy()
+            roots = self._first_roots.setdefault(key, [])
+            # (a root the tracker infers, the body half hidden, moves where the guess goes: not a walk)
+            roots.append((t, aligned.joints_m[k, ROOT].copy() if aligned.status[k, ROOT] == JointStatus.TRACKED
+                          else np.full(3, np.nan)))
+            while t - roots[0][0] > _PREBIRTH_WINDOW_NS:
+                roots.pop(0)
             score = body_alpha + 100.0 * body_untracked + (body_jitter if math.isfinite(body_jitter) else 100.0)
             if score < best[s]:  # (False for NaN)
                 best[s], alpha[s], untracked[s], jitter[s] = score, body_alpha, body_untracked, body_jitter
+        if len(self._first_roots) > 4 * max(aligned.n, 8):  # bodies gone while the choice goes on
+            self._first_roots = {key: roots for key, roots in self._first_roots.items()
+                                 if t - roots[-1][0] <= _PREBIRTH_WINDOW_NS}  # fmt: skip
         sample = np.stack([alpha, untracked, jitter])
         if self._first_alphas and self._first_alphas[-1].shape != sample.shape:
             # A sensor joined or left while the first reference is being chosen (live nodes join one by one):
@@ -1132,7 +1176,10 @@ class FusionEngine:
         self._selector.update(sensor_ids, np.where(seen, score, np.nan), seen, -1, np.arange(n_sensors))
         self._first_alphas.clear()
         self._first_joints.clear()
-        return self._selector.reference
+        chosen = self._selector.reference
+        self._prebirth_roots = {body: roots for (sensor, body), roots in self._first_roots.items() if sensor == chosen}
+        self._first_roots.clear()
+        return chosen
 
     def _add_displaced(
         self,
@@ -1175,14 +1222,19 @@ class FusionEngine:
         alpha: FloatArray,
         beta: FloatArray,
         body_id: npt.NDArray[np.intp],
-    ) -> FloatArray:
+        mirrored: npt.NDArray[np.bool_],
+    ) -> tuple[FloatArray, npt.NDArray[np.intp]]:
         """(M, 20) calibration weights of the M matched views: tracked joints by the inverse of their error
         variance (1 face-on, 0.16 side-on, 0.23 flip-repaired from behind). Views of uncalibrated sensors count
-        only when they look like views of the front, or admit to facing away (then they are not mirrored)."""
+        only when they look like views of the front, or admit to facing away (then they are not mirrored), or
+        look like views of the back beside the reference's swapped-back view of it (mirrored: (M,) the views
+        flip repair swapped back this tick): those (the second array, rows of the M) are to be swapped too,
+        and are weighted as seen from behind."""
         # Tracked joints by the inverse of their error variance (merge.variance_weight), views from the side and,
         # flip-repaired, from behind included at their low weights: they are what links a sensor that sees the
         # actor's front to one that sees the side or back (with cos^2, zero at 90 deg, they gave nothing).
         weight = tracked_variance_weight(alpha, beta, status)
+        backs: list[int] = []
         # (the usual case, nothing blocked and every sensor calibrated, costs no further numpy call)
         if self._blocked_until and max(self._blocked_until.values()) > t:
             blocked = np.array([self._blocked_until.get(sensor_ids[k], -1) > t for k in s_has.tolist()], dtype=bool)
@@ -1214,6 +1266,14 @@ class FusionEngine:
                     usable = True
                 elif len(mine) and facing[k] < _UNCALIBRATED_MAX_ALPHA_DEG:
                     ref_jitter, ref_untracked = quality[int(mine[0])]
+                    if (mirrored[int(mine[0])]
+                            and _UNCALIBRATED_FRONT_OF_BACK_RATIO * ref_jitter < quality[k, 0]
+                            <= _UNCALIBRATED_JITTER_RATIO * ref_jitter):
+                        # The reference's view swapped back is of the actor's back, and a view that jitters as
+                        # much claiming the front is of the back too: mirrored as the reference's came. Left as
+                        # it is, beside the reference's swapped one, it is a mirrored pair for the calibration.
+                        backs.append(k)
+                        continue
                     usable = bool(
                         quality[k, 0] <= _UNCALIBRATED_JITTER_RATIO * ref_jitter
                         and (facing[k] >= _UNCALIBRATED_FACE_ON_DEG
@@ -1221,7 +1281,11 @@ class FusionEngine:
                     )
                 if not usable:
                     weight[k] = 0.0
-        return weight
+            if backs:
+                swapped_status = status[backs][:, UNIFORM.mirror]
+                weight[backs] = tracked_variance_weight(_wrap_deg(alpha[backs] + 180.0), _wrap_deg(beta[backs] + 180.0),
+                                                        swapped_status)  # fmt: skip
+        return weight, np.array(backs, dtype=np.intp)
 
     @staticmethod
     def _sensor_health(

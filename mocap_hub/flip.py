@@ -653,6 +653,19 @@ class MotionPrior:
         self.corrections += int(np.count_nonzero(result))
         return result
 
+    def seed(self, key: Hashable, roots: Sequence[tuple[int, npt.ArrayLike]]) -> None:
+        """Start the root history of a person not seen yet with (t_ns, root (3,)) samples, oldest first, taken
+        before it was born (the engine's first persons: the reference's view of their bodies while it was chosen).
+        A person already known keeps its own history."""
+        if key in self._history:
+            return
+        history = []
+        for t_ns, root in roots:
+            row = [float(v) for v in np.asarray(root, dtype=np.float64).reshape(3)]
+            if math.isfinite(row[0]) and math.isfinite(row[1]) and math.isfinite(row[2]):
+                history.append((int(t_ns), row))
+        self._history[key] = history
+
     def forget(self, keep: Sequence[Hashable]) -> None:
         """Drop the history of persons not in `keep`."""
         alive = set(keep)

@@ -153,6 +153,37 @@ def test_pair30_an_actor_first_seen_side_on_is_not_born_mirrored() -> None:
     assert mirrored == 0
 
 
+def test_arc3_an_actor_born_walking_away_from_every_sensor_turns_within_a_few_ticks() -> None:
+    """arc3 walk seed 1: the actor walks away from the sensors from the start, so every view is of its back
+    (mirrored), and the first person is born from one, with swapped labels, when the first reference is chosen
+    (0.43 s). Its walking direction tells them apart (MotionPrior), but it took a root history of its own: 0.66 s
+    mirrored (20 frames; 16 of this test's 1.5 s with the default engine). The reference's view of the body before the birth now starts that history."""
+    run = _run("arc3", "walk", 1.5, 0.0)
+    n, mirrored = _mirrored_fused_skeletons(run)
+    print(f"\narc3 walk, 0-1.5 s: {n} fused skeletons, {mirrored} mirrored")
+    assert n >= 20  # (the person is born once the first reference is chosen, some 0.5 s in)
+    assert mirrored <= 5  # (16 before)
+
+
+def test_ring4_a_standing_actor_half_hidden_by_a_passer_is_not_born_walking_backwards() -> None:
+    """ring4 occlusion seed 3: while the first reference is chosen, a passer hides the standing actor's legs
+    from it, and the tracker guesses the actor's root. Those guesses, taken as the actor's walk from before its
+    birth, turned it over for 0.5 s (16 frames); the roots the tracker only inferred are left out of that
+    history."""
+    room = SimulatedRoom("ring4", "occlusion", preset="typical", seed=3)
+    config = engine_config(ray_bias_mm=simulated_ray_bias_mm("ring4", "typical"))
+    run = run_offline(room, FusionEngine(config), 2.0, keep_ticks_from_s=0.0)
+    fused, truth = [], []
+    for i in range(len(run.ticks)):
+        placed = dict(run.fused_in_room(i))
+        fused += [placed[person] for person, actor in run.match_actors(i).items() if actor == 0]
+        truth += [run.truth_m[i, 0]] * (len(fused) - len(truth))
+    mirrored = int(metrics.mirrored_frames(np.array(fused), np.array(truth)).sum())
+    print(f"\nring4 occlusion seed 3, 0-2 s: the actor fused {len(fused)} times, {mirrored} mirrored")
+    assert len(fused) >= 30
+    assert mirrored == 0
+
+
 def test_output_smoothing_is_more_accurate_and_half_the_jitter() -> None:
     """arc3 turntable, typical preset, 8 s: the One Euro smoothing (EngineConfig.smoothing) lowers the fused MPJPE
     and roughly halves its jitter. With a cutoff rising 0.8 Hz per m/s (shared.filters' earlier default) its lag made

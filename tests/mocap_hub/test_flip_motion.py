@@ -172,3 +172,23 @@ def test_history_is_per_person_and_forgotten() -> None:
     with pytest.raises(ValueError, match=r"\(1, 3\)"):
         prior.walking_direction(["b"], FRAME_NS, np.zeros((2, 3)))
     assert np.isnan(prior.walking_direction(["b"], FRAME_NS, np.zeros((1, 3)))).all()
+
+
+def test_a_person_seeded_with_roots_from_before_its_birth_walks_from_its_first_tick() -> None:
+    """MotionPrior.seed starts a new person's root history with samples taken before it was born (the engine's
+    first persons: the reference's view of their bodies while it was chosen): walking 0.45 m/s for the 0.45 s
+    before, it has a walking direction at its first tick, where an unseeded person has none; non-finite samples
+    are left out, and a person already known keeps its own history."""
+    velocity = np.array([0.0, 0.0, -0.45])
+    before = [(k * FRAME_NS, np.array([0.0, 1.0, 2.5]) + velocity * k / 30.0) for k in range(14)]
+    before.insert(3, (3 * FRAME_NS, np.array([np.nan, 1.0, 2.5])))
+    now_ns = 14 * FRAME_NS
+    root = np.array([[0.0, 1.0, 2.5]]) + velocity * 14 / 30.0
+    seeded = MotionPrior()
+    seeded.seed("p", before)
+    np.testing.assert_allclose(seeded.walking_direction(["p"], now_ns, root)[0], [0.0, 0.0, -1.0], atol=1e-9)
+    assert np.isnan(MotionPrior().walking_direction(["p"], now_ns, root)).all()
+    known = MotionPrior()
+    known.walking_direction(["p"], now_ns - FRAME_NS, root)  # standing where it is now
+    known.seed("p", before)
+    assert np.isnan(known.walking_direction(["p"], now_ns, root)).all()
