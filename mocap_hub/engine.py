@@ -1226,10 +1226,10 @@ class FusionEngine:
     ) -> tuple[FloatArray, npt.NDArray[np.intp]]:
         """(M, 20) calibration weights of the M matched views: tracked joints by the inverse of their error
         variance (1 face-on, 0.16 side-on, 0.23 flip-repaired from behind). Views of uncalibrated sensors count
-        only when they look like views of the front, or admit to facing away (then they are not mirrored), or
-        look like views of the back beside the reference's swapped-back view of it (mirrored: (M,) the views
-        flip repair swapped back this tick): those (the second array, rows of the M) are to be swapped too,
-        and are weighted as seen from behind."""
+        only when they look like views of the front, or admit to facing away (then they are not mirrored), or,
+        with the robust calibration, look like views of the back beside the reference's swapped-back view of
+        it (mirrored: (M,) the views flip repair swapped back this tick): those (the second array, rows of the
+        M) are to be swapped too, and are weighted as seen from behind."""
         # Tracked joints by the inverse of their error variance (merge.variance_weight), views from the side and,
         # flip-repaired, from behind included at their low weights: they are what links a sensor that sees the
         # actor's front to one that sees the side or back (with cos^2, zero at 90 deg, they gave nothing).
@@ -1254,6 +1254,9 @@ class FusionEngine:
             # A view whose shoulders are not both tracked (part of the body out of its field of view) has no
             # alpha: its hips' beta tells front from back instead.
             facing = np.abs(np.where(np.isnan(alpha), beta, alpha))
+            # (the robust method only: it weighs each frame's fit and drops outliers, while the paper's averages
+            # every view, and a view of the side taken for one of the back turned ring4's k2 and k4 half round)
+            swap_backs = self._calibrator.method == "robust"
             for k in unsure.tolist():
                 mine = ref_rows[p_of[ref_rows] == p_of[k]]
                 usable = False
@@ -1266,7 +1269,7 @@ class FusionEngine:
                     usable = True
                 elif len(mine) and facing[k] < _UNCALIBRATED_MAX_ALPHA_DEG:
                     ref_jitter, ref_untracked = quality[int(mine[0])]
-                    if (mirrored[int(mine[0])]
+                    if (swap_backs and mirrored[int(mine[0])]
                             and _UNCALIBRATED_FRONT_OF_BACK_RATIO * ref_jitter < quality[k, 0]
                             <= _UNCALIBRATED_JITTER_RATIO * ref_jitter):
                         # The reference's view swapped back is of the actor's back, and a view that jitters as

@@ -16,11 +16,11 @@ FRAME_NS = 33_333_333
 
 
 def _weights(ref_sigma_m: float, other_sigma_m: float, reference_swapped: bool,
-             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+             rng: np.random.Generator, method: str = "robust") -> tuple[np.ndarray, np.ndarray]:
     """The weights and the views to swap after 12 ticks: the reference r (calibrated, its view swapped back by
     flip repair or not) and the uncalibrated u both claim to face their sensors (alpha 5 deg, the reference's
     turned by the swap), their joints jittering with the given sigmas."""
-    engine = FusionEngine(EngineConfig())
+    engine = FusionEngine(EngineConfig(calibration_method=method))
     for sensor_id in ("r", "u"):
         engine.add_sensor(protocol.Hello(f"node-{sensor_id}", sensor_id, "simulated", "uniform", "test"))
     status = np.stack([TRACKED, TRACKED])
@@ -59,3 +59,10 @@ def test_a_view_of_the_front_or_one_beside_an_unswapped_reference_is_not_swapped
     weight, backs = _weights(0.05 if reference_swapped else 0.03, other_sigma_m, reference_swapped, rng)
     assert backs.tolist() == []
     assert weight[1].max() > 0.5  # face-on, tracked: the full weight
+
+
+def test_the_paper_calibration_takes_no_view_swapped(rng: np.random.Generator) -> None:
+    """The paper's calibration averages every view it gets: it is given no view swapped by the rule above (a
+    view of the side taken for one of the back turned ring4's k2 and k4 half round, 65.9 -> 114.2 mm)."""
+    _, backs = _weights(0.05, 0.05, True, rng, method="paper")
+    assert backs.tolist() == []
