@@ -370,6 +370,20 @@ def test_a_leg_no_sensor_has_for_a_while_settles_under_the_hip(rng: np.random.Ge
     np.testing.assert_allclose(bone_lengths(person.joints_m), person.bone_length_m, atol=1e-9)
 
 
+def _persons_compared_equal(rooms: tuple[Room, Room], ticks: int) -> int:
+    """Step both rooms `ticks` times; every tick's fused persons must be equal, joints and statuses, array for
+    array. Returns how many persons were compared."""
+    compared = 0
+    for k in range(ticks):
+        a, b = rooms[0].step(k), rooms[1].step(k)
+        assert len(a.persons) == len(b.persons)
+        for pa, pb in zip(a.persons, b.persons, strict=True):
+            np.testing.assert_array_equal(pa.joints_m, pb.joints_m)
+            np.testing.assert_array_equal(pa.status, pb.status)
+            compared += 1
+    return compared
+
+
 def test_frames_prepared_as_they_come_give_the_same_ticks() -> None:
     """FusionEngine.prepare after every frame (as the hub's ingest calls it, between ticks) leaves the ticks as
     they were: the same fused skeletons and statuses, tick by tick, while the learning it runs early and the
@@ -384,15 +398,7 @@ def test_frames_prepared_as_they_come_give_the_same_ticks() -> None:
         prepared.prepare()
 
     prepared.push_frame = push_and_prepare  # type: ignore[method-assign]
-    compared = 0
-    for k in range(45):
-        a, b = rooms[0].step(k), rooms[1].step(k)
-        assert len(a.persons) == len(b.persons)
-        for pa, pb in zip(a.persons, b.persons, strict=True):
-            np.testing.assert_array_equal(pa.joints_m, pb.joints_m)
-            np.testing.assert_array_equal(pa.status, pb.status)
-            compared += 1
-    assert compared > 30
+    assert _persons_compared_equal(rooms, 45) > 30
 
 
 def test_frames_held_for_one_rebuild_ahead_of_the_tick_give_the_same_ticks() -> None:
@@ -419,15 +425,7 @@ def test_frames_held_for_one_rebuild_ahead_of_the_tick_give_the_same_ticks() -> 
     held.push_frame = push_and_prepare  # type: ignore[method-assign]
     held.tick = build_ahead_then_tick  # type: ignore[method-assign]
     held.hold_builds()
-    compared = 0
-    for k in range(45):
-        a, b = rooms[0].step(k), rooms[1].step(k)
-        assert len(a.persons) == len(b.persons)
-        for pa, pb in zip(a.persons, b.persons, strict=True):
-            np.testing.assert_array_equal(pa.joints_m, pb.joints_m)
-            np.testing.assert_array_equal(pa.status, pb.status)
-            compared += 1
-    assert compared > 30
+    assert _persons_compared_equal(rooms, 45) > 30
     assert rebuilt == [(len(rooms[1].poses), 0)] * 45
 
 
