@@ -549,7 +549,12 @@ YOUNG_HOLD_S = 0.1
 #: 0 -> 11); 0.12 m went further (arc3 walk 19 / 13 / 18) but took torsos turned while the fused root still
 #: settles for walking backwards (arc3 and pair30 two_people seed 2: 0 -> 73 and 67 mirrored frames). A young
 #: person's hold must be unbroken: a tick without a walking direction starts it again (pair30 two_people seed 3,
-#: a direction that came and went with a turned torso: 11 -> 0 mirrored frames, no other of 89 runs changed)
+#: a direction that came and went with a turned torso: 11 -> 0 mirrored frames, no other of 89 runs changed).
+#: Its step is measured over a quarter of the window from the oldest root (half for others), so a fast passer
+#: born from a view of its back is turned once it has walked the step, not after 0.3 s of history: pair30
+#: occlusion seeds 1-6 and 8, 13 / 13 / 39 / 15 / 13 / 12 / 12 -> 8 / 8 / 8 / 10 / 9 / 8 / 9 mirrored frames
+#: (seed 3 50.1 -> 42.3 mm, seed 2 59.7 -> 56.2, seeds 5 and 8 +0.06 / +0.08 mm), ring4 occlusion seed 2
+#: 13 -> 8 (+0.12 mm), seed 8 51 -> 52 (+0.8 mm); the other runs of 89 + 11 (typical, harsh, ideal) unchanged
 YOUNG_DISPLACEMENT_M = 0.18
 _MAX_TICK_S = 0.1
 
@@ -605,14 +610,16 @@ class MotionPrior:
         oldest: list[list[float]] = []
         any_oldest = False
         for p, key in enumerate(keys):  # per person (a handful), not per joint
-            self._born_ns.setdefault(key, t_ns)
+            born_ns = self._born_ns.setdefault(key, t_ns)
             history = self._history.setdefault(key, [])
             row = rows[p]
             if math.isfinite(row[0]) and math.isfinite(row[1]) and math.isfinite(row[2]):
                 history.append((t_ns, row))
             while history and t_ns - history[0][0] > self.window_ns:
                 history.pop(0)
-            if history and t_ns - history[0][0] >= self.window_ns // 2:
+            # (the oldest root must be this old: a quarter of the window for a young person, see YOUNG_DISPLACEMENT_M)
+            span_ns = self.window_ns // 4 if t_ns - born_ns < self.young_ns else self.window_ns // 2
+            if history and t_ns - history[0][0] >= span_ns:
                 oldest.append(history[0][1])
                 any_oldest = True
             else:

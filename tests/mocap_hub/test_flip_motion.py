@@ -7,6 +7,7 @@ import pytest
 
 from mocap_hub.flip import (
     BACKWARDS_HOLD_S,
+    MOTION_WINDOW_S,
     WALKING_DISPLACEMENT_M,
     YOUNG_DISPLACEMENT_M,
     YOUNG_HOLD_S,
@@ -192,3 +193,24 @@ def test_a_person_seeded_with_roots_from_before_its_birth_walks_from_its_first_t
     known.walking_direction(["p"], now_ns - FRAME_NS, root)  # standing where it is now
     known.seed("p", before)
     assert np.isnan(known.walking_direction(["p"], now_ns, root)).all()
+
+
+def _first_walking_tick(prior: MotionPrior, velocity_mps: np.ndarray, ticks: int = 20) -> int | None:
+    for k in range(ticks):
+        root = np.array([[0.0, 1.0, 2.5]]) + velocity_mps * k / 30.0
+        if np.isfinite(prior.walking_direction(["p"], k * FRAME_NS, root)).all():
+            return k
+    return None
+
+
+def test_a_young_person_walks_from_a_quarter_window_of_roots() -> None:
+    """A person first seen less than YOUNG_S ago has a walking direction once a quarter of MOTION_WINDOW_S of its
+    roots shows the step (a passer born from a view of its back is turned sooner); one seen for longer needs half
+    the window. At 1.5 m/s both steps are long enough from the first ticks."""
+    fast = np.array([0.0, 0.0, -1.5])
+    young = _first_walking_tick(MotionPrior(), fast)
+    older = _first_walking_tick(MotionPrior(young_s=0.0), fast)
+    assert young is not None and older is not None
+    quarter_ns, half_ns = MOTION_WINDOW_S * 1e9 / 4, MOTION_WINDOW_S * 1e9 / 2
+    assert (young - 1) * FRAME_NS < quarter_ns <= young * FRAME_NS
+    assert (older - 1) * FRAME_NS < half_ns <= older * FRAME_NS
