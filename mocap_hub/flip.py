@@ -608,9 +608,11 @@ class MotionPrior:
             raise ValueError(f"MotionPrior: root_m must be ({len(keys)}, 3), got {roots.shape}")
         rows = roots.tolist()  # Python floats: cheaper than a numpy row per person and tick
         oldest: list[list[float]] = []
+        least: list[list[float]] = []  # per person, the step that is a walk
         any_oldest = False
         for p, key in enumerate(keys):  # per person (a handful), not per joint
-            born_ns = self._born_ns.setdefault(key, t_ns)
+            young = t_ns - self._born_ns.setdefault(key, t_ns) < self.young_ns
+            least.append([self.young_displacement_m if young else self.min_displacement_m])
             history = self._history.setdefault(key, [])
             row = rows[p]
             if math.isfinite(row[0]) and math.isfinite(row[1]) and math.isfinite(row[2]):
@@ -618,7 +620,7 @@ class MotionPrior:
             while history and t_ns - history[0][0] > self.window_ns:
                 history.pop(0)
             # (the oldest root must be this old: a quarter of the window for a young person, see YOUNG_DISPLACEMENT_M)
-            span_ns = self.window_ns // 4 if t_ns - born_ns < self.young_ns else self.window_ns // 2
+            span_ns = self.window_ns // 4 if young else self.window_ns // 2
             if history and t_ns - history[0][0] >= span_ns:
                 oldest.append(history[0][1])
                 any_oldest = True
@@ -629,9 +631,6 @@ class MotionPrior:
         step = roots - np.array(oldest)
         step[:, 1] = 0.0
         distance = np.hypot(step[:, 0], step[:, 2])[:, None]
-        born = self._born_ns
-        least = [[self.young_displacement_m if t_ns - born[key] < self.young_ns else self.min_displacement_m]
-                 for key in keys]
         # (divided by NaN where not walking, NaN included: NaN)
         return step / np.where(distance >= np.array(least), distance, np.nan)
 
